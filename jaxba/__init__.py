@@ -1,0 +1,45 @@
+"""jaxba: differentiable, jit-compiled bundle adjustment in JAX."""
+
+from . import bal as bal
+from ._camera import (
+    PinholeReprojection as PinholeReprojection,
+    SnavelyReprojection as SnavelyReprojection,
+    SnavelySE3Reprojection as SnavelySE3Reprojection,
+    snavely_project as snavely_project,
+)
+from ._geometry import (
+    angle_axis_rotate as angle_axis_rotate,
+    angle_axis_to_matrix as angle_axis_to_matrix,
+    se3_act as se3_act,
+    se3_compose as se3_compose,
+    se3_exp as se3_exp,
+    se3_inverse as se3_inverse,
+    se3_log as se3_log,
+    se3_retract as se3_retract,
+    so3_act as so3_act,
+    so3_compose as so3_compose,
+    so3_exp as so3_exp,
+    so3_inverse as so3_inverse,
+    so3_log as so3_log,
+    so3_retract as so3_retract,
+)
+from ._jacobian import (
+    Linearization as Linearization,
+    jacobian_bcoo as jacobian_bcoo,
+    linearize as linearize,
+    normal_matrix_bcoo as normal_matrix_bcoo,
+    normal_matrix_bcsr as normal_matrix_bcsr,
+)
+from ._manifold import AbstractManifold as AbstractManifold, Euclidean as Euclidean, SE3Prefix as SE3Prefix
+from ._problem import BAParams as BAParams, Problem as Problem, cost as cost, residuals as residuals
+from ._schur import DenseSchur as DenseSchur, SchurPCG as SchurPCG
+from ._solve import (
+    History as History,
+    IterationInfo as IterationInfo,
+    LevenbergMarquardt as LevenbergMarquardt,
+    Solution as Solution,
+    Termination as Termination,
+    solve as solve,
+)
+
+__version__ = "0.1.0"

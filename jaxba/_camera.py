@@ -1,0 +1,79 @@
+"""Camera models: the residual of one observation, for the BAL/Snavely and pinhole cameras.
+
+A residual is a pure function ``residual(camera, point, observation) -> r`` of one observation;
+jaxba gathers and vmaps it. Each residual class names the update rule of its camera rows in
+``camera_manifold``.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._geometry import angle_axis_rotate, se3_act
+from ._manifold import AbstractManifold, Euclidean, SE3Prefix
+
+
+def snavely_distort_project(p_cam: Float[Array, "3"], f, k1, k2) -> Float[Array, "2"]:
+    """Bundler's projection: the camera looks down -z, ``p = -P[:2]/P[2]``, and
+    ``pixel = f·(1 + k1·|p|² + k2·|p|⁴)·p``.
+
+    Points behind the camera (``P[2] > 0``) still get a residual, as in Ceres' BAL example; a
+    point exactly on the camera plane gives a non-finite residual, which the solver treats as a
+    failed step.
+    """
+    p = -p_cam[:2] / p_cam[2]
+    r2 = jnp.dot(p, p)
+    distortion = 1.0 + r2 * (k1 + k2 * r2)
+    return f * distortion * p
+
+
+def snavely_project(camera: Float[Array, "9"], p_world: Float[Array, "3"]) -> Float[Array, "2"]:
+    """Project ``p_world`` with a BAL camera ``(angle_axis(3), t(3), f, k1, k2)``:
+    ``P = R(angle_axis)·X + t``."""
+    p_cam = angle_axis_rotate(camera[:3], p_world) + camera[3:6]
+    return snavely_distort_project(p_cam, camera[6], camera[7], camera[8])
+
+
+class SnavelyReprojection(eqx.Module):
+    """The BAL reprojection error: 9 numbers per camera, ``(angle_axis, t, f, k1, k2)``, all
+    Euclidean (the angle-axis is updated by addition, as in Ceres' BAL example)."""
+
+    camera_manifold: AbstractManifold = Euclidean()
+
+    def __call__(self, camera, point, observation):
+        return snavely_project(camera, point) - observation
+
+
+class SnavelySE3Reprojection(eqx.Module):
+    """The BAL model with the pose on SE(3): 10 stored numbers per camera,
+    ``(qw, qx, qy, qz, tx, ty, tz, f, k1, k2)`` = ``T_cam_world`` then intrinsics; 9 tangent."""
+
+    camera_manifold: AbstractManifold = SE3Prefix()
+
+    def __call__(self, camera, point, observation):
+        p_cam = se3_act(camera[:7], point)
+        return snavely_distort_project(p_cam, camera[7], camera[8], camera[9]) - observation
+
+
+class PinholeReprojection(eqx.Module):
+    """A pinhole camera with fixed intrinsics, looking down +z (the OpenCV/COLMAP convention).
+
+    Camera rows are ``(angle_axis(3), t(3))`` = ``T_cam_world``; ``fx, fy, cx, cy`` are fields,
+    so they are traced (differentiable) values, not parameters of the solve.
+    """
+
+    fx: Float[Array, ""]
+    fy: Float[Array, ""]
+    cx: Float[Array, ""]
+    cy: Float[Array, ""]
+    camera_manifold: AbstractManifold = Euclidean()
+
+    def __init__(self, fx, fy, cx, cy):
+        self.fx, self.fy = jnp.asarray(fx), jnp.asarray(fy)
+        self.cx, self.cy = jnp.asarray(cx), jnp.asarray(cy)
+
+    def __call__(self, camera, point, observation):
+        p_cam = angle_axis_rotate(camera[:3], point) + camera[3:6]
+        u = self.fx * p_cam[0] / p_cam[2] + self.cx
+        v = self.fy * p_cam[1] / p_cam[2] + self.cy
+        return jnp.stack([u, v]) - observation

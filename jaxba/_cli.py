@@ -1,0 +1,230 @@
+"""The command line: ``jaxba solve FILE`` (also ``python -m jaxba solve FILE``)."""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+
+class _Monitor:
+    """Prints one line per iteration and times the phases of each iteration."""
+
+    header = (f"{'iter':>4} {'cost':>14} {'cost_change':>11} {'|gradient|':>10} {'|step|':>10} "
+              f"{'tr_ratio':>9} {'tr_radius':>9} {'ls_iter':>7} {'time_s':>8}")
+
+    def __init__(self, stream, start_time, quiet=False):
+        self.stream = stream
+        self.start_time = start_time
+        self.quiet = quiet
+        self.linear_solve_seconds = 0.0
+        self.evaluation_seconds = 0.0
+        self._last = None
+        self._phase = None
+
+    def reset(self, start_time):
+        self.start_time = start_time
+        self.linear_solve_seconds = self.evaluation_seconds = 0.0
+        self._last = None
+
+    def mark(self, tag):
+        now = time.perf_counter()
+        if tag == "linear_solve" and self._last is not None:
+            self.linear_solve_seconds += now - self._last
+        self._last = now
+
+    def line(self, iteration, cost, cost_change, gradient, step, ratio, radius, ls_iter):
+        if self.quiet:
+            return
+        elapsed = time.perf_counter() - self.start_time
+        print(f"{iteration:4d} {cost:14.6e} {cost_change:11.3e} {gradient:10.3e} {step:10.3e} "
+              f"{ratio:9.2e} {radius:9.2e} {ls_iter:7d} {elapsed:8.3f}", file=self.stream, flush=True)
+
+    def __call__(self, info):
+        now = time.perf_counter()
+        if self._last is not None:
+            self.evaluation_seconds += now - self._last
+        self._last = None
+        self.line(int(info.iteration), float(info.cost), float(info.cost_change),
+                  float(info.gradient_max_norm), float(info.step_norm),
+                  float(info.relative_decrease), float(info.radius), int(info.linear_iterations))
+
+
+def _parser():
+    parser = argparse.ArgumentParser(prog="jaxba", description="Bundle adjustment in JAX.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("solve", help="refine a BAL problem by Levenberg-Marquardt")
+    p.add_argument("file", help="a BAL file (plain, .bz2 or .gz)")
+    p.add_argument("--linear-solver", choices=["auto", "pcg", "dense"], default="auto",
+                   help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, or "
+                        "chosen by size (default)")
+    p.add_argument("--max-iterations", type=int, default=50)
+    p.add_argument("--function-tolerance", type=float, default=1e-6)
+    p.add_argument("--eta", type=float, default=0.1, help="PCG forcing tolerance")
+    p.add_argument("--float32", action="store_true", help="solve in float32 instead of float64")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON summary on standard output (progress goes to stderr)")
+    p.add_argument("--output", metavar="DIR",
+                   help="write the refined problem (BAL) and its points (PLY) into DIR")
+    p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _solve(args)
+    except (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError) as e:
+        print(f"jaxba: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _output_paths(args):
+    if args.output is None:
+        return None
+    out_dir = Path(args.output)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--output {out_dir}: exists and is not a directory.")
+    stem = Path(args.file).name
+    for suffix in (".bz2", ".gz", ".txt"):
+        stem = stem.removesuffix(suffix)
+    bal_path = out_dir / f"{stem}-refined.txt"
+    ply_path = out_dir / f"{stem}-points.ply"
+    source = Path(args.file).resolve()
+    for path in (bal_path, ply_path):
+        if path.resolve() == source:
+            raise ValueError(f"--output would overwrite the input file {source}.")
+        if path.exists():
+            raise FileExistsError(f"{path}: already exists; choose another --output directory.")
+    return out_dir, bal_path, ply_path
+
+
+def _solve(args) -> int:
+    import jax
+
+    jax.config.update("jax_enable_x64", not args.float32)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxba
+    from jaxba import bal, ply
+
+    if args.max_iterations < 0:
+        raise ValueError(f"--max-iterations must be >= 0, got {args.max_iterations}.")
+    outputs = _output_paths(args)
+    log = sys.stderr if args.json else sys.stdout
+
+    t0 = time.perf_counter()
+    data = bal.read(args.file)
+    pairs = {"auto": "auto", "dense": True, "pcg": False}[args.linear_solver]
+    problem, params = bal.to_problem(data, camera_pairs=pairs)
+    load_seconds = time.perf_counter() - t0
+    linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
+                     "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
+    if linear_solver is None and problem.camera_pairs is None:
+        linear_solver = jaxba.SchurPCG(eta=args.eta)
+    monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet)
+    solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
+                                      max_iterations=args.max_iterations,
+                                      function_tolerance=args.function_tolerance,
+                                      callback=monitor)
+    chosen = type(linear_solver if linear_solver is not None else jaxba.DenseSchur()).__name__
+    dtype = "float32" if args.float32 else "float64"
+    print(f"jaxba {jaxba.__version__}: {args.file}: {data.num_cameras} cameras, {data.num_points} "
+          f"points, {data.num_observations} observations; {chosen}, {dtype}. "
+          f"Costs are 0.5*sum(residual^2), as Ceres reports them.", file=log, flush=True)
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+    compile_seconds = time.perf_counter() - t0
+    if not args.quiet:
+        print(_Monitor.header, file=log, flush=True)
+    monitor.reset(time.perf_counter())
+    t0 = time.perf_counter()
+    sol = compiled(problem, params)
+    jax.block_until_ready(sol)
+    solve_seconds = time.perf_counter() - t0
+
+    termination = sol.termination_reason
+    iterations = int(sol.iterations)
+    accepted = int(np.asarray(sol.history.accepted[1 : iterations + 1]).sum())
+    linear_iterations = int(np.asarray(sol.history.linear_iterations[1 : iterations + 1]).sum())
+    summary = {
+        "file": str(args.file),
+        "cameras": data.num_cameras,
+        "points": data.num_points,
+        "observations": data.num_observations,
+        "parameters": int(params.cameras.size + params.points.size),
+        "residuals": int(problem.observations.size),
+        "linear_solver": chosen,
+        "dtype": dtype,
+        "initial_cost": float(sol.initial_cost),
+        "final_cost": float(sol.final_cost),
+        "iterations": iterations,
+        "accepted_iterations": accepted,
+        "rejected_iterations": iterations - accepted,
+        "linear_solver_iterations": linear_iterations,
+        "termination": termination.name,
+        "termination_message": termination.message,
+        "converged": termination.converged,
+        "load_seconds": load_seconds,
+        "compile_seconds": compile_seconds,
+        "solve_seconds": solve_seconds,
+        "linear_solve_seconds": monitor.linear_solve_seconds,
+        "evaluation_seconds": monitor.evaluation_seconds,
+        "cost_convention": "0.5*sum(residual^2)",
+    }
+    if outputs is not None:
+        out_dir, bal_path, ply_path = outputs
+        out_dir.mkdir(parents=True, exist_ok=True)
+        bal.save(bal_path, problem, sol.params)
+        ply.write_points(ply_path, np.asarray(sol.params.points))
+        summary["output_bal"] = str(bal_path)
+        summary["output_ply"] = str(ply_path)
+
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def _print_summary(s):
+    other = s["solve_seconds"] - s["linear_solve_seconds"] - s["evaluation_seconds"]
+    rows = [
+        ("", ""),
+        ("Solver Summary (jaxba)", ""),
+        ("", ""),
+        ("Cameras", s["cameras"]),
+        ("Points", s["points"]),
+        ("Observations", s["observations"]),
+        ("Parameters", s["parameters"]),
+        ("Residuals", s["residuals"]),
+        ("Linear solver", s["linear_solver"]),
+        ("Precision", s["dtype"]),
+        ("", ""),
+        ("Initial cost", f"{s['initial_cost']:.6e}"),
+        ("Final cost", f"{s['final_cost']:.6e}"),
+        ("Change", f"{s['initial_cost'] - s['final_cost']:.6e}"),
+        ("", ""),
+        ("Iterations", s["iterations"]),
+        ("Accepted iterations", s["accepted_iterations"]),
+        ("Rejected iterations", s["rejected_iterations"]),
+        ("Linear solver iterations", s["linear_solver_iterations"]),
+        ("", ""),
+        ("Time (seconds)", ""),
+        ("  Loading", f"{s['load_seconds']:.3f}"),
+        ("  Compilation", f"{s['compile_seconds']:.3f}"),
+        ("  Linear solves", f"{s['linear_solve_seconds']:.3f}"),
+        ("  Evaluation + linearisation", f"{s['evaluation_seconds']:.3f}"),
+        ("  Other", f"{max(other, 0.0):.3f}"),
+        ("  Solve total", f"{s['solve_seconds']:.3f}"),
+        ("", ""),
+        ("Termination", f"{s['termination']} ({s['termination_message']})"),
+        ("Costs are", "0.5*sum(residual^2), as Ceres reports them"),
+    ]
+    for name, value in rows:
+        print(f"{name:<30}{value}" if name or value else "")
+    for key in ("output_bal", "output_ply"):
+        if key in s:
+            print(f"{'Wrote':<30}{s[key]}")

@@ -1,0 +1,227 @@
+"""Rotations and rigid motions: angle-axis, SO(3) and SE(3) on quaternion storage.
+
+Conventions (one place, so that every caller agrees):
+
+- an angle-axis vector ``w`` (3,) rotates by ``|w|`` radians about ``w/|w|`` (Rodrigues);
+- a unit quaternion is stored scalar first, ``q = (qw, qx, qy, qz)``;
+- an SE(3) element is stored as 7 numbers, ``(qw, qx, qy, qz, tx, ty, tz)``, and acts as
+  ``p -> R(q) p + t``;
+- tangent vectors of SE(3) are ``(rho, phi)`` = (translational, rotational) parts, 6 numbers;
+- ``retract(x, delta) = x * exp(delta)`` (a right perturbation), the same for SO(3) and SE(3).
+
+Every function here handles one element; ``jax.vmap`` batches them. Small-angle branches use
+Taylor expansions behind a ``jnp.where`` whose untaken side is evaluated at a safe argument, so
+that values *and* gradients stay finite at the zero rotation.
+"""
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+def _small_angle_threshold(dtype) -> float:
+    # Below sqrt(eps) in theta^2 the next Taylor term (theta^4/120) is below eps, so the
+    # truncated series is exact to working precision.
+    return float(jnp.finfo(dtype).eps) ** 0.5
+
+
+def _rodrigues_coefficients(theta2):
+    """Return ``(cos θ, sin θ / θ, (1 - cos θ) / θ²)`` as smooth functions of ``θ²``."""
+    small = theta2 < _small_angle_threshold(theta2.dtype)
+    safe_theta2 = jnp.where(small, jnp.ones_like(theta2), theta2)
+    theta = jnp.sqrt(safe_theta2)
+    cos_theta = jnp.where(small, 1.0 - theta2 / 2.0, jnp.cos(theta))
+    sinc = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(theta) / theta)
+    one_minus_cos_over_theta2 = jnp.where(
+        small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / safe_theta2
+    )
+    return cos_theta, sinc, one_minus_cos_over_theta2
+
+
+def angle_axis_rotate(
+    angle_axis: Float[Array, "3"], p: Float[Array, "3"]
+) -> Float[Array, "3"]:
+    """Rotate the point ``p`` by the angle-axis vector ``angle_axis`` (Rodrigues' formula).
+
+    Finite, with finite derivatives of every order used by Gauss-Newton, at zero rotation.
+    """
+    theta2 = jnp.dot(angle_axis, angle_axis)
+    cos_theta, sinc, c2 = _rodrigues_coefficients(theta2)
+    w_cross_p = jnp.cross(angle_axis, p)
+    return cos_theta * p + sinc * w_cross_p + c2 * jnp.dot(angle_axis, p) * angle_axis
+
+
+def hat(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """The skew-symmetric matrix with ``hat(w) @ v == cross(w, v)``."""
+    zero = jnp.zeros_like(w[0])
+    return jnp.stack(
+        [
+            jnp.stack([zero, -w[2], w[1]]),
+            jnp.stack([w[2], zero, -w[0]]),
+            jnp.stack([-w[1], w[0], zero]),
+        ]
+    )
+
+
+def angle_axis_to_matrix(angle_axis: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """The rotation matrix of an angle-axis vector."""
+    theta2 = jnp.dot(angle_axis, angle_axis)
+    cos_theta, sinc, c2 = _rodrigues_coefficients(theta2)
+    eye = jnp.eye(3, dtype=angle_axis.dtype)
+    return cos_theta * eye + sinc * hat(angle_axis) + c2 * jnp.outer(angle_axis, angle_axis)
+
+
+# ---------------------------------------------------------------------------------------
+# SO(3) on unit quaternions (qw, qx, qy, qz)
+# ---------------------------------------------------------------------------------------
+
+
+def so3_identity(dtype=jnp.float64) -> Float[Array, "4"]:
+    return jnp.array([1.0, 0.0, 0.0, 0.0], dtype=dtype)
+
+
+def so3_exp(phi: Float[Array, "3"]) -> Float[Array, "4"]:
+    """The unit quaternion of the rotation vector ``phi``."""
+    theta2 = jnp.dot(phi, phi)
+    small = theta2 < _small_angle_threshold(phi.dtype)
+    safe_theta = jnp.sqrt(jnp.where(small, jnp.ones_like(theta2), theta2))
+    half_theta = 0.5 * safe_theta
+    # sin(θ/2)/θ and cos(θ/2), Taylor-expanded near zero.
+    sin_half_over_theta = jnp.where(
+        small, 0.5 - theta2 / 48.0, jnp.sin(half_theta) / safe_theta
+    )
+    cos_half = jnp.where(small, 1.0 - theta2 / 8.0, jnp.cos(half_theta))
+    return jnp.concatenate([cos_half[None], sin_half_over_theta * phi])
+
+
+def so3_log(q: Float[Array, "4"]) -> Float[Array, "3"]:
+    """The rotation vector of a unit quaternion, with angle in ``[0, π]``."""
+    # q and -q are the same rotation; pick the representative with qw >= 0 so that the angle
+    # 2·atan2(|v|, w) lies in [0, π].
+    q = jnp.where(q[0] < 0, -q, q)
+    w, v = q[0], q[1:]
+    norm_v2 = jnp.dot(v, v)
+    small = norm_v2 < _small_angle_threshold(q.dtype)
+    safe_norm_v = jnp.sqrt(jnp.where(small, jnp.ones_like(norm_v2), norm_v2))
+    # Near zero, 2·atan2(|v|, w)/|v| -> 2/w · (1 - |v|²/(3w²)).
+    scale = jnp.where(
+        small,
+        2.0 / w * (1.0 - norm_v2 / (3.0 * w * w)),
+        2.0 * jnp.arctan2(safe_norm_v, w) / safe_norm_v,
+    )
+    return scale * v
+
+
+def so3_compose(q1: Float[Array, "4"], q2: Float[Array, "4"]) -> Float[Array, "4"]:
+    """The Hamilton product ``q1 ⊗ q2`` (apply ``q2`` first, then ``q1``)."""
+    w1, x1, y1, z1 = q1
+    w2, x2, y2, z2 = q2
+    return jnp.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+def so3_inverse(q: Float[Array, "4"]) -> Float[Array, "4"]:
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def so3_act(q: Float[Array, "4"], p: Float[Array, "3"]) -> Float[Array, "3"]:
+    """Rotate ``p`` by the unit quaternion ``q``."""
+    w, v = q[0], q[1:]
+    uv = 2.0 * jnp.cross(v, p)
+    return p + w * uv + jnp.cross(v, uv)
+
+
+def so3_to_matrix(q: Float[Array, "4"]) -> Float[Array, "3 3"]:
+    return jnp.stack([so3_act(q, e) for e in jnp.eye(3, dtype=q.dtype)], axis=1)
+
+
+def so3_retract(q: Float[Array, "4"], delta: Float[Array, "3"]) -> Float[Array, "4"]:
+    """``q ⊗ exp(delta)``, renormalised so that rounding never drifts off the unit sphere."""
+    out = so3_compose(q, so3_exp(delta))
+    return out / jnp.linalg.norm(out)
+
+
+# ---------------------------------------------------------------------------------------
+# SE(3) on (qw, qx, qy, qz, tx, ty, tz)
+# ---------------------------------------------------------------------------------------
+
+
+def se3_identity(dtype=jnp.float64) -> Float[Array, "7"]:
+    return jnp.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], dtype=dtype)
+
+
+def _se3_left_jacobian_coefficients(theta2):
+    """``((1 - cos θ)/θ², (θ - sin θ)/θ³)`` as smooth functions of ``θ²``."""
+    small = theta2 < _small_angle_threshold(theta2.dtype)
+    safe_theta2 = jnp.where(small, jnp.ones_like(theta2), theta2)
+    theta = jnp.sqrt(safe_theta2)
+    a = jnp.where(small, 0.5 - theta2 / 24.0, (1.0 - jnp.cos(theta)) / safe_theta2)
+    b = jnp.where(
+        small, 1.0 / 6.0 - theta2 / 120.0, (theta - jnp.sin(theta)) / (safe_theta2 * theta)
+    )
+    return a, b
+
+
+def se3_exp(xi: Float[Array, "6"]) -> Float[Array, "7"]:
+    """The group element of the tangent vector ``xi = (rho, phi)``."""
+    rho, phi = xi[:3], xi[3:]
+    a, b = _se3_left_jacobian_coefficients(jnp.dot(phi, phi))
+    phi_cross_rho = jnp.cross(phi, rho)
+    t = rho + a * phi_cross_rho + b * jnp.cross(phi, phi_cross_rho)
+    return jnp.concatenate([so3_exp(phi), t])
+
+
+def se3_log(T: Float[Array, "7"]) -> Float[Array, "6"]:
+    """The tangent vector ``(rho, phi)`` of a group element (inverse of ``se3_exp``)."""
+    phi = so3_log(T[:4])
+    t = T[4:]
+    theta2 = jnp.dot(phi, phi)
+    small = theta2 < _small_angle_threshold(T.dtype)
+    safe_theta2 = jnp.where(small, jnp.ones_like(theta2), theta2)
+    theta = jnp.sqrt(safe_theta2)
+    # V⁻¹ = I - ½ φ^ + c φ^², with c = (1 - θ sin θ / (2(1 - cos θ))) / θ².
+    c = jnp.where(
+        small,
+        1.0 / 12.0 + theta2 / 720.0,
+        (1.0 - theta * jnp.sin(theta) / (2.0 * (1.0 - jnp.cos(theta)))) / safe_theta2,
+    )
+    phi_cross_t = jnp.cross(phi, t)
+    rho = t - 0.5 * phi_cross_t + c * jnp.cross(phi, phi_cross_t)
+    return jnp.concatenate([rho, phi])
+
+
+def se3_compose(T1: Float[Array, "7"], T2: Float[Array, "7"]) -> Float[Array, "7"]:
+    """``T1 ∘ T2``: apply ``T2`` first."""
+    q = so3_compose(T1[:4], T2[:4])
+    t = so3_act(T1[:4], T2[4:]) + T1[4:]
+    return jnp.concatenate([q, t])
+
+
+def se3_inverse(T: Float[Array, "7"]) -> Float[Array, "7"]:
+    q_inv = so3_inverse(T[:4])
+    return jnp.concatenate([q_inv, -so3_act(q_inv, T[4:])])
+
+
+def se3_act(T: Float[Array, "7"], p: Float[Array, "3"]) -> Float[Array, "3"]:
+    """``R p + t``."""
+    return so3_act(T[:4], p) + T[4:]
+
+
+def se3_retract(T: Float[Array, "7"], delta: Float[Array, "6"]) -> Float[Array, "7"]:
+    """``T ∘ exp(delta)``, with the rotation renormalised."""
+    out = se3_compose(T, se3_exp(delta))
+    q = out[:4] / jnp.linalg.norm(out[:4])
+    return jnp.concatenate([q, out[4:]])
+
+
+def angle_axis_to_quaternion(angle_axis: Float[Array, "3"]) -> Float[Array, "4"]:
+    return so3_exp(angle_axis)
+
+
+def quaternion_to_angle_axis(q: Float[Array, "4"]) -> Float[Array, "3"]:
+    return so3_log(q)
