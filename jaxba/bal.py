@@ -235,7 +235,7 @@ def write(path, data: BALData, overwrite: bool = False) -> Path:
     with open(tmp, "w", encoding="ascii") as f:
         f.write(f"{data.num_cameras} {data.num_points} {data.num_observations}\n")
         for c, p, (x, y) in zip(data.camera_index, data.point_index, data.observations):
-            f.write(f"{c} {p} {x!r} {y!r}\n")
+            f.write(f"{int(c)} {int(p)} {float(x)!r} {float(y)!r}\n")
         np.savetxt(f, data.cameras.reshape(-1, 1), fmt="%.17g")
         np.savetxt(f, data.points.reshape(-1, 1), fmt="%.17g")
     os.replace(tmp, path)

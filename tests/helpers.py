@@ -1,0 +1,96 @@
+"""A seeded synthetic BAL-style scene, and dense oracles for the block-sparse operations."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxba
+
+
+def synthetic_bal(seed=0, n_cam=5, n_pt=40, obs_fraction=1.0, pixel_noise=0.0):
+    """Cameras on an arc looking down -z at points near the origin (Snavely model).
+
+    Returns ``(camera_index, point_index, observations, cameras, points)`` as numpy arrays with
+    observations sorted by point; every point is seen by at least two cameras.
+    """
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-1.0, 1.0, (n_pt, 3))
+    cameras = np.zeros((n_cam, 9))
+    for i in range(n_cam):
+        angle_axis = rng.normal(0.0, 0.05, 3)
+        center = np.array([0.5 * (i - n_cam / 2), rng.normal(0, 0.2), 6.0])
+        R = np.asarray(jaxba.angle_axis_to_matrix(jnp.asarray(angle_axis)))
+        cameras[i, :3] = angle_axis
+        cameras[i, 3:6] = -R @ center
+        cameras[i, 6] = 400.0 + 20.0 * rng.standard_normal()
+        cameras[i, 7] = 1e-2 * rng.standard_normal()
+        cameras[i, 8] = 1e-3 * rng.standard_normal()
+    cam_idx, pt_idx = [], []
+    for j in range(n_pt):
+        seen = rng.random(n_cam) < obs_fraction
+        if seen.sum() < 2:
+            seen[rng.choice(n_cam, 2, replace=False)] = True
+        for i in np.flatnonzero(seen):
+            cam_idx.append(i)
+            pt_idx.append(j)
+    cam_idx, pt_idx = np.array(cam_idx), np.array(pt_idx)
+    obs = np.asarray(
+        jax.vmap(jaxba.snavely_project)(jnp.asarray(cameras[cam_idx]), jnp.asarray(points[pt_idx]))
+    )
+    obs = obs + pixel_noise * rng.standard_normal(obs.shape)
+    return cam_idx, pt_idx, obs, cameras, points
+
+
+def synthetic_problem(seed=0, camera_pairs=True, **kwargs):
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed, **kwargs)
+    problem = jaxba.Problem.build(
+        jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, camera_pairs=camera_pairs
+    )
+    return problem, jaxba.BAParams(jnp.asarray(cameras), jnp.asarray(points))
+
+
+def perturbed(params, seed=1, camera_sigma=(1e-2, 1e-2, 1e-2, 5e-2, 5e-2, 5e-2, 1.0, 0, 0),
+              point_sigma=5e-2):
+    rng = np.random.default_rng(seed)
+    cams = np.asarray(params.cameras) + np.asarray(camera_sigma) * rng.standard_normal(params.cameras.shape)
+    pts = np.asarray(params.points) + point_sigma * rng.standard_normal(params.points.shape)
+    return jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts))
+
+
+def flat(params):
+    return jnp.concatenate([params.cameras.reshape(-1), params.points.reshape(-1)])
+
+
+def unflat(problem, params, x):
+    nc = params.cameras.size
+    return jaxba.BAParams(x[:nc].reshape(params.cameras.shape), x[nc:].reshape(params.points.shape))
+
+
+def dense_jacobian(problem, params):
+    """The full Jacobian by jacfwd of the stacked residual (Euclidean parameters only)."""
+    f = lambda x: jaxba.residuals(problem, unflat(problem, params, x)).reshape(-1)
+    return jax.jacfwd(f)(flat(params))
+
+
+def write_bal_text(path, cam_idx, pt_idx, obs, cameras, points):
+    with open(path, "w") as f:
+        f.write(f"{cameras.shape[0]} {points.shape[0]} {obs.shape[0]}\n")
+        for c, p, (x, y) in zip(cam_idx, pt_idx, obs):
+            f.write(f"{int(c)} {int(p)} {float(x)!r} {float(y)!r}\n")
+        for v in np.concatenate([cameras.reshape(-1), points.reshape(-1)]):
+            f.write(f"{float(v)!r}\n")
+    return path
+
+
+def similarity_align(source, target):
+    """Umeyama: the scale·rotation·source + translation closest to target; returns the aligned
+    source. Bundle adjustment is determined only up to such a transform (the 7-DoF gauge)."""
+    source, target = np.asarray(source), np.asarray(target)
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    s, t = source - mu_s, target - mu_t
+    U, sigma, Vt = np.linalg.svd(t.T @ s / len(s))
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1.0, 1.0, d])
+    R = U @ D @ Vt
+    scale = np.trace(np.diag(sigma) @ D) / (s * s).sum(1).mean()
+    return scale * s @ R.T + mu_t

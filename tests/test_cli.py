@@ -1,0 +1,88 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxba import bal, ply
+from jaxba._cli import main
+from conftest import ROOT, SHIPPED_BAL
+from helpers import synthetic_bal, write_bal_text
+
+
+@pytest.fixture(scope="module")
+def small_file(tmp_path_factory):
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=9, n_cam=4, n_pt=25, pixel_noise=0.3)
+    rng = np.random.default_rng(0)
+    points = points + 0.05 * rng.standard_normal(points.shape)
+    return write_bal_text(tmp_path_factory.mktemp("cli") / "small.txt", cam_idx, pt_idx, obs, cameras, points)
+
+
+def test_json_summary_and_output_files(small_file, tmp_path, capsys):
+    before = small_file.read_bytes()
+    out_dir = tmp_path / "out"
+    assert main(["solve", str(small_file), "--json", "--output", str(out_dir)]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    for key in ("cameras", "points", "observations", "initial_cost", "final_cost", "iterations",
+                "termination", "compile_seconds", "solve_seconds"):
+        assert key in summary
+    assert (summary["cameras"], summary["points"]) == (4, 25)
+    assert summary["final_cost"] < summary["initial_cost"]
+    assert "iter" in captured.err and "cost" in captured.err  # progress went to stderr
+    refined = bal.read(summary["output_bal"])
+    np.testing.assert_allclose(ply.read_points(summary["output_ply"]), refined.points, rtol=1e-9)
+    assert small_file.read_bytes() == before
+    # A second run into the same directory refuses to overwrite the earlier results.
+    assert main(["solve", str(small_file), "--json", "--output", str(out_dir)]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_progress_lines_and_summary(small_file, capsys):
+    assert main(["solve", str(small_file), "--linear-solver", "dense", "--max-iterations", "5"]) == 0
+    out = capsys.readouterr().out
+    lines = [l for l in out.splitlines() if l.strip()[:1].isdigit()]
+    assert len(lines) >= 1
+    for word in ("Initial cost", "Final cost", "Termination", "Compilation", "Linear solves",
+                 "DenseSchur", "0.5*sum(residual^2)"):
+        assert word in out
+
+
+def test_output_never_overwrites_the_input(small_file, tmp_path, capsys):
+    target = tmp_path / "small-refined.txt"
+    target.write_text("mine")
+    assert main(["solve", str(small_file), "--output", str(tmp_path)]) == 2
+    assert target.read_text() == "mine"
+
+
+def test_bad_file_gives_a_clear_error_and_exit_code(tmp_path, capsys):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 1 1\n0 0 1.0\n")
+    assert main(["solve", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}:2: expected 4 values" in err and "Traceback" not in err
+    assert main(["solve", str(tmp_path / "missing.txt")]) == 2
+    assert "no such BAL file" in capsys.readouterr().err
+
+
+def test_module_entry_point_in_float32(small_file):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    run = subprocess.run([sys.executable, "-m", "jaxba", "solve", str(small_file), "--float32", "--json",
+                          "--quiet"], capture_output=True, text=True, env=env, timeout=600)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stdout)
+    assert summary["dtype"] == "float32"
+    assert summary["final_cost"] < 1e-2 * summary["initial_cost"]
+    bad = subprocess.run([sys.executable, "-m", "jaxba", "solve", "/nonexistent.txt"],
+                         capture_output=True, text=True, env=env, timeout=600)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+@pytest.mark.slow
+def test_cli_on_the_shipped_problem(tmp_path, capsys):
+    assert main(["solve", str(SHIPPED_BAL), "--json", "--quiet", "--output", str(tmp_path)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["final_cost"] <= 13357.0
+    assert summary["observations"] == 31843

@@ -1,0 +1,87 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from jaxba._schur import damped_step, reduced_camera_matrix, _inverse_3x3, _add_to_diagonal
+from jaxba import _blocks as blocks
+from helpers import perturbed, synthetic_problem
+
+
+@pytest.fixture(scope="module")
+def setup():
+    problem, exact = synthetic_problem(seed=1, n_cam=5, n_pt=30, obs_fraction=0.6)
+    params = perturbed(exact)  # away from the solution, so that the gradient is not zero
+    lin = jaxba.linearize(problem, params)
+    D_cam = jnp.clip(jnp.diagonal(lin.U, axis1=1, axis2=2), 1e-6, 1e32)
+    D_pt = jnp.clip(jnp.diagonal(lin.V, axis1=1, axis2=2), 1e-6, 1e32)
+    H = np.asarray(jaxba.normal_matrix_bcoo(problem, lin).todense())
+    g = np.concatenate([np.asarray(lin.g_cam).ravel(), np.asarray(lin.g_pt).ravel()])
+    D = np.concatenate([np.asarray(D_cam).ravel(), np.asarray(D_pt).ravel()])
+    return problem, lin, D_cam, D_pt, H, g, D
+
+
+step_dense = jax.jit(lambda problem, lin, a, b, lam: damped_step(problem, lin, a, b, lam, jaxba.DenseSchur()))
+step_pcg = jax.jit(lambda problem, lin, a, b, lam: damped_step(
+    problem, lin, a, b, lam, jaxba.SchurPCG(eta=1e-14, max_iterations=200)))
+
+
+@pytest.mark.parametrize("lam", [1e-4, 1e-2, 1.0])
+@pytest.mark.parametrize("which", ["dense", "pcg"])
+def test_schur_step_equals_dense_solve(setup, lam, which):
+    problem, lin, D_cam, D_pt, H, g, D = setup
+    expected = np.linalg.solve(H + lam * np.diag(D), -g)
+    assert np.abs(expected).max() > 1e-3
+    step = (step_dense if which == "dense" else step_pcg)(problem, lin, D_cam, D_pt, lam)
+    got = np.concatenate([np.asarray(step.delta_cameras).ravel(), np.asarray(step.delta_points).ravel()])
+    # The gauge directions are damped only by λ·D, so at λ = 1e-4 S has condition ~1e8 and PCG in
+    # floating point stops ~1e-6 short of Cholesky; compare the whole vector, relatively.
+    tolerance = 1e-10 if which == "dense" else 1e-5
+    assert np.linalg.norm(got - expected) <= tolerance * np.linalg.norm(expected)
+
+
+def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
+    problem, lin, D_cam, D_pt, H, g, D = setup
+    lam = 1e-2
+    Hd = H + lam * np.diag(D)
+    n = problem.num_cameras * 9
+    S_expected = Hd[:n, :n] - Hd[:n, n:] @ np.linalg.solve(Hd[n:, n:], Hd[n:, :n])
+    U_damped = _add_to_diagonal(lin.U, lam * D_cam)
+    V_inv = _inverse_3x3(_add_to_diagonal(lin.V, lam * D_pt))
+    S = reduced_camera_matrix(problem, lin, U_damped, blocks.matmul(lin.W, V_inv[problem.point_index]))
+    np.testing.assert_allclose(S, S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
+
+
+def test_truncated_pcg_approaches_cholesky_as_eta_shrinks(setup):
+    """The forcing tolerance trades model decrease for iterations: the quadratic model's decrease
+    reaches the exact step's as eta shrinks (2-norm errors are dominated by the gauge)."""
+    problem, lin, D_cam, D_pt, H, g, D = setup
+    lam = 1e-2
+    A = H + lam * np.diag(D)
+    model_decrease = lambda d: -g @ d - 0.5 * d @ A @ d
+    as_vector = lambda s: np.concatenate([np.asarray(s.delta_cameras).ravel(), np.asarray(s.delta_points).ravel()])
+    best = model_decrease(as_vector(step_dense(problem, lin, D_cam, D_pt, lam)))
+    ratios, iterations = [], []
+    for eta in (1e-1, 1e-3, 1e-10):
+        step = jax.jit(lambda lin: damped_step(problem, lin, D_cam, D_pt, lam,
+                                               jaxba.SchurPCG(eta=eta, max_iterations=500)))(lin)
+        ratios.append(model_decrease(as_vector(step)) / best)
+        iterations.append(int(step.linear_iterations))
+    assert 0.5 < ratios[0] <= ratios[1] <= ratios[2] + 1e-12, (ratios, iterations)
+    assert abs(ratios[2] - 1) < 1e-8, (ratios, iterations)
+    assert iterations[0] < iterations[1] < iterations[2], (ratios, iterations)
+
+
+def test_block_products_match_einsum():
+    rng = np.random.default_rng(0)
+    A, B = jnp.asarray(rng.standard_normal((6, 4, 3))), jnp.asarray(rng.standard_normal((6, 5, 3)))
+    C = jnp.asarray(rng.standard_normal((6, 3, 5)))
+    x4, x3 = jnp.asarray(rng.standard_normal((6, 4))), jnp.asarray(rng.standard_normal((6, 3)))
+    np.testing.assert_allclose(blocks.matvec(A, x3), jnp.einsum("nab,nb->na", A, x3), rtol=1e-13)
+    np.testing.assert_allclose(blocks.rmatvec(A, x4), jnp.einsum("nab,na->nb", A, x4), rtol=1e-13)
+    np.testing.assert_allclose(blocks.matmul(A, C), jnp.einsum("nak,nkb->nab", A, C), rtol=1e-13)
+    np.testing.assert_allclose(blocks.matmul_bt(A, B), jnp.einsum("nak,nbk->nab", A, B), rtol=1e-13)
+    np.testing.assert_allclose(blocks.matmul_at(A, A), jnp.einsum("nka,nkb->nab", A, A), rtol=1e-13)
+    M = jnp.asarray(rng.standard_normal((10, 3, 3))) + 3 * jnp.eye(3)
+    np.testing.assert_allclose(_inverse_3x3(M), np.linalg.inv(np.asarray(M)), rtol=1e-10)

@@ -1,0 +1,162 @@
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from jaxba import Termination
+from conftest import SHIPPED_BAL
+from helpers import perturbed, similarity_align, synthetic_problem
+
+# One problem shape and a few solver settings for the whole module, so that each compiles once.
+PCG = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(eta=1e-3), max_iterations=40,
+                               function_tolerance=1e-12)
+DENSE = jaxba.LevenbergMarquardt(linear_solver=jaxba.DenseSchur(), max_iterations=40,
+                                 function_tolerance=1e-12)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    problem, truth = synthetic_problem(seed=7, n_cam=6, n_pt=50, obs_fraction=0.8)
+    return problem, truth, perturbed(truth, seed=8)
+
+
+@pytest.mark.parametrize("solver", [PCG, DENSE], ids=["pcg", "dense"])
+def test_recovers_the_ground_truth_up_to_the_gauge(scene, solver):
+    problem, truth, start = scene
+    sol = jaxba.solve(problem, start, solver)
+    assert sol.termination_reason.converged, sol.termination_reason
+    assert float(sol.final_cost) < 1e-14 * float(sol.initial_cost) + 1e-16
+    aligned = similarity_align(sol.params.points, truth.points)
+    np.testing.assert_allclose(aligned, truth.points, atol=1e-6)
+    np.testing.assert_allclose(sol.params.cameras[:, 6], truth.cameras[:, 6], rtol=1e-6)
+    # History: entry 0 is the start, costs never increase, and every recorded step is accounted for.
+    n = int(sol.iterations)
+    costs = np.asarray(sol.history.cost[: n + 1])
+    assert costs[0] == float(sol.initial_cost) and costs[n] == float(sol.final_cost)
+    assert np.all(np.diff(costs) <= 0)
+    assert np.all(np.asarray(sol.history.linear_iterations[1 : n + 1]) >= 1)
+
+
+def test_pcg_and_dense_agree(scene):
+    problem, truth, start = scene
+    a = jaxba.solve(problem, start, dataclasses.replace(PCG, max_iterations=3))
+    b = jaxba.solve(problem, start, dataclasses.replace(DENSE, max_iterations=3))
+    # Truncated PCG and exact Cholesky take slightly different steps; both must make the same
+    # progress from the start (the cost falls by ~8 orders of magnitude in 3 iterations).
+    initial = float(a.initial_cost)
+    assert abs(float(a.final_cost) - float(b.final_cost)) <= 1e-6 * initial
+    assert float(a.final_cost) < 1e-6 * initial and float(b.final_cost) < 1e-6 * initial
+
+
+def test_solve_under_jit_equals_direct(scene):
+    problem, truth, start = scene
+    direct = jaxba.solve(problem, start, PCG)
+    jitted = jax.jit(jaxba.solve, static_argnames="solver")(problem, start, solver=PCG)
+    np.testing.assert_allclose(jitted.params.points, direct.params.points, rtol=1e-12, atol=1e-12)
+    assert int(jitted.termination) == int(direct.termination)
+
+
+def test_vmap_over_problems_equals_a_loop(scene):
+    problem, truth, start = scene
+    starts = [perturbed(truth, seed=s) for s in (11, 12)]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *starts)
+    solver = dataclasses.replace(PCG, max_iterations=5)
+    batched = jax.vmap(lambda y: jaxba.solve(problem, y, solver))(stacked)
+    for i, y in enumerate(starts):
+        single = jaxba.solve(problem, y, solver)
+        np.testing.assert_allclose(batched.params.points[i], single.params.points, rtol=1e-9, atol=1e-9)
+        assert int(batched.iterations[i]) == int(single.iterations)
+
+
+def test_new_values_of_the_same_shapes_do_not_recompile(scene):
+    problem, truth, start = scene
+    traces = []
+
+    class CountingSnavely(jaxba.SnavelyReprojection):
+        def __call__(self, camera, point, observation):
+            traces.append(1)
+            return super().__call__(camera, point, observation)
+
+    p1 = eqx.tree_at(lambda p: p.residual, problem, CountingSnavely())
+    solver = dataclasses.replace(PCG, max_iterations=2)
+    jaxba.solve(p1, start, solver)
+    first = len(traces)
+    assert first > 0
+    p2 = eqx.tree_at(lambda p: p.observations, p1, p1.observations + 0.5)
+    jaxba.solve(p2, perturbed(truth, seed=21), solver)
+    assert len(traces) == first
+
+
+def test_rejected_steps_never_move_the_parameters(scene):
+    problem, truth, start = scene
+
+    def trap(camera, point, observation):
+        """Finite where the focal length is a multiple of 1e-6 (the start), NaN after any step,
+        so that every trial point has a non-finite cost and must be rejected."""
+        r = jaxba.snavely_project(camera, point) - observation
+        return jnp.where(camera[6] == jnp.round(camera[6], 6), r, jnp.nan)
+
+    cams = start.cameras.at[:, 6].set(jnp.round(start.cameras[:, 6], 6))
+    start = jaxba.BAParams(cams, start.points)
+    trapped = eqx.tree_at(lambda p: p.residual, problem, jax.tree_util.Partial(trap))
+    solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), max_iterations=4)
+    sol = jaxba.solve(trapped, start, solver)
+    assert not np.any(np.asarray(sol.history.accepted))
+    np.testing.assert_array_equal(sol.params.cameras, start.cameras)
+    np.testing.assert_array_equal(sol.params.points, start.points)
+    assert float(sol.final_cost) == float(sol.initial_cost)
+    radii = np.asarray(sol.history.radius[:5])
+    np.testing.assert_allclose(radii, [1e4, 5e3, 1.25e3, 1.5625e2, 9.765625])  # /2, /4, /8, /16
+    assert sol.termination_reason == Termination.MAX_ITERATIONS
+
+
+@pytest.mark.parametrize(
+    "settings,reason",
+    [
+        (dict(max_iterations=0), Termination.MAX_ITERATIONS),
+        (dict(gradient_tolerance=1e30), Termination.GRADIENT_TOLERANCE),
+        (dict(parameter_tolerance=1e30), Termination.PARAMETER_TOLERANCE),
+        (dict(function_tolerance=1.0), Termination.FUNCTION_TOLERANCE),
+    ],
+)
+def test_termination_reasons(scene, settings, reason):
+    problem, truth, start = scene
+    sol = jaxba.solve(problem, start, jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), **settings))
+    assert sol.termination_reason == reason
+    if reason in (Termination.MAX_ITERATIONS, Termination.GRADIENT_TOLERANCE, Termination.PARAMETER_TOLERANCE):
+        np.testing.assert_array_equal(sol.params.points, start.points)
+
+
+def test_non_finite_start_is_reported(scene):
+    problem, truth, start = scene
+    bad = jaxba.BAParams(start.cameras, start.points.at[0, 0].set(jnp.nan))
+    sol = jaxba.solve(problem, bad, jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG()))
+    assert sol.termination_reason == Termination.NON_FINITE_INITIAL_COST
+    assert int(sol.iterations) == 0
+
+
+def test_bad_arguments_raise_clear_errors(scene):
+    problem, truth, start = scene
+    with pytest.raises(ValueError, match=r"params.points must have shape \(50, 3\)"):
+        jaxba.solve(problem, jaxba.BAParams(start.cameras, start.points[:10]))
+    with pytest.raises(TypeError, match="linear_solver must be"):
+        jaxba.solve(problem, start, jaxba.LevenbergMarquardt(linear_solver="pcg"))
+    no_pairs = eqx.tree_at(lambda p: p.camera_pairs, problem, None, is_leaf=lambda x: x is None)
+    with pytest.raises(ValueError, match="DenseSchur needs the camera-pair lists"):
+        jaxba.solve(no_pairs, start, DENSE)
+    with pytest.raises(ValueError, match="max_iterations must be >= 0"):
+        jaxba.LevenbergMarquardt(max_iterations=-1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("linear_solver", [None, jaxba.DenseSchur()], ids=["auto-pcg", "dense"])
+def test_shipped_ladybug_problem_reaches_the_ceres_cost(linear_solver):
+    problem, params = jaxba.bal.load(SHIPPED_BAL, camera_pairs=linear_solver is not None)
+    sol = jaxba.solve(problem, params, jaxba.LevenbergMarquardt(linear_solver=linear_solver))
+    # Ceres 2.1 (same model, no gauge fixing, 50 iterations) reaches 13,344.3 (REFERENCE.md).
+    assert float(sol.final_cost) <= 13357.0, float(sol.final_cost)
+    assert sol.termination_reason.converged
