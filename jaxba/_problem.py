@@ -21,10 +21,10 @@ from ._manifold import AbstractManifold, Euclidean
 # this many pairs the pair lists cost more memory than they are worth and PCG is the choice.
 MAX_CAMERA_PAIRS = 20_000_000
 # Reduced camera systems up to this size are solved by dense Cholesky when the solver is chosen
-# automatically. jaxls and GTSAM put the cross-over near 1000-2000 on their hardware; here, on
-# XLA:CPU, forming S from camera pairs costs ~3x a PCG solve already at 49 BAL cameras (441),
-# so dense is the default only for small camera counts (bench/bal.py measures both).
-DENSE_SCHUR_MAX_SIZE = 256
+# automatically. Measured with bench/bal.py on 2 CPU cores: dense Schur is faster than PCG at 73
+# BAL cameras (657) and reaches Ceres' SPARSE_SCHUR cost where truncated PCG stops 0.3% above
+# it; PCG is ~1.2x faster at 49 cameras. jaxls and GTSAM put the cross-over near 1000-2000.
+DENSE_SCHUR_MAX_SIZE = 1000
 
 
 class BAParams(eqx.Module):
@@ -35,8 +35,10 @@ class BAParams(eqx.Module):
 
 
 class CameraPairs(eqx.Module):
-    """For each pair ``(a, b)`` of observations of one point, which block ``(camera_index[a],
-    camera_index[b])`` of the reduced camera matrix it adds to. Sorted by block."""
+    """For each pair ``a < b`` of observations of one point, the off-diagonal block
+    ``(camera_index[a], camera_index[b])`` of the reduced camera matrix it adds to. Sorted by
+    block. ``S`` is symmetric, so the pairs ``b > a`` are implied (their blocks are the
+    transposes), and the pairs ``a == a`` are the Schur-Jacobi diagonal."""
 
     observation_a: Int[Array, " n_pairs"]
     observation_b: Int[Array, " n_pairs"]
@@ -127,14 +129,17 @@ class Problem(eqx.Module):
 
         if camera_manifold is None:
             camera_manifold = getattr(residual, "camera_manifold", Euclidean())
-        if camera_pairs == "auto":
+        auto_pairs = camera_pairs == "auto"
+        if auto_pairs:
             size = None if camera_dim is None else num_cameras * camera_dim
             camera_pairs = size is not None and size <= DENSE_SCHUR_MAX_SIZE
-        pairs = (
-            build_camera_pairs(camera_index, point_index, num_cameras, num_points)
-            if camera_pairs
-            else None
-        )
+        pairs = None
+        if camera_pairs:
+            try:
+                pairs = build_camera_pairs(camera_index, point_index, num_cameras, num_points)
+            except ValueError:
+                if not auto_pairs:
+                    raise
         if observations.dtype == np.float64 and not jax.config.jax_enable_x64:
             warnings.warn(
                 "jaxba: float64 observations are being converted to float32 because JAX's "
@@ -192,7 +197,7 @@ def _check_all_used(index, size, what):
 
 
 def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> CameraPairs:
-    """All ordered pairs of observations that share a point, grouped by camera block.
+    """All pairs ``a < b`` of observations that share a point, grouped by camera block.
 
     ``camera_index``/``point_index`` must be sorted by point (as `Problem.build` leaves them).
     """
@@ -200,16 +205,18 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> Ca
     point_index = np.asarray(point_index)
     counts = np.bincount(point_index, minlength=num_points)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    per_obs = counts[point_index]  # each observation pairs with every one of its point's
-    n_pairs = int(per_obs.sum())
+    # Observation a pairs with the observations of its point that come after it.
+    position = np.arange(point_index.shape[0]) - starts[point_index]
+    later = counts[point_index] - position - 1
+    n_pairs = int(later.sum())
     if n_pairs > MAX_CAMERA_PAIRS:
         raise ValueError(
             f"the dense Schur solver would need {n_pairs} camera-pair blocks (more than "
             f"{MAX_CAMERA_PAIRS}); use SchurPCG for this problem."
         )
-    obs_a = np.repeat(np.arange(point_index.shape[0]), per_obs)
-    first_of_group = np.repeat(np.cumsum(per_obs) - per_obs, per_obs)
-    obs_b = starts[point_index[obs_a]] + (np.arange(n_pairs) - first_of_group)
+    obs_a = np.repeat(np.arange(point_index.shape[0]), later)
+    first_of_group = np.repeat(np.cumsum(later) - later, later)
+    obs_b = obs_a + 1 + (np.arange(n_pairs) - first_of_group)
     block = camera_index[obs_a].astype(np.int64) * num_cameras + camera_index[obs_b]
     order = np.argsort(block, kind="stable")
     obs_a, obs_b, block = obs_a[order], obs_b[order], block[order]

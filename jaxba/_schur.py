@@ -129,14 +129,17 @@ def reduced_camera_matrix(problem: Problem, lin: Linearization, U_damped, WV_inv
     """The explicit ``S = U* - W V*⁻¹ Wᵀ`` as an ``(n_cam·dc, n_cam·dc)`` matrix."""
     pairs = problem.camera_pairs
     n_cam, dc = problem.num_cameras, lin.W.shape[1]
-    # One dc×dc product per pair of observations of the same point, summed per camera block.
+    # One dc×dc product per pair a < b of observations of the same point, summed per camera
+    # block; the blocks of the pairs b > a are their transposes, so S = D - (X + Xᵀ).
     products = blocks.matmul_bt(WV_inv[pairs.observation_a], lin.W[pairs.observation_b])
     summed = jax.ops.segment_sum(
         products, pairs.block_index, num_segments=pairs.num_blocks, indices_are_sorted=True
     )
-    S = jnp.zeros((n_cam, n_cam, dc, dc), lin.W.dtype)
-    S = S.at[pairs.block_row, pairs.block_col].add(-summed)
-    S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(U_damped)
+    X = jnp.zeros((n_cam, n_cam, dc, dc), lin.W.dtype)
+    X = X.at[pairs.block_row, pairs.block_col].add(summed)
+    S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
+    diagonal = schur_jacobi_blocks(problem, lin, U_damped, WV_inv)
+    S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(diagonal)
     return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
 
 

@@ -153,7 +153,7 @@ def test_bad_arguments_raise_clear_errors(scene):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("linear_solver", [None, jaxba.DenseSchur()], ids=["auto-pcg", "dense"])
+@pytest.mark.parametrize("linear_solver", [None, jaxba.DenseSchur()], ids=["pcg", "dense"])
 def test_shipped_ladybug_problem_reaches_the_ceres_cost(linear_solver):
     problem, params = jaxba.bal.load(SHIPPED_BAL, camera_pairs=linear_solver is not None)
     sol = jaxba.solve(problem, params, jaxba.LevenbergMarquardt(linear_solver=linear_solver))
