@@ -30,6 +30,15 @@ from ._jacobian import (
     normal_matrix_bcoo as normal_matrix_bcoo,
     normal_matrix_bcsr as normal_matrix_bcsr,
 )
+from ._loss import (
+    AbstractLoss as AbstractLoss,
+    ArctanLoss as ArctanLoss,
+    CauchyLoss as CauchyLoss,
+    HuberLoss as HuberLoss,
+    SoftL1Loss as SoftL1Loss,
+    TrivialLoss as TrivialLoss,
+    TukeyLoss as TukeyLoss,
+)
 from ._manifold import AbstractManifold as AbstractManifold, Euclidean as Euclidean, SE3Prefix as SE3Prefix
 from ._problem import BAParams as BAParams, Problem as Problem, cost as cost, residuals as residuals
 from ._schur import DenseSchur as DenseSchur, SchurPCG as SchurPCG

@@ -16,12 +16,18 @@ from jax.experimental import sparse
 from jaxtyping import Array, Float
 
 from . import _blocks as blocks
-from ._problem import BAParams, Problem
+from ._loss import robustify
+from ._problem import BAParams, Problem, is_plain_least_squares
 
 
 class Linearization(eqx.Module):
-    """Residuals, Jacobian blocks and normal-equation blocks at one parameter value."""
+    """Residuals, Jacobian blocks and normal-equation blocks at one parameter value.
 
+    With a robust loss or weights, `residuals`, `J_cam` and `J_pt` are the corrected ones (see
+    `_loss.robustify`) and `cost` is the robust cost.
+    """
+
+    cost: Float[Array, ""]
     residuals: Float[Array, "n_obs r"]
     J_cam: Float[Array, "n_obs r dc"]
     J_pt: Float[Array, "n_obs r 3"]
@@ -30,10 +36,6 @@ class Linearization(eqx.Module):
     W: Float[Array, "n_obs dc 3"]
     g_cam: Float[Array, "n_cam dc"]
     g_pt: Float[Array, "n_pt 3"]
-
-    @property
-    def cost(self):
-        return 0.5 * jnp.sum(self.residuals * self.residuals)
 
 
 def _transpose_times(A, B):
@@ -84,7 +86,13 @@ def jacobian_blocks(problem: Problem, params: BAParams):
 def linearize(problem: Problem, params: BAParams) -> Linearization:
     """Residuals, Jacobian blocks, and the blocks of ``JᵀJ`` and ``Jᵀr``."""
     r, J_cam, J_pt = jacobian_blocks(problem, params)
+    if is_plain_least_squares(problem):
+        total = 0.5 * jnp.sum(r * r)
+    else:
+        r, J_cam, J_pt, per_observation = robustify(problem.loss, problem.weights, r, J_cam, J_pt)
+        total = jnp.sum(per_observation)
     return Linearization(
+        cost=total,
         residuals=r,
         J_cam=J_cam,
         J_pt=J_pt,

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
 
 # The dense Schur solver builds one d×d block per pair of observations of the same point; above
@@ -62,6 +63,8 @@ class Problem(eqx.Module):
     observation_order: Int[Array, " n_obs"]
     camera_manifold: AbstractManifold
     camera_pairs: Optional[CameraPairs]
+    loss: AbstractLoss
+    weights: Optional[Float[Array, " n_obs"]]
     num_cameras: int = eqx.field(static=True)
     num_points: int = eqx.field(static=True)
 
@@ -82,6 +85,8 @@ class Problem(eqx.Module):
         camera_manifold: Optional[AbstractManifold] = None,
         camera_pairs: str | bool = "auto",
         camera_dim: Optional[int] = None,
+        loss: Optional[AbstractLoss] = None,
+        weights=None,
     ) -> "Problem":
         """Check the inputs, sort the observations by point and build the problem.
 
@@ -96,6 +101,10 @@ class Problem(eqx.Module):
         - `camera_pairs`: whether to precompute the pair lists for `DenseSchur`: ``True``,
           ``False`` or ``"auto"`` (when the reduced system is small enough for dense Cholesky;
           needs `camera_dim`, the tangent dimension of a camera).
+        - `loss`: a robust loss (`HuberLoss(scale)`, `CauchyLoss(scale)`, ...); least squares
+          by default. It enters the normal equations through Ceres' corrector.
+        - `weights`: optional non-negative per-observation weights: the cost of observation
+          ``k`` is ``½·weights[k]·ρ(‖r_k‖²)``.
 
         **Returns:** a `Problem` whose observations are sorted by point (stable);
         `observation_order[k]` is the position of its observation ``k`` in the input.
@@ -121,6 +130,15 @@ class Problem(eqx.Module):
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             raise ValueError(f"observation {k} is not finite: {observations[k]}.")
+
+        if weights is not None:
+            weights = np.asarray(weights)
+            if weights.shape != (n_obs,):
+                raise ValueError(f"weights must have shape ({n_obs},), got {weights.shape}.")
+            bad = ~np.isfinite(weights) | (weights < 0)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"weight {k} must be finite and >= 0, got {weights[k]}.")
 
         order = np.argsort(point_index, kind="stable")
         camera_index = camera_index[order].astype(np.int32)
@@ -155,6 +173,8 @@ class Problem(eqx.Module):
             observation_order=jnp.asarray(order.astype(np.int32)),
             camera_manifold=camera_manifold,
             camera_pairs=pairs,
+            loss=TrivialLoss() if loss is None else loss,
+            weights=None if weights is None else jnp.asarray(weights[order]),
             num_cameras=int(num_cameras),
             num_points=int(num_points),
         )
@@ -238,10 +258,18 @@ def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
     return jax.vmap(problem.residual)(cameras, points, problem.observations)
 
 
+def is_plain_least_squares(problem: Problem) -> bool:
+    return isinstance(problem.loss, TrivialLoss) and problem.weights is None
+
+
 def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
-    """``0.5·Σ‖r‖²``, the convention Ceres reports."""
+    """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports."""
     r = residuals(problem, params)
-    return 0.5 * jnp.sum(r * r)
+    if is_plain_least_squares(problem):
+        return 0.5 * jnp.sum(r * r)
+    rho, _, _ = problem.loss(jnp.sum(r * r, axis=-1))
+    w = 1.0 if problem.weights is None else problem.weights
+    return 0.5 * jnp.sum(w * rho)
 
 
 def camera_tangent_dim(problem: Problem, params: BAParams) -> int:

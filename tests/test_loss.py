@@ -1,0 +1,68 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from conftest import SHIPPED_BAL
+from helpers import perturbed, synthetic_bal
+
+LOSSES = [jaxba.TrivialLoss(), jaxba.HuberLoss(2.0), jaxba.SoftL1Loss(2.0), jaxba.CauchyLoss(2.0),
+          jaxba.ArctanLoss(2.0), jaxba.TukeyLoss(2.0)]
+
+
+@pytest.mark.parametrize("loss", LOSSES, ids=lambda l: type(l).__name__)
+def test_loss_derivatives_match_autodiff(loss):
+    rho = lambda s: loss(s)[0]
+    for s in [1e-3, 0.5, 3.9, 4.1, 9.0, 100.0]:  # both sides of scale² = 4
+        value, d1, d2 = loss(jnp.asarray(s))
+        np.testing.assert_allclose(d1, jax.grad(rho)(jnp.asarray(s)), rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(d2, jax.grad(jax.grad(rho))(jnp.asarray(s)), rtol=1e-10, atol=1e-14)
+        assert value >= 0 and d1 >= 0
+    np.testing.assert_allclose(loss(jnp.asarray(1e-8))[1], 1.0, rtol=1e-6)  # least squares near 0
+
+
+@pytest.mark.parametrize("loss", LOSSES[1:4], ids=lambda l: type(l).__name__)
+def test_corrected_gradient_is_the_gradient_of_the_robust_cost(loss):
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=3, n_cam=3, n_pt=8, pixel_noise=3.0)
+    weights = np.random.default_rng(0).uniform(0.2, 2.0, obs.shape[0])
+    problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, loss=loss, weights=weights)
+    params = perturbed(jaxba.BAParams(jnp.asarray(cameras), jnp.asarray(points)))
+    lin = jaxba.linearize(problem, params)
+    grad = jax.grad(jaxba.cost, argnums=1)(problem, params)
+    np.testing.assert_allclose(lin.g_cam, grad.cameras, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lin.g_pt, grad.points, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lin.cost, jaxba.cost(problem, params), rtol=1e-12)
+
+
+def test_weights_are_validated():
+    with pytest.raises(ValueError, match="weight 1 must be finite and >= 0"):
+        jaxba.Problem.build(jaxba.SnavelyReprojection(), [0, 1], [0, 0], np.zeros((2, 2)), weights=[1.0, -1.0])
+
+
+@pytest.mark.slow
+def test_robust_losses_resist_gross_outliers_on_ladybug():
+    data = jaxba.bal.read(SHIPPED_BAL)
+    rng = np.random.default_rng(0)
+    n = data.num_observations
+    bad = rng.choice(n, size=n // 20, replace=False)  # 5% gross outliers
+    corrupted = data.observations.copy()
+    corrupted[bad] += rng.choice([-1, 1], (bad.size, 2)) * rng.uniform(50, 200, (bad.size, 2))
+
+    def solve(observations, loss):
+        problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), data.camera_index, data.point_index,
+                                      observations, loss=loss, camera_pairs=True)
+        params = jaxba.BAParams(jnp.asarray(data.cameras), jnp.asarray(data.points))
+        return np.asarray(jaxba.solve(problem, params).params.points)
+
+    clean = solve(data.observations, None)
+    errors = {}
+    for name, loss in [("trivial", None), ("huber", jaxba.HuberLoss(1.0)), ("cauchy", jaxba.CauchyLoss(1.0))]:
+        points = solve(corrupted, loss)
+        # Same start for every solve, so the gauge stays put; the median ignores the few points
+        # that the outliers push far away (they would dominate a similarity alignment).
+        errors[name] = float(np.median(np.linalg.norm(points - clean, axis=1)))
+    message = f"median distance of the points to the clean solve's: {errors}"
+    assert errors["huber"] < errors["trivial"], message
+    assert errors["cauchy"] < errors["trivial"], message
+    print(message)
