@@ -77,10 +77,10 @@ def run_jaxba(path, linear_solver, repeats, eta):
         linear_iterations=int(np.asarray(sol.history.linear_iterations[: n + 1]).sum()),
         termination=sol.termination_reason.name, compile_s=compile_s,
         warm_s=min(times[1:]) if repeats else times[0],
-    ), problem
+    )
 
 
-def run_scipy(path, problem_jaxba):
+def run_scipy(path):
     """SciPy's least_squares (trf, lsmr, sparse finite-difference Jacobian), 50 iterations."""
     from scipy.optimize import least_squares
     from scipy.sparse import lil_matrix
@@ -134,12 +134,12 @@ def main():
     if "scipy" in args.peers:
         header += " scipy cost | scipy s | scipy/jaxba |"
     print(header)
-    print("|" + "---|" * header.count("|")[:-1] if False else "|" + "|".join("---" for _ in range(header.count("|") - 1)) + "|")
+    print("|" + "|".join("---" for _ in range(header.count("|") - 1)) + "|")
     for path in problem_files():
         name = stem(path)
         if args.only and args.only not in name:
             continue
-        row, problem = run_jaxba(path, args.linear_solver, args.repeats, args.eta)
+        row = run_jaxba(path, args.linear_solver, args.repeats, args.eta)
         ref_cost, ref_s = CERES_REFERENCE.get(name, (float("nan"), float("nan")))
         row.update(problem=name, ceres_reference_cost=ref_cost, ceres_reference_s=ref_s)
         line = (f"| {name} | {row['cameras']} | {row['points']} | {row['observations']} | {row['solver']} | "
@@ -147,7 +147,7 @@ def main():
                 f"{row['final_cost'] / ref_cost:.5f} | {row['iterations']} | {row['linear_iterations']} | "
                 f"{row['termination']} | {row['compile_s']:.2f} | {row['warm_s']:.3f} | {ref_s:.2f} |")
         if "scipy" in args.peers:
-            peer = run_scipy(path, problem)
+            peer = run_scipy(path)
             row["scipy"] = peer
             line += f" {peer['final_cost']:.8g} | {peer['seconds']:.2f} | {peer['seconds'] / row['warm_s']:.1f} |"
         print(line, flush=True)

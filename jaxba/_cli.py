@@ -20,7 +20,6 @@ class _Monitor:
         self.linear_solve_seconds = 0.0
         self.evaluation_seconds = 0.0
         self._last = None
-        self._phase = None
 
     def reset(self, start_time):
         self.start_time = start_time
@@ -103,7 +102,6 @@ def _solve(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
-    import jax.numpy as jnp
     import numpy as np
 
     import jaxba

@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
-from ._geometry import angle_axis_to_quaternion, quaternion_to_angle_axis
+from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem
 
 __all__ = ["BALData", "read", "load", "write", "save", "normalize", "perturb"]
@@ -249,8 +249,6 @@ def save(path, problem: Problem, params: BAParams, overwrite: bool = False) -> P
 
 def camera_centers(cameras: np.ndarray) -> np.ndarray:
     """Camera centres ``c = -Rᵀ t`` of BAL (angle-axis) cameras."""
-    from ._geometry import angle_axis_rotate
-
     cameras = jax.numpy.asarray(cameras)
     return np.asarray(jax.vmap(lambda c: angle_axis_rotate(-c[:3], -c[3:6]))(cameras))
 
@@ -258,8 +256,6 @@ def camera_centers(cameras: np.ndarray) -> np.ndarray:
 def normalize(data: BALData) -> BALData:
     """Ceres' ``BALProblem::Normalize``: move the median point to the origin and scale so that
     the median absolute deviation (L1) of the points is 100. Returns new data."""
-    from ._geometry import angle_axis_rotate
-
     points = data.points
     median = np.median(points, axis=0)
     mad = np.median(np.abs(points - median).sum(axis=1))
@@ -284,8 +280,6 @@ def perturb(
 ) -> BALData:
     """Ceres' ``BALProblem::Perturb`` with a seeded generator: Gaussian noise on the points, on
     the camera rotations (angle-axis) and on the camera centres. Returns new data."""
-    from ._geometry import angle_axis_rotate
-
     for name, s in (("rotation_sigma", rotation_sigma), ("translation_sigma", translation_sigma),
                     ("point_sigma", point_sigma)):
         if s < 0:
