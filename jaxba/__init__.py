@@ -2,6 +2,7 @@
 
 from . import bal as bal
 from ._camera import (
+    PinholeIntrinsicsReprojection as PinholeIntrinsicsReprojection,
     PinholeReprojection as PinholeReprojection,
     SnavelyReprojection as SnavelyReprojection,
     SnavelySE3Reprojection as SnavelySE3Reprojection,
@@ -40,7 +41,14 @@ from ._loss import (
     TukeyLoss as TukeyLoss,
 )
 from ._manifold import AbstractManifold as AbstractManifold, Euclidean as Euclidean, SE3Prefix as SE3Prefix
-from ._problem import BAParams as BAParams, Problem as Problem, cost as cost, residuals as residuals
+from ._problem import (
+    BAParams as BAParams,
+    Fix as Fix,
+    ParameterGroup as ParameterGroup,
+    Problem as Problem,
+    cost as cost,
+    residuals as residuals,
+)
 from ._schur import DenseSchur as DenseSchur, SchurPCG as SchurPCG
 from ._solve import (
     History as History,

@@ -77,3 +77,25 @@ class PinholeReprojection(eqx.Module):
         u = self.fx * p_cam[0] / p_cam[2] + self.cx
         v = self.fy * p_cam[1] / p_cam[2] + self.cy
         return jnp.stack([u, v]) - observation
+
+
+class PinholeIntrinsicsReprojection(eqx.Module):
+    """A pinhole camera whose intrinsics are a parameter group, looking down +z.
+
+    Camera rows are ``(angle_axis(3), t(3))`` = ``T_cam_world``; the row of the group
+    ``"intrinsics"`` is ``(fx, fy, cx, cy)``, or ``(fx, fy, cx, cy, k1, k2)`` with
+    ``radial=True`` (``p' = p·(1 + k1·|p|² + k2·|p|⁴)`` on the normalised coordinates ``p``).
+    Index the group per camera to share one row among the images of one physical camera, or
+    give every camera its own row.
+    """
+
+    radial: bool = eqx.field(static=True, default=False)
+    camera_manifold: AbstractManifold = Euclidean()
+
+    def __call__(self, camera, point, observation, intrinsics):
+        p_cam = angle_axis_rotate(camera[:3], point) + camera[3:6]
+        p = p_cam[:2] / p_cam[2]
+        if self.radial:
+            r2 = jnp.dot(p, p)
+            p = p * (1.0 + r2 * (intrinsics[4] + intrinsics[5] * r2))
+        return intrinsics[:2] * p + intrinsics[2:4] - observation

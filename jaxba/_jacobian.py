@@ -8,34 +8,56 @@ one per point) and ``W`` (camera-point, one per observation), accumulated with `
 Products of the small blocks go through `_blocks.py` (see there why).
 """
 
+from typing import Optional
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import sparse
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from . import _blocks as blocks
 from ._loss import robustify
-from ._problem import BAParams, Problem, is_plain_least_squares
+from ._problem import (
+    BAParams,
+    Problem,
+    _check_groups,
+    camera_tangent_dim,
+    fixed_masks,
+    gathered,
+    group_flat_index,
+    group_layout,
+    is_plain_least_squares,
+)
 
 
 class Linearization(eqx.Module):
     """Residuals, Jacobian blocks and normal-equation blocks at one parameter value.
 
-    With a robust loss or weights, `residuals`, `J_cam` and `J_pt` are the corrected ones (see
-    `_loss.robustify`) and `cost` is the robust cost.
+    With a robust loss or weights, `residuals` and the Jacobian blocks are the corrected ones
+    (see `_loss.robustify`) and `cost` is the robust cost. Fixed coordinates have zero Jacobian
+    columns. The ``*_grp`` fields are ``None`` unless the problem has further parameter groups;
+    their ``K`` columns are an observation's group rows (see `_problem.group_flat_index`), and
+    their blocks join the cameras' in the reduced system.
     """
 
     cost: Float[Array, ""]
-    residuals: Float[Array, "n_obs r"]
-    J_cam: Float[Array, "n_obs r dc"]
-    J_pt: Float[Array, "n_obs r 3"]
+    residuals: Optional[Float[Array, "n_obs r"]]
+    J_cam: Optional[Float[Array, "n_obs r dc"]]
+    J_pt: Optional[Float[Array, "n_obs r 3"]]
     U: Float[Array, "n_cam dc dc"]
     V: Float[Array, "n_pt 3 3"]
     W: Float[Array, "n_obs dc 3"]
     g_cam: Float[Array, "n_cam dc"]
     g_pt: Float[Array, "n_pt 3"]
+    J_grp: Optional[Float[Array, "n_obs r K"]] = None
+    W_grp: Optional[Float[Array, "n_obs K 3"]] = None
+    U_cg: Optional[Float[Array, "n_obs dc K"]] = None
+    U_gg: Optional[Float[Array, "n_obs K K"]] = None
+    g_grp: Optional[Float[Array, " n_grp"]] = None
+    group_index: Optional[Int[Array, "n_obs K"]] = None
+    num_group_unknowns: int = eqx.field(static=True, default=0)
 
 
 def _transpose_times(A, B):
@@ -63,60 +85,143 @@ def sum_per_point(problem: Problem, values):
     )
 
 
-def jacobian_blocks(problem: Problem, params: BAParams):
-    """Residuals ``(n, r)`` and tangent-space blocks ``J_cam (n, r, dc)``, ``J_pt (n, r, 3)``."""
-    cameras = params.cameras[problem.camera_index]
-    points = params.points[problem.point_index]
-    retract = problem.camera_manifold.retract
-    dc = problem.camera_manifold.tangent_dim(params.cameras.shape[1])
-
-    def residual_at(delta_camera, delta_point, camera, point, observation):
-        r = problem.residual(retract(camera, delta_camera), point + delta_point, observation)
-        return r, r
-
-    jac = jax.jacrev(residual_at, argnums=(0, 1), has_aux=True)
-    zero_cam = jnp.zeros((dc,), params.cameras.dtype)
-    zero_pt = jnp.zeros((3,), params.points.dtype)
-    (J_cam, J_pt), r = jax.vmap(jac, in_axes=(None, None, 0, 0, 0))(
-        zero_cam, zero_pt, cameras, points, problem.observations
+def sum_per_group_unknown(lin: Linearization, values):
+    """Scatter ``(n, K)`` per-observation group values into the flat group vector."""
+    return jax.ops.segment_sum(
+        values.reshape(-1), lin.group_index.reshape(-1), num_segments=lin.num_group_unknowns
     )
-    return r, J_cam, J_pt
+
+
+def observation_function(problem: Problem, params: BAParams, value_of_residual):
+    """``f(δ_cam, δ_pt, δ_groups, cam, pt, obs, group_rows)`` applying `value_of_residual` to the
+    residual at the retracted parameters; the common core of Jacobians and Hessians."""
+    retract_cam = problem.camera_manifold.retract
+    manifolds = problem.group_manifolds
+
+    def f(delta_camera, delta_point, delta_groups, camera, point, observation, rows):
+        moved = {name: manifolds[name].retract(rows[name], delta_groups[name]) for name in rows}
+        r = problem.residual(retract_cam(camera, delta_camera), point + delta_point, observation, **moved)
+        return value_of_residual(r)
+
+    return f
+
+
+def _tangent_zeros(problem: Problem, params: BAParams, layout):
+    dtype = params.points.dtype
+    dc = camera_tangent_dim(problem, params)
+    zero_groups = {name: jnp.zeros((dim,), dtype) for name, dim in zip(layout.names, layout.dims)}
+    return jnp.zeros((dc,), dtype), jnp.zeros((3,), dtype), zero_groups
+
+
+def _mask_columns(J, fixed, index):
+    """Zero the Jacobian columns of fixed coordinates: ``fixed`` is ``(rows, d)`` or ``None``."""
+    if fixed is None or J is None:
+        return J
+    return J * (1 - fixed[index])[:, None, :]
+
+
+def jacobian_blocks(problem: Problem, params: BAParams):
+    """Residuals ``(n, r)`` and tangent-space blocks ``J_cam (n, r, dc)``, ``J_pt (n, r, 3)`` and,
+    with further groups, ``J_grp (n, r, K)`` (else ``None``); fixed columns are zero."""
+    _check_groups(problem, params)
+    layout = group_layout(problem, params)
+    masks = fixed_masks(problem, params, layout)
+    f = observation_function(problem, params, lambda r: (r, r))
+    jac = jax.jacrev(f, argnums=(0, 1, 2), has_aux=True)
+    zero_cam, zero_pt, zero_groups = _tangent_zeros(problem, params, layout)
+    cameras, points, rows = gathered(problem, params)
+    (J_cam, J_pt, J_groups), r = jax.vmap(jac, in_axes=(None, None, None, 0, 0, 0, 0))(
+        zero_cam, zero_pt, zero_groups, cameras, points, problem.observations, rows
+    )
+    J_cam = _mask_columns(J_cam, masks.cameras, problem.camera_index)
+    J_pt = _mask_columns(J_pt, masks.points, problem.point_index)
+    J_grp = None
+    if layout.names:
+        J_grp = jnp.concatenate([J_groups[name] for name in layout.names], axis=-1)
+        if masks.groups is not None:
+            J_grp = J_grp * (1 - masks.groups[group_flat_index(problem, layout)])[:, None, :]
+    return r, J_cam, J_pt, J_grp
+
+
+def assemble(problem: Problem, params: BAParams, cost, residuals, J_cam, J_pt, J_grp,
+             H_cc, H_pp, H_cp, g_cam, g_pt, H_cg=None, H_gg=None, H_gp=None, g_grp=None):
+    """A `Linearization` from per-observation blocks of the normal matrix (``JᵀJ`` or an exact
+    Hessian) and per-observation gradients, summed per camera and per point."""
+    groups = {}
+    if problem.group_names:
+        layout = group_layout(problem, params)
+        index = group_flat_index(problem, layout)
+        groups = dict(
+            J_grp=J_grp,
+            W_grp=H_gp,
+            U_cg=H_cg,
+            U_gg=H_gg,
+            g_grp=jax.ops.segment_sum(g_grp.reshape(-1), index.reshape(-1), num_segments=layout.size),
+            group_index=index,
+            num_group_unknowns=layout.size,
+        )
+    return Linearization(
+        cost=cost,
+        residuals=residuals,
+        J_cam=J_cam,
+        J_pt=J_pt,
+        U=sum_per_camera(problem, H_cc),
+        V=sum_per_point(problem, H_pp),
+        W=H_cp,
+        g_cam=sum_per_camera(problem, g_cam),
+        g_pt=sum_per_point(problem, g_pt),
+        **groups,
+    )
 
 
 def linearize(problem: Problem, params: BAParams) -> Linearization:
     """Residuals, Jacobian blocks, and the blocks of ``JᵀJ`` and ``Jᵀr``."""
-    r, J_cam, J_pt = jacobian_blocks(problem, params)
+    r, J_cam, J_pt, J_grp = jacobian_blocks(problem, params)
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)
     else:
-        r, J_cam, J_pt, per_observation = robustify(problem.loss, problem.weights, r, J_cam, J_pt)
+        r, J_cam, J_pt, J_grp, per_observation = robustify(
+            problem.loss, problem.weights, r, J_cam, J_pt, J_grp
+        )
         total = jnp.sum(per_observation)
-    return Linearization(
-        cost=total,
-        residuals=r,
-        J_cam=J_cam,
-        J_pt=J_pt,
-        U=sum_per_camera(problem, _transpose_times(J_cam, J_cam)),
-        V=sum_per_point(problem, _transpose_times(J_pt, J_pt)),
-        W=_transpose_times(J_cam, J_pt),
-        g_cam=sum_per_camera(problem, _transpose_times_vector(J_cam, r)),
-        g_pt=sum_per_point(problem, _transpose_times_vector(J_pt, r)),
+    grp = {}
+    if J_grp is not None:
+        grp = dict(
+            H_cg=_transpose_times(J_cam, J_grp),
+            H_gg=_transpose_times(J_grp, J_grp),
+            H_gp=_transpose_times(J_grp, J_pt),
+            g_grp=_transpose_times_vector(J_grp, r),
+        )
+    return assemble(
+        problem, params, total, r, J_cam, J_pt, J_grp,
+        H_cc=_transpose_times(J_cam, J_cam),
+        H_pp=_transpose_times(J_pt, J_pt),
+        H_cp=_transpose_times(J_cam, J_pt),
+        g_cam=_transpose_times_vector(J_cam, r),
+        g_pt=_transpose_times_vector(J_pt, r),
+        **grp,
     )
 
 
-def jacobian_matvec(problem: Problem, lin: Linearization, delta_cameras, delta_points):
+def jacobian_matvec(problem: Problem, lin: Linearization, delta_cameras, delta_points, delta_groups=None):
     """``J δ`` as one ``r``-vector per observation."""
-    return _times_vector(lin.J_cam, delta_cameras[problem.camera_index]) + _times_vector(
+    out = _times_vector(lin.J_cam, delta_cameras[problem.camera_index]) + _times_vector(
         lin.J_pt, delta_points[problem.point_index]
     )
+    if lin.J_grp is not None:
+        out = out + _times_vector(lin.J_grp, delta_groups[lin.group_index])
+    return out
 
 
 def jacobian_rmatvec(problem: Problem, lin: Linearization, y):
-    """``Jᵀ y`` for one ``r``-vector per observation: ``(δ_cameras, δ_points)``."""
-    return (
+    """``Jᵀ y`` for one ``r``-vector per observation: ``(δ_cameras, δ_points[, δ_groups])``."""
+    out = (
         sum_per_camera(problem, _transpose_times_vector(lin.J_cam, y)),
         sum_per_point(problem, _transpose_times_vector(lin.J_pt, y)),
     )
+    if lin.J_grp is not None:
+        out = out + (sum_per_group_unknown(lin, _transpose_times_vector(lin.J_grp, y)),)
+    return out
 
 
 # ---------------------------------------------------------------------------------------

@@ -86,9 +86,13 @@ class TukeyLoss(_ScaledLoss):
         return b / 3 * (1 - t**3), t * t, jnp.where(inlier, -2 * t / b, 0.0)
 
 
-def robustify(loss: AbstractLoss, weights, r, J_cam, J_pt):
+def robustify(loss: AbstractLoss, weights, r, *jacobians):
     """Ceres' corrector: the residuals and Jacobian blocks whose Gauss-Newton model is that of
-    ``½·w·ρ(‖r‖²)``, and each observation's robust cost ``½·w·ρ``."""
+    ``½·w·ρ(‖r‖²)``, and each observation's robust cost ``½·w·ρ``.
+
+    Returns ``(r_corrected, *jacobians_corrected, per_observation_cost)``; a ``None`` Jacobian
+    stays ``None``.
+    """
     s = jnp.sum(r * r, axis=-1)
     rho, d1, d2 = loss(s)
     sqrt_d1 = jnp.sqrt(d1)
@@ -100,13 +104,14 @@ def robustify(loss: AbstractLoss, weights, r, J_cam, J_pt):
     sqrt_w = jnp.ones_like(s) if weights is None else jnp.sqrt(weights)
 
     def correct_block(J):
+        if J is None:
+            return None
         rJ = jnp.sum(r[:, :, None] * J, axis=1)  # rᵀJ, (n, d)
         return (sqrt_w * sqrt_d1)[:, None, None] * (J - alpha_over_s[:, None, None] * r[:, :, None] * rJ[:, None, :])
 
     w = jnp.ones_like(s) if weights is None else weights
     return (
         (sqrt_w * residual_scale)[:, None] * r,
-        correct_block(J_cam),
-        correct_block(J_pt),
+        *(correct_block(J) for J in jacobians),
         0.5 * w * rho,
     )

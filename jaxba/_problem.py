@@ -29,10 +29,70 @@ DENSE_SCHUR_MAX_SIZE = 1000
 
 
 class BAParams(eqx.Module):
-    """The optimisation variable: one row per camera and one per point."""
+    """The optimisation variable: one row per camera, one per point, and one per row of each
+    further parameter group (``groups[name]``, e.g. intrinsics shared by several cameras)."""
 
     cameras: Float[Array, "n_cam dc"]
     points: Float[Array, "n_pt 3"]
+    groups: dict = eqx.field(default_factory=dict)
+
+
+class ParameterGroup(eqx.Module):
+    """A further parameter group of a problem, kept in the reduced system with the cameras.
+
+    - `index`: which row of the group each observation uses; with ``per="camera"`` one entry per
+      camera instead (all observations of camera ``i`` use row ``index[i]``), e.g. the
+      physical camera that took each image.
+    - `manifold`: how rows are updated (`Euclidean()` by default).
+
+    The residual receives the row as a keyword argument named after the group:
+    ``residual(camera, point, observation, intrinsics=row)``.
+    """
+
+    index: Int[Array, " n"]
+    per: str = eqx.field(static=True, default="observation")
+    manifold: Optional[AbstractManifold] = None
+
+    def __check_init__(self):
+        if self.per not in ("observation", "camera"):
+            raise ValueError(f"ParameterGroup.per must be 'observation' or 'camera', got {self.per!r}.")
+
+
+class Fix(eqx.Module):
+    """Which parameters of one group are held fixed: `rows` (``None``: all rows) and, of those,
+    the tangent `coordinates` (``None``: all of them). ``Fix(rows=[0])`` holds camera 0;
+    ``Fix(coordinates=(0,))`` holds coordinate 0 (say, the focal length) of every row.
+
+    `Problem.build(fixed=...)` also accepts, per group, ``True`` (everything), a list of row
+    indices, a boolean row mask, or a boolean ``(rows, tangent_dim)`` mask.
+    """
+
+    rows: Optional[Int[Array, " k"]] = None
+    coordinates: Optional[tuple] = eqx.field(static=True, default=None)
+    mask: Optional[Array] = None
+
+    def resolve(self, num_rows: int, dim: int, dtype) -> Float[Array, "rows dim"]:
+        """The mask as ``1.0`` (fixed) / ``0.0`` (free), shape ``(num_rows, dim)``."""
+        if self.mask is not None:
+            if self.mask.shape != (num_rows, dim):
+                raise ValueError(
+                    f"a fixed-parameter mask must have shape ({num_rows}, {dim}) (rows, tangent "
+                    f"dimension), got {self.mask.shape}."
+                )
+            return self.mask.astype(dtype)
+        coordinates = jnp.zeros((dim,), dtype)
+        if self.coordinates is None:
+            coordinates = coordinates + 1
+        else:
+            bad = [c for c in self.coordinates if not -dim <= c < dim]
+            if bad:
+                raise ValueError(f"fixed coordinate {bad[0]} is outside 0..{dim - 1}.")
+            coordinates = coordinates.at[jnp.asarray(self.coordinates)].set(1)
+        if self.rows is None:
+            rows = jnp.ones((num_rows,), dtype)
+        else:
+            rows = jnp.zeros((num_rows,), dtype).at[self.rows].set(1)
+        return rows[:, None] * coordinates[None, :]
 
 
 class CameraPairs(eqx.Module):
@@ -65,8 +125,12 @@ class Problem(eqx.Module):
     camera_pairs: Optional[CameraPairs]
     loss: AbstractLoss
     weights: Optional[Float[Array, " n_obs"]]
+    group_index: dict
+    group_manifolds: dict
+    fixed: dict
     num_cameras: int = eqx.field(static=True)
     num_points: int = eqx.field(static=True)
+    group_rows: tuple = eqx.field(static=True, default=())
 
     @property
     def num_observations(self) -> int:
@@ -87,14 +151,18 @@ class Problem(eqx.Module):
         camera_dim: Optional[int] = None,
         loss: Optional[AbstractLoss] = None,
         weights=None,
+        groups: Optional[dict] = None,
+        fixed: Optional[dict] = None,
     ) -> "Problem":
         """Check the inputs, sort the observations by point and build the problem.
 
         **Arguments:**
 
-        - `residual`: ``residual(camera, point, observation) -> r`` for one observation.
+        - `residual`: ``residual(camera, point, observation, **group_rows) -> r`` for one
+          observation: a pure function of any camera dimension and any residual dimension.
         - `camera_index`, `point_index`: integer arrays, one entry per observation.
-        - `observations`: one row per observation.
+        - `observations`: one row per observation, or a pytree (a dict, say) of arrays with a
+          leading observation axis, for per-observation constants the residual needs.
         - `num_cameras`, `num_points`: the sizes; by default one more than the largest index.
         - `camera_manifold`: how camera rows are updated; by default `residual.camera_manifold`
           or `Euclidean()`.
@@ -105,6 +173,13 @@ class Problem(eqx.Module):
           by default. It enters the normal equations through Ceres' corrector.
         - `weights`: optional non-negative per-observation weights: the cost of observation
           ``k`` is ``½·weights[k]·ρ(‖r_k‖²)``.
+        - `groups`: further parameter groups, ``{name: ParameterGroup(index, per=...)}``; their
+          rows live in ``BAParams.groups[name]`` and are solved with the cameras.
+        - `fixed`: parameters held at their initial values, ``{"cameras": ..., "points": ...,
+          name: ...}``, each a `Fix`, ``True``, row indices or a boolean mask. Fixed parameters
+          are not updated, are removed from the linear system (their Jacobian columns are
+          zeroed and their rows replaced by the identity, so their step is exactly zero), and
+          remain differentiable inputs of the solution.
 
         **Returns:** a `Problem` whose observations are sorted by point (stable);
         `observation_order[k]` is the position of its observation ``k`` in the input.
@@ -115,9 +190,18 @@ class Problem(eqx.Module):
         """
         camera_index = np.asarray(camera_index)
         point_index = np.asarray(point_index)
-        observations = np.asarray(observations)
-        _check_indices(camera_index, point_index, observations)
+        observations = jax.tree_util.tree_map(np.asarray, observations)
+        obs_leaves = jax.tree_util.tree_leaves(observations)
+        if not obs_leaves:
+            raise ValueError("observations must hold at least one array.")
+        _check_indices(camera_index, point_index, obs_leaves[0])
         n_obs = camera_index.shape[0]
+        for leaf in obs_leaves:
+            if leaf.shape[:1] != (n_obs,):
+                raise ValueError(
+                    f"every observations array needs one entry per observation ({n_obs}), got "
+                    f"shape {leaf.shape}."
+                )
         if num_cameras is None:
             num_cameras = int(camera_index.max()) + 1
         if num_points is None:
@@ -126,10 +210,13 @@ class Problem(eqx.Module):
         _check_range(point_index, num_points, "point")
         _check_all_used(camera_index, num_cameras, "camera")
         _check_all_used(point_index, num_points, "point")
-        bad = ~np.isfinite(observations.reshape(n_obs, -1)).all(axis=1)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"observation {k} is not finite: {observations[k]}.")
+        for leaf in obs_leaves:
+            if not np.issubdtype(leaf.dtype, np.inexact):
+                continue
+            bad = ~np.isfinite(leaf.reshape(n_obs, -1)).all(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"observation {k} is not finite: {leaf[k]}.")
 
         if weights is not None:
             weights = np.asarray(weights)
@@ -140,10 +227,20 @@ class Problem(eqx.Module):
                 k = int(np.flatnonzero(bad)[0])
                 raise ValueError(f"weight {k} must be finite and >= 0, got {weights[k]}.")
 
+        group_index, group_manifolds, group_rows = {}, {}, []
+        for name, group in sorted((groups or {}).items()):
+            index, rows = _group_index(name, group, camera_index, num_cameras)
+            group_index[name] = index
+            group_manifolds[name] = Euclidean() if group.manifold is None else group.manifold
+            group_rows.append((name, rows))
+        sizes = {"cameras": num_cameras, "points": num_points, **dict(group_rows)}
+        fixed = {name: _as_fix(name, spec, sizes) for name, spec in (fixed or {}).items()}
+
         order = np.argsort(point_index, kind="stable")
         camera_index = camera_index[order].astype(np.int32)
         point_index = point_index[order].astype(np.int32)
-        observations = observations[order]
+        observations = jax.tree_util.tree_map(lambda leaf: leaf[order], observations)
+        group_index = {name: jnp.asarray(index[order]) for name, index in group_index.items()}
 
         if camera_manifold is None:
             camera_manifold = getattr(residual, "camera_manifold", Euclidean())
@@ -158,7 +255,7 @@ class Problem(eqx.Module):
             except ValueError:
                 if not auto_pairs:
                     raise
-        if observations.dtype == np.float64 and not jax.config.jax_enable_x64:
+        if any(leaf.dtype == np.float64 for leaf in obs_leaves) and not jax.config.jax_enable_x64:
             warnings.warn(
                 "jaxba: float64 observations are being converted to float32 because JAX's "
                 "x64 mode is off; call jax.config.update('jax_enable_x64', True) first for "
@@ -169,15 +266,84 @@ class Problem(eqx.Module):
             residual=residual,
             camera_index=jnp.asarray(camera_index),
             point_index=jnp.asarray(point_index),
-            observations=jnp.asarray(observations),
+            observations=jax.tree_util.tree_map(jnp.asarray, observations),
             observation_order=jnp.asarray(order.astype(np.int32)),
             camera_manifold=camera_manifold,
             camera_pairs=pairs,
             loss=TrivialLoss() if loss is None else loss,
             weights=None if weights is None else jnp.asarray(weights[order]),
+            group_index=group_index,
+            group_manifolds=group_manifolds,
+            fixed=fixed,
             num_cameras=int(num_cameras),
             num_points=int(num_points),
+            group_rows=tuple(group_rows),
         )
+
+    @property
+    def group_names(self) -> tuple:
+        return tuple(name for name, _ in self.group_rows)
+
+
+def _group_index(name, group, camera_index, num_cameras):
+    """The per-observation row index of a group (validated) and its number of rows."""
+    if not isinstance(group, ParameterGroup):
+        raise TypeError(f"groups[{name!r}] must be a jaxba.ParameterGroup, got {type(group).__name__}.")
+    if name in ("cameras", "points"):
+        raise ValueError(f"a parameter group cannot be called {name!r}.")
+    index = np.asarray(group.index)
+    expected = num_cameras if group.per == "camera" else camera_index.shape[0]
+    what = "camera" if group.per == "camera" else "observation"
+    if index.shape != (expected,) or not np.issubdtype(index.dtype, np.integer):
+        raise ValueError(
+            f"groups[{name!r}].index must hold one integer per {what} ({expected}), got "
+            f"shape {index.shape} and dtype {index.dtype}."
+        )
+    if (index < 0).any():
+        k = int(np.flatnonzero(index < 0)[0])
+        raise ValueError(f"groups[{name!r}].index[{k}] is negative ({int(index[k])}).")
+    if group.per == "camera":
+        index = index[camera_index]
+    rows = int(index.max()) + 1
+    _check_all_used(index, rows, f"row of group {name!r}")
+    return index.astype(np.int32), rows
+
+
+def _as_fix(name, spec, sizes) -> Fix:
+    """Normalise one entry of ``fixed=`` to a `Fix`, checking row indices against the size."""
+    if name not in sizes:
+        raise ValueError(
+            f"fixed names {name!r}, which is not 'cameras', 'points' or a parameter group "
+            f"({', '.join(sorted(sizes))})."
+        )
+    n = sizes[name]
+    if isinstance(spec, Fix):
+        rows = spec.rows
+        fix = spec
+    elif spec is True:
+        return Fix()
+    else:
+        array = np.asarray(spec)
+        if array.dtype == bool and array.ndim == 2:
+            if array.shape[0] != n:
+                raise ValueError(f"fixed[{name!r}] mask has {array.shape[0]} rows, expected {n}.")
+            return Fix(mask=jnp.asarray(array))
+        if array.dtype == bool:
+            if array.shape != (n,):
+                raise ValueError(f"fixed[{name!r}] row mask must have shape ({n},), got {array.shape}.")
+            array = np.flatnonzero(array)
+        rows, fix = array, None
+    if rows is not None:
+        rows = np.asarray(rows)
+        if rows.ndim != 1 or not (np.issubdtype(rows.dtype, np.integer) or rows.size == 0):
+            raise ValueError(f"fixed[{name!r}] rows must be a list of integer indices, got {rows!r}.")
+        bad = (rows < 0) | (rows >= n)
+        if bad.any():
+            raise ValueError(f"fixed[{name!r}] names row {int(rows[bad][0])}, outside 0..{n - 1}.")
+        rows = jnp.asarray(rows.astype(np.int32))
+    if fix is None:
+        return Fix(rows=rows)
+    return Fix(rows=rows, coordinates=fix.coordinates, mask=fix.mask)
 
 
 def _check_indices(camera_index, point_index, observations):
@@ -251,11 +417,34 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> Ca
     )
 
 
-def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
-    """The residual of every observation, in the problem's (point-sorted) order."""
+def gathered(problem: Problem, params: BAParams):
+    """Per observation: its camera row, point row and a dict of its group rows."""
     cameras = params.cameras[problem.camera_index]
     points = params.points[problem.point_index]
-    return jax.vmap(problem.residual)(cameras, points, problem.observations)
+    rows = {name: params.groups[name][problem.group_index[name]] for name in problem.group_names}
+    return cameras, points, rows
+
+
+def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
+    """The residual of every observation, in the problem's (point-sorted) order."""
+    _check_groups(problem, params)
+    cameras, points, rows = gathered(problem, params)
+    return jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))(
+        cameras, points, problem.observations, rows
+    )
+
+
+def _check_groups(problem: Problem, params: BAParams):
+    have, want = set(params.groups), set(problem.group_names)
+    if have != want:
+        raise ValueError(
+            f"params.groups has {sorted(have)} but the problem's parameter groups are "
+            f"{sorted(want)}."
+        )
+    for name, rows in problem.group_rows:
+        shape = params.groups[name].shape
+        if len(shape) != 2 or shape[0] != rows:
+            raise ValueError(f"params.groups[{name!r}] must have shape ({rows}, d), got {shape}.")
 
 
 def is_plain_least_squares(problem: Problem) -> bool:
@@ -265,6 +454,7 @@ def is_plain_least_squares(problem: Problem) -> bool:
 def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
     """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports."""
     r = residuals(problem, params)
+    r = r.reshape(r.shape[0], -1)
     if is_plain_least_squares(problem):
         return 0.5 * jnp.sum(r * r)
     rho, _, _ = problem.loss(jnp.sum(r * r, axis=-1))
@@ -276,6 +466,95 @@ def camera_tangent_dim(problem: Problem, params: BAParams) -> int:
     return problem.camera_manifold.tangent_dim(params.cameras.shape[1])
 
 
-def retract(problem: Problem, params: BAParams, delta_cameras, delta_points) -> BAParams:
-    cameras = jax.vmap(problem.camera_manifold.retract)(params.cameras, delta_cameras)
-    return BAParams(cameras=cameras, points=params.points + delta_points)
+class GroupLayout(eqx.Module):
+    """Where the tangent coordinates of the further groups sit in one flat vector: group
+    ``name`` owns ``offset + row·dim + (0..dim-1)``, in the order of `Problem.group_names`."""
+
+    names: tuple = eqx.field(static=True)
+    rows: tuple = eqx.field(static=True)
+    dims: tuple = eqx.field(static=True)
+    offsets: tuple = eqx.field(static=True)
+    size: int = eqx.field(static=True)
+
+
+def group_layout(problem: Problem, params: BAParams) -> GroupLayout:
+    names, rows, dims, offsets, size = [], [], [], [], 0
+    for name, n in problem.group_rows:
+        dim = problem.group_manifolds[name].tangent_dim(params.groups[name].shape[1])
+        names.append(name)
+        rows.append(n)
+        dims.append(dim)
+        offsets.append(size)
+        size += n * dim
+    return GroupLayout(tuple(names), tuple(rows), tuple(dims), tuple(offsets), size)
+
+
+def group_flat_index(problem: Problem, layout: GroupLayout) -> Int[Array, "n_obs K"]:
+    """For each observation, the flat tangent indices of all its group rows, concatenated."""
+    parts = [
+        offset + problem.group_index[name][:, None] * dim + jnp.arange(dim)[None, :]
+        for name, dim, offset in zip(layout.names, layout.dims, layout.offsets)
+    ]
+    return jnp.concatenate(parts, axis=1).astype(jnp.int32)
+
+
+def split_groups(layout: GroupLayout, flat) -> dict:
+    """A flat group tangent vector as ``{name: (rows, dim)}``."""
+    return {
+        name: flat[offset : offset + n * dim].reshape(n, dim)
+        for name, n, dim, offset in zip(layout.names, layout.rows, layout.dims, layout.offsets)
+    }
+
+
+class FixedMasks(eqx.Module):
+    """``1.0`` where a tangent coordinate is fixed; ``None`` where a whole kind is free."""
+
+    cameras: Optional[Array]
+    points: Optional[Array]
+    groups: Optional[Array]  # flat, in `GroupLayout` order
+
+
+def fixed_masks(problem: Problem, params: BAParams, layout: GroupLayout) -> FixedMasks:
+    dtype = params.points.dtype
+    fixed = problem.fixed
+
+    def resolve(name, rows, dim):
+        return fixed[name].resolve(rows, dim, dtype) if name in fixed else None
+
+    cameras = resolve("cameras", problem.num_cameras, camera_tangent_dim(problem, params))
+    points = resolve("points", problem.num_points, 3)
+    groups = None
+    if any(name in fixed for name in layout.names):
+        groups = jnp.concatenate([
+            (resolve(name, n, dim) if name in fixed else jnp.zeros((n, dim), dtype)).reshape(-1)
+            for name, n, dim in zip(layout.names, layout.rows, layout.dims)
+        ])
+    return FixedMasks(cameras, points, groups)
+
+
+def _retract_rows(manifold, rows, delta, fixed_rows):
+    new = jax.vmap(manifold.retract)(rows, delta)
+    if fixed_rows is None:
+        return new
+    # A wholly fixed row keeps its exact value (a zero step on a manifold may round).
+    whole = jnp.all(fixed_rows > 0, axis=1)
+    return jnp.where(whole[:, None], rows, new)
+
+
+def retract(problem: Problem, params: BAParams, delta_cameras, delta_points,
+            delta_groups=None, masks: Optional[FixedMasks] = None) -> BAParams:
+    masks = masks if masks is not None else FixedMasks(None, None, None)
+    cameras = _retract_rows(problem.camera_manifold, params.cameras, delta_cameras, masks.cameras)
+    points = params.points + delta_points
+    if masks.points is not None:
+        points = jnp.where(masks.points > 0, params.points, points)
+    groups = {}
+    if problem.group_names:
+        layout = group_layout(problem, params)
+        deltas = split_groups(layout, delta_groups)
+        fixed = split_groups(layout, masks.groups) if masks.groups is not None else {}
+        for name in layout.names:
+            groups[name] = _retract_rows(
+                problem.group_manifolds[name], params.groups[name], deltas[name], fixed.get(name)
+            )
+    return BAParams(cameras=cameras, points=points, groups=groups)

@@ -15,6 +15,8 @@ tolerance, for any size) and `DenseSchur` (explicit ``S`` and a Cholesky factori
 camera counts).
 """
 
+from typing import Optional
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -22,8 +24,8 @@ import lineax as lx
 from jaxtyping import Array, Float
 
 from . import _blocks as blocks
-from ._jacobian import Linearization, sum_per_camera, sum_per_point
-from ._problem import DENSE_SCHUR_MAX_SIZE, Problem
+from ._jacobian import Linearization, sum_per_camera, sum_per_group_unknown, sum_per_point
+from ._problem import DENSE_SCHUR_MAX_SIZE, FixedMasks, Problem
 
 
 class SchurPCG(eqx.Module):
@@ -49,9 +51,10 @@ class DenseSchur(eqx.Module):
     """
 
 
-def choose_linear_solver(problem: Problem, camera_dim: int, linear_solver=None):
-    """The solver to use: the one given, or dense Cholesky for small reduced systems that have
-    pair lists, else PCG. Decided at trace time from static sizes."""
+def choose_linear_solver(problem: Problem, reduced_size: int, linear_solver=None):
+    """The solver to use: the one given, or dense Cholesky for small reduced systems (of
+    `reduced_size` unknowns: cameras and further groups) that have pair lists, else PCG.
+    Decided at trace time from static sizes."""
     if linear_solver is not None:
         if isinstance(linear_solver, DenseSchur) and problem.camera_pairs is None:
             raise ValueError(
@@ -64,7 +67,7 @@ def choose_linear_solver(problem: Problem, camera_dim: int, linear_solver=None):
                 f"{type(linear_solver).__name__}."
             )
         return linear_solver
-    if problem.camera_pairs is not None and problem.num_cameras * camera_dim <= DENSE_SCHUR_MAX_SIZE:
+    if problem.camera_pairs is not None and reduced_size <= DENSE_SCHUR_MAX_SIZE:
         return DenseSchur()
     return SchurPCG()
 
@@ -96,6 +99,11 @@ class DampedStep(eqx.Module):
     delta_cameras: Float[Array, "n_cam dc"]
     delta_points: Float[Array, "n_pt 3"]
     linear_iterations: Array
+    delta_groups: Optional[Float[Array, " n_grp"]] = None
+
+
+def _plus(A, mask):
+    return A if mask is None else A + mask
 
 
 def damped_step(
@@ -105,28 +113,97 @@ def damped_step(
     D_pt: Float[Array, "n_pt 3"],
     damping: Float[Array, ""],
     linear_solver,
+    D_grp: Optional[Float[Array, " n_grp"]] = None,
+    masks: Optional[FixedMasks] = None,
 ) -> DampedStep:
-    """Solve ``(JᵀJ + damping·D) δ = -Jᵀr`` by eliminating the points."""
-    U_damped = _add_to_diagonal(lin.U, damping * D_cam)
-    V_inv = _inverse_3x3(_add_to_diagonal(lin.V, damping * D_pt))
-    V_inv_g_pt = blocks.matvec(V_inv, lin.g_pt)
-    b = -lin.g_cam + sum_per_camera(problem, blocks.matvec(lin.W, V_inv_g_pt[problem.point_index]))
-    # W V*⁻¹ per observation: the piece of the elimination that both solvers reuse.
-    WV_inv = blocks.matmul(lin.W, V_inv[problem.point_index])
+    """Solve ``(H + damping·D) δ = -g`` by eliminating the points, where ``H`` and ``g`` are
+    the blocks in `lin` (``JᵀJ`` and ``Jᵀr`` from `linearize`, or any matrix of that structure).
 
+    Fixed coordinates (`masks`) get a unit diagonal; their rows and columns of ``H`` and
+    entries of ``g`` are zero, so their step is exactly zero and they do not couple.
+    """
+    masks = FixedMasks(None, None, None) if masks is None else masks
+    system = _ReducedSystem.build(problem, lin, D_cam, D_pt, damping, D_grp, masks)
     if isinstance(linear_solver, DenseSchur):
-        delta_cameras, iterations = _solve_dense(problem, lin, U_damped, WV_inv, b)
+        x, iterations = _solve_dense(problem, lin, system)
     else:
-        delta_cameras, iterations = _solve_pcg(
-            problem, lin, U_damped, V_inv, WV_inv, b, linear_solver
+        x, iterations = _solve_pcg(system, linear_solver)
+    delta_cameras, delta_groups = x
+    t = blocks.rmatvec(lin.W, delta_cameras[problem.camera_index])
+    if delta_groups is not None:
+        t = t + blocks.rmatvec(lin.W_grp, delta_groups[lin.group_index])
+    delta_points = -blocks.matvec(system.V_inv, lin.g_pt + sum_per_point(problem, t))
+    return DampedStep(delta_cameras, delta_points, iterations, delta_groups)
+
+
+class _ReducedSystem(eqx.Module):
+    """The reduced system ``S x = b`` over ``x = (cameras, groups)``, points eliminated:
+    ``S = U* - W V*⁻¹ Wᵀ`` where ``U*`` also holds the camera-group and group-group blocks."""
+
+    problem: Problem
+    lin: Linearization
+    U_damped: Array  # per camera, dc×dc
+    D_grp_damped: Optional[Array]  # damping and fixed identity of the flat group unknowns
+    V_inv: Array
+    WV_inv: Array  # W V*⁻¹ per observation, dc×3
+    WgV_inv: Optional[Array]  # W_grp V*⁻¹ per observation, K×3
+    b: tuple
+
+    @staticmethod
+    def build(problem, lin, D_cam, D_pt, damping, D_grp, masks):
+        U_damped = _add_to_diagonal(lin.U, _plus(damping * D_cam, masks.cameras))
+        V_inv = _inverse_3x3(_add_to_diagonal(lin.V, _plus(damping * D_pt, masks.points)))
+        V_inv_g = blocks.matvec(V_inv, lin.g_pt)[problem.point_index]
+        b_cam = -lin.g_cam + sum_per_camera(problem, blocks.matvec(lin.W, V_inv_g))
+        V_inv_obs = V_inv[problem.point_index]
+        D_grp_damped = WgV_inv = b_grp = None
+        if lin.W_grp is not None:
+            D_grp_damped = _plus(damping * D_grp, masks.groups)
+            WgV_inv = blocks.matmul(lin.W_grp, V_inv_obs)
+            b_grp = -lin.g_grp + sum_per_group_unknown(lin, blocks.matvec(lin.W_grp, V_inv_g))
+        return _ReducedSystem(
+            problem, lin, U_damped, D_grp_damped, V_inv, blocks.matmul(lin.W, V_inv_obs),
+            WgV_inv, (b_cam, b_grp),
         )
-    rhs_pt = lin.g_pt + sum_per_point(problem, blocks.rmatvec(lin.W, delta_cameras[problem.camera_index]))
-    delta_points = -blocks.matvec(V_inv, rhs_pt)
-    return DampedStep(delta_cameras, delta_points, iterations)
+
+    def S_times(self, x):
+        """``S x`` one observation at a time, without forming ``S``."""
+        problem, lin = self.problem, self.lin
+        x_cam, x_grp = x
+        ci, pi = problem.camera_index, problem.point_index
+        x_cam_obs = x_cam[ci]
+        t = blocks.rmatvec(lin.W, x_cam_obs)
+        if x_grp is not None:
+            x_grp_obs = x_grp[lin.group_index]
+            t = t + blocks.rmatvec(lin.W_grp, x_grp_obs)
+        z = blocks.matvec(self.V_inv, sum_per_point(problem, t))[pi]
+        per_camera = -blocks.matvec(lin.W, z)
+        out_grp = None
+        if x_grp is not None:
+            per_camera = per_camera + blocks.matvec(lin.U_cg, x_grp_obs)
+            per_group = (
+                blocks.matvec(lin.U_gg, x_grp_obs)
+                + blocks.rmatvec(lin.U_cg, x_cam_obs)
+                - blocks.matvec(lin.W_grp, z)
+            )
+            out_grp = sum_per_group_unknown(lin, per_group) + self.D_grp_damped * x_grp
+        out_cam = blocks.matvec(self.U_damped, x_cam) + sum_per_camera(problem, per_camera)
+        return out_cam, out_grp
+
+    def camera_diagonal_blocks(self):
+        """The diagonal blocks ``S_ii = U*_i - Σ_k W_k V*⁻¹ W_kᵀ`` over camera i's observations."""
+        per_obs = blocks.matmul_bt(self.WV_inv, self.lin.W)
+        return self.U_damped - sum_per_camera(self.problem, per_obs)
+
+    def group_diagonal(self):
+        """The diagonal of ``U*`` for the group unknowns, an upper bound of ``S``'s; Jacobi
+        preconditioning of the (usually few) group unknowns."""
+        diag = jnp.diagonal(self.lin.U_gg, axis1=1, axis2=2)
+        return sum_per_group_unknown(self.lin, diag) + self.D_grp_damped
 
 
 def reduced_camera_matrix(problem: Problem, lin: Linearization, U_damped, WV_inv):
-    """The explicit ``S = U* - W V*⁻¹ Wᵀ`` as an ``(n_cam·dc, n_cam·dc)`` matrix."""
+    """The explicit camera block ``U* - W V*⁻¹ Wᵀ`` as an ``(n_cam·dc, n_cam·dc)`` matrix."""
     pairs = problem.camera_pairs
     n_cam, dc = problem.num_cameras, lin.W.shape[1]
     # One dc×dc product per pair a < b of observations of the same point, summed per camera
@@ -138,21 +215,56 @@ def reduced_camera_matrix(problem: Problem, lin: Linearization, U_damped, WV_inv
     X = jnp.zeros((n_cam, n_cam, dc, dc), lin.W.dtype)
     X = X.at[pairs.block_row, pairs.block_col].add(summed)
     S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
-    diagonal = schur_jacobi_blocks(problem, lin, U_damped, WV_inv)
+    diagonal = U_damped - sum_per_camera(problem, blocks.matmul_bt(WV_inv, lin.W))
     S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(diagonal)
     return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
 
 
-def _solve_dense(problem, lin, U_damped, WV_inv, b):
-    S = reduced_camera_matrix(problem, lin, U_damped, WV_inv)
+def _scatter_blocks(S, rows, cols, values):
+    """``S[rows[k, i], cols[k, j]] += values[k, i, j]``."""
+    return S.at[rows[:, :, None], cols[:, None, :]].add(values)
+
+
+def reduced_matrix(system: "_ReducedSystem"):
+    """The explicit reduced matrix over ``(cameras, groups)``: the camera block as in
+    `reduced_camera_matrix`, the group blocks scattered entry by entry from every observation
+    and every ordered pair of observations of one point."""
+    problem, lin = system.problem, system.lin
+    S_cc = reduced_camera_matrix(problem, lin, system.U_damped, system.WV_inv)
+    if lin.W_grp is None:
+        return S_cc
+    pairs = problem.camera_pairs
+    dc = lin.W.shape[1]
+    n_c, n_g = S_cc.shape[0], lin.num_group_unknowns
+    cam_rows = problem.camera_index[:, None] * dc + jnp.arange(dc)[None, :]
+    grp = lin.group_index
+    a, b = pairs.observation_a, pairs.observation_b
+    # Camera-group block: U_cg of each observation, minus W V⁻¹ W_gᵀ over ordered pairs.
+    S_cg = jnp.zeros((n_c, n_g), lin.W.dtype)
+    S_cg = _scatter_blocks(S_cg, cam_rows, grp, lin.U_cg - blocks.matmul_bt(system.WV_inv, lin.W_grp))
+    S_cg = _scatter_blocks(S_cg, cam_rows[a], grp[b], -blocks.matmul_bt(system.WV_inv[a], lin.W_grp[b]))
+    S_cg = _scatter_blocks(S_cg, cam_rows[b], grp[a], -blocks.matmul_bt(system.WV_inv[b], lin.W_grp[a]))
+    # Group-group block: symmetric, so the pairs a < b and their transposes.
+    X = jnp.zeros((n_g, n_g), lin.W.dtype)
+    X = _scatter_blocks(X, grp[a], grp[b], blocks.matmul_bt(system.WgV_inv[a], lin.W_grp[b]))
+    S_gg = jnp.zeros((n_g, n_g), lin.W.dtype)
+    S_gg = _scatter_blocks(S_gg, grp, grp, lin.U_gg - blocks.matmul_bt(system.WgV_inv, lin.W_grp))
+    S_gg = S_gg - X - X.T + jnp.diag(system.D_grp_damped)
+    return jnp.block([[S_cc, S_cg], [S_cg.T, S_gg]])
+
+
+def _solve_dense(problem, lin, system: "_ReducedSystem"):
+    S = reduced_matrix(system)
+    b_cam, b_grp = system.b
+    b = b_cam.reshape(-1) if b_grp is None else jnp.concatenate([b_cam.reshape(-1), b_grp])
     operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
-    solution = lx.linear_solve(operator, b.reshape(-1), lx.Cholesky(), throw=False)
+    solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
     # A failed factorisation (S not positive definite) leaves non-finite values, which the
     # trust-region loop treats as a failed step.
-    x = jnp.where(
-        solution.result == lx.RESULTS.successful, solution.value, jnp.nan
-    ).reshape(b.shape)
-    return x, jnp.asarray(1, jnp.int32)
+    x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
+    n_c = b_cam.size
+    x_grp = None if b_grp is None else x[n_c:]
+    return (x[:n_c].reshape(b_cam.shape), x_grp), jnp.asarray(1, jnp.int32)
 
 
 def schur_jacobi_blocks(problem, lin, U_damped, WV_inv):
@@ -161,26 +273,29 @@ def schur_jacobi_blocks(problem, lin, U_damped, WV_inv):
     return U_damped - sum_per_camera(problem, per_obs)
 
 
-def _solve_pcg(problem, lin, U_damped, V_inv, WV_inv, b, options: SchurPCG):
-    P_inv = jnp.linalg.inv(schur_jacobi_blocks(problem, lin, U_damped, WV_inv))
-    camera_index, point_index = problem.camera_index, problem.point_index
+def _tree_dot(a, b):
+    return sum(jnp.sum(x * y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
-    def S_times(x):
-        # (U* - W V*⁻¹ Wᵀ) x, one observation at a time, without forming S.
-        z = sum_per_point(problem, blocks.rmatvec(lin.W, x[camera_index]))
-        z = blocks.matvec(V_inv, z)
-        return blocks.matvec(U_damped, x) - sum_per_camera(problem, blocks.matvec(lin.W, z[point_index]))
+
+def _axpy(alpha, x, y):
+    return jax.tree_util.tree_map(lambda u, v: alpha * u + v, x, y)
+
+
+def _solve_pcg(system: "_ReducedSystem", options: SchurPCG):
+    P_inv_cam = jnp.linalg.inv(system.camera_diagonal_blocks())
+    P_inv_grp = None if system.D_grp_damped is None else 1.0 / system.group_diagonal()
+    b = system.b
 
     def precondition(r):
-        return blocks.matvec(P_inv, r)
+        r_cam, r_grp = r
+        return blocks.matvec(P_inv_cam, r_cam), (None if r_grp is None else P_inv_grp * r_grp)
 
-    def dot(a, b):
-        return jnp.sum(a * b)
-
-    x0 = jnp.zeros_like(b)
+    dot = _tree_dot
+    b_dtype = b[0].dtype
+    x0 = jax.tree_util.tree_map(jnp.zeros_like, b)
     z0 = precondition(b)
     # state: x, r, p, rz, Q, iteration, done
-    init = (x0, b, z0, dot(b, z0), jnp.zeros((), b.dtype), jnp.asarray(0, jnp.int32), dot(b, b) == 0)
+    init = (x0, b, z0, dot(b, z0), jnp.zeros((), b_dtype), jnp.asarray(0, jnp.int32), dot(b, b) == 0)
 
     def cond(state):
         *_, i, done = state
@@ -188,12 +303,12 @@ def _solve_pcg(problem, lin, U_damped, V_inv, WV_inv, b, options: SchurPCG):
 
     def body(state):
         x, r, p, rz, Q_prev, i, _ = state
-        Sp = S_times(p)
+        Sp = system.S_times(p)
         pSp = dot(p, Sp)
         curvature_ok = pSp > 0
         alpha = jnp.where(curvature_ok, rz / jnp.where(curvature_ok, pSp, 1.0), 0.0)
-        x = x + alpha * p
-        r = r - alpha * Sp
+        x = _axpy(alpha, p, x)
+        r = _axpy(-alpha, Sp, r)
         i = i + 1
         Q = -0.5 * (dot(b, x) + dot(r, x))
         zeta = i * (Q - Q_prev) / jnp.where(Q == 0, 1.0, Q)
@@ -201,7 +316,7 @@ def _solve_pcg(problem, lin, U_damped, V_inv, WV_inv, b, options: SchurPCG):
         z = precondition(r)
         rz_new = dot(r, z)
         beta = rz_new / jnp.where(rz == 0, 1.0, rz)
-        p = z + beta * p
+        p = _axpy(beta, p, z)
         done = converged | ~curvature_ok | (rz_new <= 0)
         return x, r, p, rz_new, Q, i, done
 

@@ -16,8 +16,17 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._jacobian import Linearization, jacobian_matvec, linearize
-from ._problem import BAParams, Problem, camera_tangent_dim, cost, retract
+from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_unknown
+from ._problem import (
+    BAParams,
+    Problem,
+    _check_groups,
+    camera_tangent_dim,
+    cost,
+    fixed_masks,
+    group_layout,
+    retract,
+)
 from ._schur import DenseSchur, SchurPCG, choose_linear_solver, damped_step
 
 
@@ -155,6 +164,7 @@ class _State(eqx.Module):
     cost: Float[Array, ""]
     D_cam: Array
     D_pt: Array
+    D_grp: Optional[Array]
     gradient_max_norm: Float[Array, ""]
     radius: Float[Array, ""]
     decrease_factor: Float[Array, ""]
@@ -164,14 +174,20 @@ class _State(eqx.Module):
 
 
 def _gradient_max_norm(lin: Linearization):
-    return jnp.maximum(jnp.max(jnp.abs(lin.g_cam)), jnp.max(jnp.abs(lin.g_pt)))
+    norm = jnp.maximum(jnp.max(jnp.abs(lin.g_cam)), jnp.max(jnp.abs(lin.g_pt)))
+    if lin.g_grp is not None:
+        norm = jnp.maximum(norm, jnp.max(jnp.abs(lin.g_grp)))
+    return norm
 
 
 def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt):
     D_cam = jnp.diagonal(lin.U, axis1=1, axis2=2)
     D_pt = jnp.diagonal(lin.V, axis1=1, axis2=2)
     clamp = lambda d: jnp.clip(d, solver.min_diagonal, solver.max_diagonal)
-    return clamp(D_cam), clamp(D_pt)
+    D_grp = None
+    if lin.U_gg is not None:
+        D_grp = clamp(sum_per_group_unknown(lin, jnp.diagonal(lin.U_gg, axis1=1, axis2=2)))
+    return clamp(D_cam), clamp(D_pt), D_grp
 
 
 def _norm(params_like) -> Float[Array, ""]:
@@ -182,13 +198,17 @@ def _norm(params_like) -> Float[Array, ""]:
 def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solution:
     dtype = params.points.dtype
     camera_dim = camera_tangent_dim(problem, params)
-    linear_solver = choose_linear_solver(problem, camera_dim, solver.linear_solver)
+    layout = group_layout(problem, params)
+    masks = fixed_masks(problem, params, layout)
+    linear_solver = choose_linear_solver(
+        problem, problem.num_cameras * camera_dim + layout.size, solver.linear_solver
+    )
     n_hist = solver.max_iterations + 1
     T = Termination
 
     lin = linearize(problem, params)
     cost0 = lin.cost
-    D_cam, D_pt = _marquardt_diagonal(lin, solver)
+    D_cam, D_pt, D_grp = _marquardt_diagonal(lin, solver)
     g0 = _gradient_max_norm(lin)
     zeros = jnp.zeros((n_hist,), dtype)
     history = History(
@@ -216,6 +236,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
         cost=cost0,
         D_cam=D_cam,
         D_pt=D_pt,
+        D_grp=D_grp,
         gradient_max_norm=g0,
         radius=jnp.asarray(solver.initial_radius, dtype),
         decrease_factor=jnp.asarray(2.0, dtype),
@@ -234,14 +255,15 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
         if mark is not None:
             jax.debug.callback(lambda _: mark("start"), state.cost, ordered=True)
         step = damped_step(
-            problem, lin, state.D_cam, state.D_pt, 1.0 / state.radius, linear_solver
+            problem, lin, state.D_cam, state.D_pt, 1.0 / state.radius, linear_solver,
+            state.D_grp, masks,
         )
-        dc, dp = step.delta_cameras, step.delta_points
-        step_norm = jnp.sqrt(jnp.sum(dc * dc) + jnp.sum(dp * dp))
+        dc, dp, dg = step.delta_cameras, step.delta_points, step.delta_groups
+        step_norm = _norm((dc, dp, dg))
         if mark is not None:
             jax.debug.callback(lambda _: mark("linear_solve"), step_norm, ordered=True)
         # Predicted decrease of ½‖r + Jδ‖² from ½‖r‖².
-        Jd = jacobian_matvec(problem, lin, dc, dp)
+        Jd = jacobian_matvec(problem, lin, dc, dp, dg)
         model_decrease = -jnp.sum(lin.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
         step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
 
@@ -250,7 +272,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
             step_norm <= solver.parameter_tolerance * (x_norm + solver.parameter_tolerance)
         )
 
-        trial = retract(problem, state.params, dc, dp)
+        trial = retract(problem, state.params, dc, dp, dg, masks)
         trial_cost = cost(problem, trial)
         cost_change = state.cost - trial_cost
         relative_decrease = cost_change / jnp.where(step_valid, model_decrease, 1.0)
@@ -268,7 +290,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
             accepted, lambda: linearize(problem, trial), lambda: state.lin
         )
         new_cost = jnp.where(accepted, trial_cost, state.cost)
-        new_D_cam, new_D_pt = _marquardt_diagonal(new_lin, solver)
+        new_D_cam, new_D_pt, new_D_grp = _marquardt_diagonal(new_lin, solver)
         new_g = _gradient_max_norm(new_lin)
 
         grown = state.radius / jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * relative_decrease - 1.0) ** 3)
@@ -332,6 +354,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
             cost=new_cost,
             D_cam=new_D_cam,
             D_pt=new_D_pt,
+            D_grp=new_D_grp,
             gradient_max_norm=new_g,
             radius=radius,
             decrease_factor=decrease_factor,
@@ -372,6 +395,7 @@ def solve(
     if not isinstance(solver, LevenbergMarquardt):
         raise TypeError(f"solver must be a jaxba.LevenbergMarquardt, got {type(solver).__name__}.")
     _check_shapes(problem, params)
+    _check_groups(problem, params)
     return _run(problem, params, solver)
 
 

@@ -1,0 +1,166 @@
+"""Parameter groups (shared intrinsics), fixed parameters and per-observation data, against
+dense oracles."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from jaxba._problem import fixed_masks, group_layout
+from jaxba._schur import damped_step
+from jaxba._solve import _marquardt_diagonal
+from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return synthetic_pinhole(seed=3, n_cam=5, n_pt=24, n_intrinsics=2, radial=True)
+
+
+def flat_params(params):
+    return jnp.concatenate([params.cameras.ravel(), params.points.ravel(),
+                            params.groups["intrinsics"].ravel()])
+
+
+def unflat_params(params, x):
+    nc, npt = params.cameras.size, params.points.size
+    return jaxba.BAParams(x[:nc].reshape(params.cameras.shape),
+                          x[nc:nc + npt].reshape(params.points.shape),
+                          {"intrinsics": x[nc + npt:].reshape(params.groups["intrinsics"].shape)})
+
+
+def dense_from_blocks(problem, lin, params):
+    """The Jacobian assembled from jaxba's blocks, columns ordered cameras, points, groups."""
+    n_obs, m, dc = lin.J_cam.shape
+    nc, npt = params.cameras.size, params.points.size
+    J = np.zeros((n_obs * m, nc + npt + lin.num_group_unknowns))
+    ci, pi, gi = map(np.asarray, (problem.camera_index, problem.point_index, lin.group_index))
+    for k in range(n_obs):
+        rows = slice(k * m, (k + 1) * m)
+        J[rows, ci[k] * dc:(ci[k] + 1) * dc] += np.asarray(lin.J_cam[k])
+        J[rows, nc + pi[k] * 3:nc + pi[k] * 3 + 3] += np.asarray(lin.J_pt[k])
+        J[rows, nc + npt + gi[k]] += np.asarray(lin.J_grp[k])
+    return J
+
+
+def test_group_jacobian_matches_dense_jacfwd(scene):
+    problem, exact = pinhole_problem(scene)
+    params = perturb_pinhole(exact)
+    lin = jaxba.linearize(problem, params)
+    f = lambda x: jaxba.residuals(problem, unflat_params(params, x)).ravel()
+    expected = np.asarray(jax.jacfwd(f)(flat_params(params)))
+    np.testing.assert_allclose(dense_from_blocks(problem, lin, params), expected, rtol=1e-9, atol=1e-9)
+    r = np.asarray(lin.residuals).ravel()
+    g = np.concatenate([np.asarray(lin.g_cam).ravel(), np.asarray(lin.g_pt).ravel(), np.asarray(lin.g_grp)])
+    np.testing.assert_allclose(g, expected.T @ r, rtol=1e-9, atol=1e-6)
+
+
+FIXED_CASES = {
+    "free": None,
+    "camera0": {"cameras": [0]},
+    "focal": {"intrinsics": jaxba.Fix(coordinates=(0, 1))},
+    "mixed": {"cameras": jaxba.Fix(rows=[1], coordinates=(3, 4, 5)), "points": [0, 5],
+              "intrinsics": jaxba.Fix(rows=[1])},
+}
+
+
+@pytest.mark.parametrize("which", ["dense", "pcg"])
+@pytest.mark.parametrize("case", sorted(FIXED_CASES))
+def test_step_with_groups_and_fixed_equals_dense_solve(scene, case, which):
+    problem, exact = pinhole_problem(scene, fixed=FIXED_CASES[case])
+    params = perturb_pinhole(exact)
+    lin = jaxba.linearize(problem, params)
+    layout = group_layout(problem, params)
+    masks = fixed_masks(problem, params, layout)
+    D_cam, D_pt, D_grp = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
+    J = dense_from_blocks(problem, lin, params)
+    r = np.asarray(lin.residuals).ravel()
+    fixed = np.concatenate([
+        np.zeros(params.cameras.size) if masks.cameras is None else np.asarray(masks.cameras).ravel(),
+        np.zeros(params.points.size) if masks.points is None else np.asarray(masks.points).ravel(),
+        np.zeros(layout.size) if masks.groups is None else np.asarray(masks.groups),
+    ]) > 0
+    if case != "free":
+        assert fixed.any() and np.all(J[:, fixed] == 0)  # fixed columns are removed
+    free = ~fixed
+    H, g = J.T @ J, J.T @ r
+    D = np.concatenate([np.asarray(D_cam).ravel(), np.asarray(D_pt).ravel(), np.asarray(D_grp)])
+    lam = 1e-2
+    expected = np.zeros_like(g)
+    expected[free] = np.linalg.solve((H + lam * np.diag(D))[np.ix_(free, free)], -g[free])
+    solver = jaxba.DenseSchur() if which == "dense" else jaxba.SchurPCG(eta=1e-14, max_iterations=500)
+    step = jax.jit(lambda lin: damped_step(problem, lin, D_cam, D_pt, lam, solver, D_grp, masks))(lin)
+    got = np.concatenate([np.asarray(step.delta_cameras).ravel(), np.asarray(step.delta_points).ravel(),
+                          np.asarray(step.delta_groups)])
+    assert np.all(got[fixed] == 0)
+    # PCG stops ~1e-6 short of Cholesky in the nearly-free gauge directions (see test_schur).
+    tolerance = 1e-9 if which == "dense" else 1e-5
+    assert np.linalg.norm(got - expected) <= tolerance * np.linalg.norm(expected)
+
+
+@pytest.mark.parametrize("which", ["dense", "pcg"])
+def test_solve_with_shared_intrinsics_reaches_zero_cost(scene, which):
+    problem, exact = pinhole_problem(scene, fixed={"cameras": [0]})
+    init = perturb_pinhole(exact)
+    solver = jaxba.LevenbergMarquardt(
+        linear_solver=jaxba.DenseSchur() if which == "dense" else jaxba.SchurPCG(eta=1e-3),
+        max_iterations=100, function_tolerance=1e-14)
+    sol = jaxba.solve(problem, init, solver)
+    assert sol.initial_cost > 1e3
+    assert float(sol.final_cost) < 1e-10, (which, float(sol.final_cost), sol.termination_reason)
+    np.testing.assert_array_equal(sol.params.cameras[0], init.cameras[0])
+
+
+def test_motion_only_and_structure_only_leave_fixed_groups_untouched(scene):
+    problem, exact = pinhole_problem(scene, fixed={"points": True})
+    init = perturb_pinhole(exact, sigma_point=0.0)
+    sol = jaxba.solve(problem, init, jaxba.LevenbergMarquardt(max_iterations=30))
+    np.testing.assert_array_equal(sol.params.points, init.points)
+    assert float(sol.final_cost) < 1e-10 * float(sol.initial_cost)
+
+    problem, exact = pinhole_problem(scene, fixed={"cameras": True, "intrinsics": True})
+    init = jaxba.BAParams(exact.cameras, perturb_pinhole(exact).points, exact.groups)
+    sol = jaxba.solve(problem, init, jaxba.LevenbergMarquardt(
+        max_iterations=30, function_tolerance=1e-14, parameter_tolerance=1e-14))
+    np.testing.assert_array_equal(sol.params.cameras, init.cameras)
+    np.testing.assert_array_equal(sol.params.groups["intrinsics"], init.groups["intrinsics"])
+    np.testing.assert_allclose(sol.params.points, exact.points, atol=1e-8)
+
+
+def test_per_observation_data_reaches_the_residual(scene):
+    """A per-observation standard deviation in a dict of observations is the same problem as
+    weights 1/σ²."""
+    rng = np.random.default_rng(0)
+    sigma = rng.uniform(0.5, 2.0, len(scene["camera_index"]))
+    base = jaxba.PinholeIntrinsicsReprojection(radial=True)
+    residual = lambda c, p, o, intrinsics: base(c, p, o["pixel"], intrinsics=intrinsics) / o["sigma"]
+    group = {"intrinsics": jaxba.ParameterGroup(scene["camera_intrinsics"], per="camera")}
+    args = (scene["camera_index"], scene["point_index"])
+    with_data = jaxba.Problem.build(residual, *args, {"pixel": scene["observations"], "sigma": sigma}, groups=group)
+    weighted = jaxba.Problem.build(base, *args, scene["observations"], groups=group, weights=1 / sigma**2)
+    _, exact = pinhole_problem(scene)
+    params = perturb_pinhole(exact)
+    np.testing.assert_allclose(jaxba.cost(with_data, params), jaxba.cost(weighted, params), rtol=1e-12)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(groups={"intrinsics": jaxba.ParameterGroup(np.array([0, 1]), per="camera")}), "one integer per camera"),
+    (dict(groups={"intrinsics": jaxba.ParameterGroup(np.array([0, 2, 0, 2, 0]), per="camera")}), "row of group 'intrinsics' 1 is used by no"),
+    (dict(groups={"intrinsics": jaxba.ParameterGroup(np.array([0, -1, 0, 1, 0]), per="camera")}), "is negative"),
+    (dict(fixed={"lens": [0]}), "not 'cameras', 'points' or a parameter group"),
+    (dict(fixed={"cameras": [7]}), "row 7, outside 0..4"),
+    (dict(fixed={"points": np.ones(3, bool)}), "row mask must have shape"),
+])
+def test_bad_groups_and_fixed_are_rejected(scene, kwargs, message):
+    args = dict(groups={"intrinsics": jaxba.ParameterGroup(scene["camera_intrinsics"], per="camera")})
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        jaxba.Problem.build(jaxba.PinholeIntrinsicsReprojection(radial=True), scene["camera_index"],
+                            scene["point_index"], scene["observations"], **args)
+
+
+def test_missing_group_in_params_is_reported(scene):
+    problem, exact = pinhole_problem(scene)
+    with pytest.raises(ValueError, match="params.groups has"):
+        jaxba.solve(problem, jaxba.BAParams(exact.cameras, exact.points))
