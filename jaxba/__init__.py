@@ -24,6 +24,7 @@ from ._geometry import (
     so3_log as so3_log,
     so3_retract as so3_retract,
 )
+from ._implicit import ImplicitAdjoint as ImplicitAdjoint, UnrolledAdjoint as UnrolledAdjoint
 from ._jacobian import (
     Linearization as Linearization,
     jacobian_bcoo as jacobian_bcoo,

@@ -86,6 +86,11 @@ class TukeyLoss(_ScaledLoss):
         return b / 3 * (1 - t**3), t * t, jnp.where(inlier, -2 * t / b, 0.0)
 
 
+def _safe_sqrt(x):
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+
+
 def robustify(loss: AbstractLoss, weights, r, *jacobians):
     """Ceres' corrector: the residuals and Jacobian blocks whose Gauss-Newton model is that of
     ``½·w·ρ(‖r‖²)``, and each observation's robust cost ``½·w·ρ``.
@@ -95,13 +100,16 @@ def robustify(loss: AbstractLoss, weights, r, *jacobians):
     """
     s = jnp.sum(r * r, axis=-1)
     rho, d1, d2 = loss(s)
-    sqrt_d1 = jnp.sqrt(d1)
+    # Square roots are taken only of positive values (zeros are masked before the root), so
+    # that reverse mode through an unrolled solve never meets sqrt'(0) = inf times zero.
+    sqrt_d1 = _safe_sqrt(d1)
     correct = (s > 0) & (d2 > 0)
     safe_s = jnp.where(correct, s, 1.0)
-    alpha = jnp.where(correct, 1 - jnp.sqrt(jnp.maximum(1 + 2 * safe_s * d2 / jnp.where(correct, d1, 1.0), 0.0)), 0.0)
+    D = jnp.where(correct, 1 + 2 * safe_s * d2 / jnp.where(correct, d1, 1.0), 1.0)
+    alpha = jnp.where(correct, 1 - jnp.sqrt(D), 0.0)
     residual_scale = sqrt_d1 / (1 - alpha)
     alpha_over_s = alpha / safe_s
-    sqrt_w = jnp.ones_like(s) if weights is None else jnp.sqrt(weights)
+    sqrt_w = jnp.ones_like(s) if weights is None else _safe_sqrt(weights)
 
     def correct_block(J):
         if J is None:

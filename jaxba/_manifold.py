@@ -3,6 +3,7 @@
 import abc
 
 import equinox as eqx
+import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._geometry import se3_retract
@@ -20,6 +21,15 @@ class AbstractManifold(eqx.Module):
     @abc.abstractmethod
     def tangent_dim(self, ambient_dim: int) -> int:
         raise NotImplementedError
+
+    def ambient_mask(self, tangent_mask: Float[Array, " m"], ambient_dim: int) -> Float[Array, " n"]:
+        """Which stored numbers are fixed, given which tangent coordinates are: by default a
+        stored number is fixed only when the whole row is (a partly fixed pose has no stored
+        coordinate that is exactly held)."""
+        if tangent_mask.shape[-1] == ambient_dim:
+            return tangent_mask
+        whole = jnp.all(tangent_mask > 0, axis=-1, keepdims=True)
+        return jnp.broadcast_to(whole, tangent_mask.shape[:-1] + (ambient_dim,)).astype(tangent_mask.dtype)
 
 
 class Euclidean(AbstractManifold):
@@ -39,6 +49,11 @@ class SE3Prefix(AbstractManifold):
     def retract(self, x, delta):
         pose = se3_retract(x[:7], delta[:6])
         return x.at[:7].set(pose).at[7:].add(delta[6:])
+
+    def ambient_mask(self, tangent_mask, ambient_dim):
+        pose = jnp.all(tangent_mask[..., :6] > 0, axis=-1, keepdims=True)
+        pose = jnp.broadcast_to(pose, tangent_mask.shape[:-1] + (7,)).astype(tangent_mask.dtype)
+        return jnp.concatenate([pose, tangent_mask[..., 6:]], axis=-1)
 
     def tangent_dim(self, ambient_dim: int) -> int:
         if ambient_dim < 7:

@@ -27,6 +27,7 @@ from ._problem import (
     group_layout,
     retract,
 )
+from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
 from ._schur import DenseSchur, SchurPCG, choose_linear_solver, damped_step
 
 
@@ -195,7 +196,7 @@ def _norm(params_like) -> Float[Array, ""]:
     return jnp.sqrt(sum(jnp.sum(x * x) for x in leaves))
 
 
-def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solution:
+def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt, unrolled: bool = False) -> Solution:
     dtype = params.points.dtype
     camera_dim = camera_tangent_dim(problem, params)
     layout = group_layout(problem, params)
@@ -363,7 +364,15 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
             history=history,
         )
 
-    final = jax.lax.while_loop(cond, body, state)
+    if unrolled:
+        # A fixed-length scan so that reverse mode can differentiate through every iteration;
+        # iterations after termination pass the state through unchanged.
+        def scan_step(state, _):
+            return jax.lax.cond(cond(state), body, lambda s: s, state), None
+
+        final, _ = jax.lax.scan(scan_step, state, None, length=solver.max_iterations)
+    else:
+        final = jax.lax.while_loop(cond, body, state)
     return Solution(
         params=final.params,
         termination=final.termination,
@@ -376,7 +385,10 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt) -> Solu
 
 @eqx.filter_jit
 def solve(
-    problem: Problem, params: BAParams, solver: Optional[LevenbergMarquardt] = None
+    problem: Problem,
+    params: BAParams,
+    solver: Optional[LevenbergMarquardt] = None,
+    adjoint: Optional[ImplicitAdjoint | UnrolledAdjoint] = None,
 ) -> Solution:
     """Refine `params` by Levenberg-Marquardt; jit-compiled, and usable inside `jax.jit`.
 
@@ -385,6 +397,11 @@ def solve(
     - `problem`: a `Problem` (from `Problem.build` or `jaxba.bal.load`).
     - `params`: the initial `BAParams`.
     - `solver`: a `LevenbergMarquardt`; its settings are static.
+    - `adjoint`: how `jax.grad`/`jax.vjp`/`jax.jvp` differentiate the solution:
+      `ImplicitAdjoint()` (default; implicit function theorem at the optimum, memory of one
+      linearisation) or `UnrolledAdjoint()` (through every iteration of a ``lax.scan``).
+      Derivatives flow to every floating-point array of `problem` (observations, weights, loss
+      scales, array fields of the residual) and to the values of fixed parameters in `params`.
 
     **Returns:** a `Solution` with the refined `params`, the `termination` code (see
     `Termination`), the number of `iterations`, the initial and final cost ``0.5·Σ‖r‖²`` and the
@@ -396,7 +413,29 @@ def solve(
         raise TypeError(f"solver must be a jaxba.LevenbergMarquardt, got {type(solver).__name__}.")
     _check_shapes(problem, params)
     _check_groups(problem, params)
-    return _run(problem, params, solver)
+    if adjoint is None:
+        adjoint = ImplicitAdjoint()
+    if isinstance(adjoint, UnrolledAdjoint):
+        layout = group_layout(problem, params)
+        size = problem.num_cameras * camera_tangent_dim(problem, params) + layout.size
+        if not isinstance(choose_linear_solver(problem, size, solver.linear_solver), DenseSchur):
+            raise ValueError(
+                "UnrolledAdjoint needs linear_solver=DenseSchur() (and a problem built with "
+                "camera_pairs=True): PCG's while_loop has no reverse-mode derivative."
+            )
+        return _run(problem, params, solver, unrolled=True)
+    if not isinstance(adjoint, ImplicitAdjoint):
+        raise TypeError(
+            f"adjoint must be jaxba.ImplicitAdjoint() or jaxba.UnrolledAdjoint(), got "
+            f"{type(adjoint).__name__}."
+        )
+    solution = _run(_stop_gradient(problem), _stop_gradient(params), solver)
+    x = implicit_solution(problem, params, solution.params, adjoint)
+    # The value is the solver's; the derivative is that of the cost at the (differentiable)
+    # solution, which by the envelope theorem is the derivative of the optimal cost.
+    final = cost(problem, x)
+    final_cost = solution.final_cost + (final - jax.lax.stop_gradient(final))
+    return eqx.tree_at(lambda s: (s.params, s.final_cost), solution, (x, final_cost))
 
 
 def _check_shapes(problem: Problem, params: BAParams):

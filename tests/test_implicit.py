@@ -1,0 +1,133 @@
+"""Derivatives of the solution: implicit function theorem against central finite differences
+(float64), against differentiating the unrolled solve, and jvp against vjp."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from helpers import perturb_pinhole, perturbed, pinhole_problem, synthetic_bal, synthetic_pinhole
+
+# Converged to the gradient tolerance so that finite differences of the solution are exact to
+# well below the 1e-5 they are checked to.
+def tight(max_iterations=60):
+    return jaxba.LevenbergMarquardt(max_iterations=max_iterations, function_tolerance=0.0,
+                                    parameter_tolerance=0.0, gradient_tolerance=1e-11,
+                                    linear_solver=jaxba.DenseSchur())
+
+
+TIGHT = tight()
+
+
+@pytest.fixture(scope="module")
+def robust_setup():
+    """A noisy Snavely scene with a Huber loss and weights; cameras 0 and 1 fixed (the gauge)."""
+    ci, pi, obs, cams, pts = synthetic_bal(0, n_cam=4, n_pt=16, pixel_noise=0.5)
+    rng = np.random.default_rng(1)
+    weights = rng.uniform(0.5, 1.5, len(ci))
+    problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=True,
+                                  loss=jaxba.HuberLoss(0.6), weights=weights, fixed={"cameras": [0, 1]})
+    exact = jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts))
+    init = perturbed(exact, camera_sigma=(1e-3,) * 6 + (1.0, 0, 0))
+    init = jaxba.BAParams(init.cameras.at[:2].set(exact.cameras[:2]), init.points)
+    theta = {"observations": problem.observations, "weights": problem.weights,
+             "scale": problem.loss.scale, "camera0": init.cameras[0]}
+
+    def with_theta(theta):
+        p = eqx.tree_at(lambda q: (q.observations, q.weights, q.loss.scale), problem,
+                        (theta["observations"], theta["weights"], theta["scale"]))
+        return p, jaxba.BAParams(init.cameras.at[0].set(theta["camera0"]), init.points)
+
+    def outer(theta, adjoint=None, solver=TIGHT):
+        p, x0 = with_theta(theta)
+        x = jaxba.solve(p, x0, solver, adjoint).params
+        return jnp.sum(jnp.sin(x.points)) + 1e-2 * jnp.sum(x.cameras[2:, 6]) + jnp.sum(x.cameras[2:, :6])
+
+    return theta, outer, with_theta
+
+
+def _directions(theta, seed):
+    rng = np.random.default_rng(seed)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(rng.standard_normal(np.shape(x))), theta)
+
+
+def _central_difference(f, theta, v, eps):
+    plus = jax.tree_util.tree_map(lambda x, d: x + eps * d, theta, v)
+    minus = jax.tree_util.tree_map(lambda x, d: x - eps * d, theta, v)
+    return (f(plus) - f(minus)) / (2 * eps)
+
+
+def _along(g, v):
+    return sum(jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(v)))
+
+
+def test_implicit_gradient_matches_central_differences(robust_setup):
+    theta, outer, _ = robust_setup
+    grad = jax.jit(jax.grad(outer))(theta)
+    f = jax.jit(outer)
+    errors = {}
+    # Steps where central differences are flat (truncation error below the solve's noise).
+    steps = {"observations": 1e-3, "weights": 1e-3, "scale": 1e-2, "camera0": 1e-4}
+    for name in theta:
+        # One direction per input, the others held: observations, weights, the Huber scale and
+        # the values of a fixed camera.
+        v = _directions(theta, seed=len(name))
+        v = {k: (d if k == name else jnp.zeros_like(d)) for k, d in v.items()}
+        fd = _central_difference(f, theta, v, steps[name])
+        errors[name] = abs(float(_along(grad, v) - fd)) / abs(float(fd))
+    assert max(errors.values()) <= 1e-5, f"relative errors against central differences: {errors}"
+
+
+def test_jvp_equals_vjp_and_unrolled_solve(robust_setup):
+    theta, outer, _ = robust_setup
+    v = _directions(theta, seed=7)
+    grad = jax.jit(jax.grad(outer))(theta)
+    _, tangent = jax.jit(lambda t, v: jax.jvp(outer, (t,), (v,)))(theta, v)
+    np.testing.assert_allclose(float(tangent), float(_along(grad, v)), rtol=1e-10)
+    unrolled = jax.jit(jax.grad(lambda t: outer(t, jaxba.UnrolledAdjoint(), TIGHT)))(theta)
+    flat = lambda g: jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
+    error = float(jnp.linalg.norm(flat(unrolled) - flat(grad)) / jnp.linalg.norm(flat(grad)))
+    assert error <= 1e-6, f"implicit vs unrolled relative error {error:.2e}"
+
+
+def test_gradient_through_fixed_shared_intrinsics():
+    """Intrinsics held fixed are inputs: the derivative of the solved points with respect to
+    the fixed focal lengths, against central differences."""
+    scene = synthetic_pinhole(seed=5, n_cam=4, n_pt=14, n_intrinsics=2, pixel_noise=0.3)
+    # Cameras 0 and 1 fix the gauge (rotation, translation and scale of the scene).
+    problem, exact = pinhole_problem(scene, fixed={"intrinsics": True, "cameras": [0, 1]})
+    init = perturb_pinhole(exact, sigma_intrinsics=(0.0,) * 4)
+    solver = tight(80)
+
+    def outer(intrinsics):
+        x0 = jaxba.BAParams(init.cameras, init.points, {"intrinsics": intrinsics})
+        x = jaxba.solve(problem, x0, solver).params
+        return jnp.sum(x.points[:, 2] ** 2) + jnp.sum(x.cameras[2:, 3:])
+
+    k = init.groups["intrinsics"]
+    grad = jax.jit(jax.grad(outer))(k)
+    v = jnp.zeros_like(k).at[:, 0].set(1.0).at[:, 1].set(0.5)  # the focal lengths
+    fd = _central_difference(jax.jit(outer), k, v, 1e-2)
+    error = abs(float(jnp.sum(grad * v) - fd)) / abs(float(fd))
+    assert error <= 1e-5, f"relative error {error:.2e} (gradient {float(jnp.sum(grad * v))}, fd {float(fd)})"
+
+
+def test_optimal_cost_gradient_is_the_envelope(robust_setup):
+    """d(final cost)/d(observations) is ∂cost/∂observations at the solution, gauge or not."""
+    theta, _, with_theta = robust_setup
+    problem, x0 = with_theta(theta)
+    grad = jax.jit(jax.grad(lambda o: jaxba.solve(eqx.tree_at(lambda q: q.observations, problem, o), x0,
+                                                  TIGHT).final_cost))(problem.observations)
+    x = jaxba.solve(problem, x0, TIGHT).params
+    expected = jax.grad(lambda o: jaxba.cost(eqx.tree_at(lambda q: q.observations, problem, o), x))(problem.observations)
+    # Equal up to the gradient left at the solve's tolerance times dx*/dθ.
+    np.testing.assert_allclose(grad, expected, rtol=1e-6, atol=1e-9)
+
+
+def test_unrolled_adjoint_refuses_pcg():
+    ci, pi, obs, cams, pts = synthetic_bal(0, n_cam=3, n_pt=8)
+    problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=False)
+    with pytest.raises(ValueError, match="UnrolledAdjoint needs linear_solver=DenseSchur"):
+        jaxba.solve(problem, jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts)), adjoint=jaxba.UnrolledAdjoint())
