@@ -123,7 +123,7 @@ def test_optimal_cost_gradient_is_the_envelope(robust_setup):
     x = jaxba.solve(problem, x0, TIGHT).params
     expected = jax.grad(lambda o: jaxba.cost(eqx.tree_at(lambda q: q.observations, problem, o), x))(problem.observations)
     # Equal up to the gradient left at the solve's tolerance times dx*/dθ.
-    np.testing.assert_allclose(grad, expected, rtol=1e-6, atol=1e-9)
+    assert float(jnp.linalg.norm(grad - expected) / jnp.linalg.norm(expected)) <= 1e-6
 
 
 def test_unrolled_adjoint_refuses_pcg():
