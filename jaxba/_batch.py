@@ -1,0 +1,170 @@
+"""Batches of problems: padding problems of different sizes to one shape, and stacking them.
+
+`jax.vmap` needs every problem of a batch to have the same array shapes and the same static
+sizes. `pad` grows a problem to given sizes without changing its solution: padded observations
+repeat the last observation with weight zero (no cost, no Jacobian), padded cameras, points and
+group rows are fixed copies of the last row (the identity in the linear system), and padded
+camera pairs point at a padded observation (a zero block). `stack` pads a list of problems to
+their common sizes and stacks them along a new leading axis, ready for `jax.vmap`.
+"""
+
+from typing import Optional, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._problem import BAParams, CameraPairs, Fix, Problem
+
+
+def _pad_rows(x, n):
+    """Pad the leading axis of ``x`` to ``n`` rows with copies of the last row."""
+    extra = n - x.shape[0]
+    if extra < 0:
+        raise ValueError(f"cannot pad {x.shape[0]} rows down to {n}.")
+    if extra == 0:
+        return x
+    return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
+
+
+def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int) -> Fix:
+    """The `Fix` of a padded group: the old one, plus every row from ``old_rows`` on."""
+    start = jnp.asarray(old_rows, jnp.int32)
+    if fix is None:
+        return Fix(rows=jnp.zeros((0,), jnp.int32), fixed_from=start)
+    if fix.mask is not None:
+        pad = jnp.ones((new_rows - fix.mask.shape[0], fix.mask.shape[1]), bool)
+        return Fix(mask=jnp.concatenate([fix.mask.astype(bool), pad]))
+    if fix.fixed_from is not None:
+        start = fix.fixed_from
+    return Fix(rows=fix.rows, coordinates=fix.coordinates, fixed_from=start)
+
+
+def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observation: int) -> CameraPairs:
+    extra_pairs = num_pairs - pairs.observation_a.shape[0]
+    extra_blocks = num_blocks - pairs.num_blocks
+    if extra_pairs < 0 or extra_blocks < 0:
+        raise ValueError(
+            f"cannot pad {pairs.observation_a.shape[0]} camera pairs in {pairs.num_blocks} blocks "
+            f"down to {num_pairs} pairs in {num_blocks} blocks."
+        )
+    dummy = jnp.full((extra_pairs,), dummy_observation, jnp.int32)
+    # Padded pairs go to the last block, so the block indices stay sorted.
+    last_block = jnp.full((extra_pairs,), num_blocks - 1, jnp.int32)
+    zeros = jnp.zeros((extra_blocks,), jnp.int32)
+    return CameraPairs(
+        observation_a=jnp.concatenate([pairs.observation_a, dummy]),
+        observation_b=jnp.concatenate([pairs.observation_b, dummy]),
+        block_index=jnp.concatenate([pairs.block_index, last_block]),
+        block_row=jnp.concatenate([pairs.block_row, zeros]),
+        block_col=jnp.concatenate([pairs.block_col, zeros]),
+        num_blocks=num_blocks,
+    )
+
+
+def pad(problem: Problem, params: BAParams, *, num_observations: int, num_cameras: Optional[int] = None,
+        num_points: Optional[int] = None, group_rows: Optional[dict] = None,
+        num_pairs: Optional[int] = None, num_pair_blocks: Optional[int] = None):
+    """Grow `problem` and `params` to the given sizes without changing the solution.
+
+    Returns ``(problem, params)``. Padding adds weights (ones) to a problem without them; the
+    padded observations have weight zero, so they need a loss that is zero at weight zero (all
+    of jaxba's are). The first ``num_cameras``/``num_points`` rows of the solution are those of
+    the unpadded problem (see `unpad`).
+    """
+    n_obs = problem.num_observations
+    num_cameras = problem.num_cameras if num_cameras is None else num_cameras
+    num_points = problem.num_points if num_points is None else num_points
+    group_rows = dict(problem.group_rows) | (group_rows or {})
+    extra = num_observations - n_obs
+    if extra < 0:
+        raise ValueError(f"cannot pad {n_obs} observations down to {num_observations}.")
+    pairs = problem.camera_pairs
+    if pairs is not None:
+        num_pairs = pairs.observation_a.shape[0] if num_pairs is None else num_pairs
+        num_pair_blocks = pairs.num_blocks if num_pair_blocks is None else num_pair_blocks
+        if num_pairs > pairs.observation_a.shape[0] and extra == 0:
+            raise ValueError("padding camera pairs needs at least one padded observation to point at.")
+        pairs = _pad_pairs(pairs, num_pairs, num_pair_blocks, num_observations - 1)
+    weights = jnp.ones((n_obs,), params.points.dtype) if problem.weights is None else problem.weights
+    weights = jnp.concatenate([weights, jnp.zeros((extra,), weights.dtype)])
+    order = jnp.concatenate([problem.observation_order, jnp.arange(n_obs, num_observations, dtype=jnp.int32)])
+    sizes = {"cameras": (problem.num_cameras, num_cameras), "points": (problem.num_points, num_points)}
+    sizes |= {name: (rows, group_rows[name]) for name, rows in problem.group_rows}
+    fixed = {name: _fix_from(problem.fixed.get(name), old, new) for name, (old, new) in sizes.items()}
+    padded = Problem(
+        residual=problem.residual,
+        camera_index=_pad_rows(problem.camera_index, num_observations),
+        point_index=_pad_rows(problem.point_index, num_observations),
+        observations=jax.tree_util.tree_map(lambda x: _pad_rows(x, num_observations), problem.observations),
+        observation_order=order,
+        camera_manifold=problem.camera_manifold,
+        camera_pairs=pairs,
+        loss=problem.loss,
+        weights=weights,
+        group_index={name: _pad_rows(index, num_observations) for name, index in problem.group_index.items()},
+        group_manifolds=problem.group_manifolds,
+        fixed=fixed,
+        num_cameras=num_cameras,
+        num_points=num_points,
+        group_rows=tuple((name, group_rows[name]) for name, _ in problem.group_rows),
+    )
+    padded_params = BAParams(
+        cameras=_pad_rows(params.cameras, num_cameras),
+        points=_pad_rows(params.points, num_points),
+        groups={name: _pad_rows(x, group_rows[name]) for name, x in params.groups.items()},
+    )
+    return padded, padded_params
+
+
+def unpad(params: BAParams, like: BAParams) -> BAParams:
+    """The rows of padded `params` that belong to the problem `like` was the parameters of."""
+    return BAParams(
+        cameras=params.cameras[: like.cameras.shape[0]],
+        points=params.points[: like.points.shape[0]],
+        groups={name: params.groups[name][: x.shape[0]] for name, x in like.groups.items()},
+    )
+
+
+def stack(problems: Sequence[Problem], params: Sequence[BAParams]):
+    """Pad every problem to the largest sizes among them and stack along a new leading axis.
+
+    Returns ``(problems, params)`` for ``jax.vmap`` (or `eqx.filter_vmap`) of `jaxba.solve`:
+    one compiled solve for the whole batch. The problems must share their residual, loss type,
+    manifolds and parameter groups.
+    """
+    if len(problems) != len(params) or not problems:
+        raise ValueError(f"need as many params as problems (at least one), got {len(problems)} and {len(params)}.")
+    sizes = dict(
+        num_observations=max(p.num_observations for p in problems),
+        num_cameras=max(p.num_cameras for p in problems),
+        num_points=max(p.num_points for p in problems),
+    )
+    names = {p.group_names for p in problems}
+    if len(names) != 1:
+        raise ValueError(f"the problems of a batch must have the same parameter groups, got {sorted(names)}.")
+    sizes["group_rows"] = {name: max(dict(p.group_rows)[name] for p in problems) for name in problems[0].group_names}
+    with_pairs = {p.camera_pairs is not None for p in problems}
+    if len(with_pairs) != 1:
+        raise ValueError("either every problem of a batch has camera-pair lists or none has.")
+    if with_pairs.pop():
+        n_pairs = [p.camera_pairs.observation_a.shape[0] for p in problems]
+        sizes["num_pairs"] = max(n_pairs)
+        sizes["num_pair_blocks"] = max(p.camera_pairs.num_blocks for p in problems) + 1
+        # A padded pair must point at a padded observation, so pad every problem by one.
+        sizes["num_observations"] += 1
+    padded = [pad(p, x, **sizes) for p, x in zip(problems, params)]
+    arrays = [eqx.partition(item, eqx.is_array) for item in padded]
+    statics = {_static_key(s) for _, s in arrays}
+    if len(statics) != 1:
+        raise ValueError("the problems of a batch differ in more than their sizes (residual, loss or "
+                         "manifold types, or static settings); they cannot share one compiled solve.")
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[a for a, _ in arrays])
+    problem, x = eqx.combine(stacked, arrays[0][1])
+    return problem, x
+
+
+def _static_key(static):
+    leaves, treedef = jax.tree_util.tree_flatten(static)
+    return treedef, tuple(repr(leaf) for leaf in leaves)
