@@ -26,6 +26,7 @@ from ._geometry import (
     so3_retract as so3_retract,
 )
 from ._implicit import ImplicitAdjoint as ImplicitAdjoint, UnrolledAdjoint as UnrolledAdjoint
+from ._layer import BundleAdjustment as BundleAdjustment
 from ._jacobian import (
     Linearization as Linearization,
     jacobian_bcoo as jacobian_bcoo,
