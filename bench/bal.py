@@ -54,9 +54,9 @@ def stem(path):
     return name
 
 
-def run_jaxba(path, linear_solver, repeats, eta):
+def run_jaxba(path, linear_solver, repeats, eta, pose="angle_axis"):
     pairs = {"auto": "auto", "dense": True, "pcg": False}[linear_solver]
-    problem, params = bal.load(path, camera_pairs=pairs)
+    problem, params = bal.load(path, pose=pose, camera_pairs=pairs)
     ls = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": jaxba.SchurPCG(eta=eta)}[linear_solver]
     if ls is None and problem.camera_pairs is None:
         ls = jaxba.SchurPCG(eta=eta)
@@ -119,7 +119,10 @@ def main():
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--json", help="also write the rows as JSON to this file")
     parser.add_argument("--only", help="run only problems whose name contains this")
+    parser.add_argument("--pose", default="angle_axis", choices=["angle_axis", "se3", "both"],
+                        help="camera pose parameterisation; 'both' runs each and compares final costs")
     args = parser.parse_args()
+    poses = ["angle_axis", "se3"] if args.pose == "both" else [args.pose]
     try:
         import pycolmap  # noqa: F401
         print("note: pycolmap is installed but its Ceres peer is not wired up yet (issue 4)", file=sys.stderr)
@@ -127,7 +130,8 @@ def main():
         print("note: pycolmap not installed: no same-run Ceres peer; Ceres figures are REFERENCE.md's", file=sys.stderr)
 
     rows = []
-    print(f"jax {jax.__version__}, {jax.devices()[0].platform}, float64, linear solver {args.linear_solver}")
+    print(f"jax {jax.__version__}, {jax.devices()[0].platform}, float64, linear solver {args.linear_solver}, "
+          f"pose {args.pose}")
     print()
     header = ("| problem | cams | points | obs | solver | initial cost | final cost | ceres best (ref) | "
               "final/ceres | iters | PCG iters | termination | compile s | warm s | ceres s (ref) |")
@@ -139,19 +143,30 @@ def main():
         name = stem(path)
         if args.only and args.only not in name:
             continue
-        row = run_jaxba(path, args.linear_solver, args.repeats, args.eta)
-        ref_cost, ref_s = CERES_REFERENCE.get(name, (float("nan"), float("nan")))
-        row.update(problem=name, ceres_reference_cost=ref_cost, ceres_reference_s=ref_s)
-        line = (f"| {name} | {row['cameras']} | {row['points']} | {row['observations']} | {row['solver']} | "
-                f"{row['initial_cost']:.6g} | {row['final_cost']:.8g} | {ref_cost:.8g} | "
-                f"{row['final_cost'] / ref_cost:.5f} | {row['iterations']} | {row['linear_iterations']} | "
-                f"{row['termination']} | {row['compile_s']:.2f} | {row['warm_s']:.3f} | {ref_s:.2f} |")
-        if "scipy" in args.peers:
-            peer = run_scipy(path)
-            row["scipy"] = peer
-            line += f" {peer['final_cost']:.8g} | {peer['seconds']:.2f} | {peer['seconds'] / row['warm_s']:.1f} |"
-        print(line, flush=True)
-        rows.append(row)
+        for pose in poses:
+            row = run_jaxba(path, args.linear_solver, args.repeats, args.eta, pose)
+            row["pose"] = pose
+            if pose == "se3":
+                name = stem(path) + " (se3)"
+            ref_cost, ref_s = CERES_REFERENCE.get(stem(path), (float("nan"), float("nan")))
+            row.update(problem=name, ceres_reference_cost=ref_cost, ceres_reference_s=ref_s)
+            line = (f"| {name} | {row['cameras']} | {row['points']} | {row['observations']} | {row['solver']} | "
+                    f"{row['initial_cost']:.6g} | {row['final_cost']:.8g} | {ref_cost:.8g} | "
+                    f"{row['final_cost'] / ref_cost:.5f} | {row['iterations']} | {row['linear_iterations']} | "
+                    f"{row['termination']} | {row['compile_s']:.2f} | {row['warm_s']:.3f} | {ref_s:.2f} |")
+            if "scipy" in args.peers:
+                peer = run_scipy(path)
+                row["scipy"] = peer
+                line += f" {peer['final_cost']:.8g} | {peer['seconds']:.2f} | {peer['seconds'] / row['warm_s']:.1f} |"
+            print(line, flush=True)
+            rows.append(row)
+    if args.pose == "both":
+        print()
+        print("| problem | final cost angle-axis | final cost SE(3) | relative difference |")
+        print("|---|---|---|---|")
+        for aa, se3 in zip(rows[::2], rows[1::2]):
+            diff = abs(se3["final_cost"] - aa["final_cost"]) / aa["final_cost"]
+            print(f"| {aa['problem']} | {aa['final_cost']:.8g} | {se3['final_cost']:.8g} | {diff:.2e} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))
 

@@ -7,6 +7,7 @@ from ._camera import (
     PinholeReprojection as PinholeReprojection,
     SnavelyReprojection as SnavelyReprojection,
     SnavelySE3Reprojection as SnavelySE3Reprojection,
+    snavely_distort_project as snavely_distort_project,
     snavely_project as snavely_project,
 )
 from ._geometry import (
