@@ -1,6 +1,7 @@
 """jaxba: differentiable, jit-compiled bundle adjustment in JAX."""
 
 from . import bal as bal
+from . import colmap as colmap
 from ._batch import pad as pad, stack as stack, unpad as unpad
 from ._camera import (
     PinholeIntrinsicsReprojection as PinholeIntrinsicsReprojection,
