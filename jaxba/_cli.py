@@ -52,8 +52,9 @@ class _Monitor:
 def _parser():
     parser = argparse.ArgumentParser(prog="jaxba", description="Bundle adjustment in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("solve", help="refine a BAL problem by Levenberg-Marquardt")
-    p.add_argument("file", help="a BAL file (plain, .bz2 or .gz)")
+    p = sub.add_parser("solve", help="refine a BAL problem or a COLMAP model by Levenberg-Marquardt")
+    p.add_argument("file", help="a BAL file (plain, .bz2 or .gz), or a COLMAP model directory "
+                                "(cameras/images/points3D, .bin or .txt)")
     p.add_argument("--linear-solver", choices=["auto", "pcg", "dense"], default="auto",
                    help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, or "
                         "chosen by size (default)")
@@ -64,7 +65,11 @@ def _parser():
     p.add_argument("--json", action="store_true",
                    help="print one JSON summary on standard output (progress goes to stderr)")
     p.add_argument("--output", metavar="DIR",
-                   help="write the refined problem (BAL) and its points (PLY) into DIR")
+                   help="write the refined problem (BAL file, or COLMAP model in the input's "
+                        "format), its points (PLY, with colours from COLMAP) and its camera "
+                        "centres (PLY) into DIR; nothing is overwritten")
+    p.add_argument("--fix-intrinsics", action="store_true",
+                   help="COLMAP: hold the intrinsics fixed (they are refined by default)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
     return parser
 
@@ -84,18 +89,64 @@ def _output_paths(args):
     out_dir = Path(args.output)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--output {out_dir}: exists and is not a directory.")
-    stem = Path(args.file).name
+    source = Path(args.file).resolve()
+    stem = source.name
     for suffix in (".bz2", ".gz", ".txt"):
         stem = stem.removesuffix(suffix)
-    bal_path = out_dir / f"{stem}-refined.txt"
+    refined = out_dir / (f"{stem}-refined" if source.is_dir() else f"{stem}-refined.txt")
     ply_path = out_dir / f"{stem}-points.ply"
-    source = Path(args.file).resolve()
-    for path in (bal_path, ply_path):
+    cameras_path = out_dir / f"{stem}-cameras.ply"
+    for path in (refined, ply_path, cameras_path):
         if path.resolve() == source:
-            raise ValueError(f"--output would overwrite the input file {source}.")
+            raise ValueError(f"--output would overwrite the input {source}.")
         if path.exists():
             raise FileExistsError(f"{path}: already exists; choose another --output directory.")
-    return out_dir, bal_path, ply_path
+    return out_dir, refined, ply_path, cameras_path
+
+
+def _load(args):
+    """``(problem, params, counts, write)`` for a BAL file or a COLMAP model directory;
+    ``write(outputs, params)`` writes the refined result and returns what it wrote."""
+    import numpy as np
+
+    from jaxba import bal, colmap, ply
+
+    pairs = {"auto": "auto", "dense": True, "pcg": False}[args.linear_solver]
+    path = Path(args.file)
+    if path.is_dir():
+        rec = colmap.read(path)
+        binary = (path / "images.bin").exists()
+        problem, params, index = colmap.to_problem(
+            rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs)
+        counts = dict(cameras=len(rec.images), points=len(rec.points3D), observations=rec.num_observations)
+
+        def write(outputs, solution_params):
+            out_dir, model_dir, ply_path, cameras_path = outputs
+            result = colmap.from_params(rec, index, solution_params)
+            (colmap.write_binary if binary else colmap.write_text)(model_dir, result)
+            colours = np.stack([rec.points3D[int(i)].rgb for i in index.point_ids])
+            ply.write_points(ply_path, np.asarray(solution_params.points), colours)
+            ply.write_cameras(cameras_path, colmap.camera_centers(result))
+            return {"output_model": str(model_dir), "output_ply": str(ply_path),
+                    "output_cameras_ply": str(cameras_path)}
+
+        return problem, params, counts, write
+
+    if args.fix_intrinsics:
+        raise ValueError("--fix-intrinsics applies to COLMAP models; BAL cameras hold f, k1, k2 in the camera rows.")
+    data = bal.read(path)
+    problem, params = bal.to_problem(data, camera_pairs=pairs)
+    counts = dict(cameras=data.num_cameras, points=data.num_points, observations=data.num_observations)
+
+    def write(outputs, solution_params):
+        out_dir, bal_path, ply_path, cameras_path = outputs
+        bal.save(bal_path, problem, solution_params)
+        ply.write_points(ply_path, np.asarray(solution_params.points))
+        ply.write_cameras(cameras_path, bal.camera_centers(np.asarray(solution_params.cameras)))
+        return {"output_bal": str(bal_path), "output_ply": str(ply_path),
+                "output_cameras_ply": str(cameras_path)}
+
+    return problem, params, counts, write
 
 
 def _solve(args) -> int:
@@ -105,7 +156,6 @@ def _solve(args) -> int:
     import numpy as np
 
     import jaxba
-    from jaxba import bal, ply
 
     if args.max_iterations < 0:
         raise ValueError(f"--max-iterations must be >= 0, got {args.max_iterations}.")
@@ -113,9 +163,7 @@ def _solve(args) -> int:
     log = sys.stderr if args.json else sys.stdout
 
     t0 = time.perf_counter()
-    data = bal.read(args.file)
-    pairs = {"auto": "auto", "dense": True, "pcg": False}[args.linear_solver]
-    problem, params = bal.to_problem(data, camera_pairs=pairs)
+    problem, params, counts, write = _load(args)
     load_seconds = time.perf_counter() - t0
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
                      "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
@@ -128,8 +176,8 @@ def _solve(args) -> int:
                                       callback=monitor)
     chosen = type(linear_solver if linear_solver is not None else jaxba.DenseSchur()).__name__
     dtype = "float32" if args.float32 else "float64"
-    print(f"jaxba {jaxba.__version__}: {args.file}: {data.num_cameras} cameras, {data.num_points} "
-          f"points, {data.num_observations} observations; {chosen}, {dtype}. "
+    print(f"jaxba {jaxba.__version__}: {args.file}: {counts['cameras']} cameras, {counts['points']} "
+          f"points, {counts['observations']} observations; {chosen}, {dtype}. "
           f"Costs are 0.5*sum(residual^2), as Ceres reports them.", file=log, flush=True)
 
     t0 = time.perf_counter()
@@ -149,10 +197,8 @@ def _solve(args) -> int:
     linear_iterations = int(np.asarray(sol.history.linear_iterations[1 : iterations + 1]).sum())
     summary = {
         "file": str(args.file),
-        "cameras": data.num_cameras,
-        "points": data.num_points,
-        "observations": data.num_observations,
-        "parameters": int(params.cameras.size + params.points.size),
+        **counts,
+        "parameters": int(sum(x.size for x in jax.tree_util.tree_leaves(params))),
         "residuals": int(problem.observations.size),
         "linear_solver": chosen,
         "dtype": dtype,
@@ -173,12 +219,8 @@ def _solve(args) -> int:
         "cost_convention": "0.5*sum(residual^2)",
     }
     if outputs is not None:
-        out_dir, bal_path, ply_path = outputs
-        out_dir.mkdir(parents=True, exist_ok=True)
-        bal.save(bal_path, problem, sol.params)
-        ply.write_points(ply_path, np.asarray(sol.params.points))
-        summary["output_bal"] = str(bal_path)
-        summary["output_ply"] = str(ply_path)
+        outputs[0].mkdir(parents=True, exist_ok=True)
+        summary.update(write(outputs, sol.params))
 
     if args.json:
         print(json.dumps(summary))
@@ -223,6 +265,6 @@ def _print_summary(s):
     ]
     for name, value in rows:
         print(f"{name:<30}{value}" if name or value else "")
-    for key in ("output_bal", "output_ply"):
+    for key in ("output_bal", "output_model", "output_ply", "output_cameras_ply"):
         if key in s:
             print(f"{'Wrote':<30}{s[key]}")

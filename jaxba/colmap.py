@@ -995,6 +995,15 @@ def _quaternion_rotate(q, p):
     return p + w * uv + np.cross(v, uv)
 
 
+def camera_centers(rec: Reconstruction) -> np.ndarray:
+    """Camera centres ``c = -Rᵀ t`` in world coordinates, one per image in id order."""
+    ids = sorted(rec.images)
+    q = np.stack([rec.images[i].qvec for i in ids])
+    t = np.stack([rec.images[i].tvec for i in ids])
+    conjugate = q * np.array([1.0, -1.0, -1.0, -1.0])
+    return _quaternion_rotate(conjugate, -t)
+
+
 def _observations(rec: Reconstruction, point_ids):
     """Per track element of the points `point_ids` (in that order, track order within):
     image id, keypoint index and the row of `point_ids`."""

@@ -42,6 +42,16 @@ def write_points(path, points, colors: Optional[np.ndarray] = None, overwrite: b
     return path
 
 
+def write_cameras(path, centers, color=(255, 64, 0), overwrite: bool = False) -> Path:
+    """Write camera centres ``(n, 3)`` as a PLY point cloud of one colour (orange by default),
+    to view next to the points."""
+    centers = np.asarray(centers, dtype=np.float64)
+    if centers.ndim != 2 or centers.shape[1] != 3:
+        raise ValueError(f"camera centres must have shape (n, 3), got {centers.shape}.")
+    colors = np.broadcast_to(np.asarray(color), centers.shape)
+    return write_points(path, centers, colors, overwrite=overwrite)
+
+
 def read_points(path) -> np.ndarray:
     """Read the vertex positions of an ASCII PLY file written by `write_points`."""
     path = Path(path)

@@ -86,3 +86,40 @@ def test_cli_on_the_shipped_problem(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["final_cost"] <= 13357.0
     assert summary["observations"] == 31843
+
+
+COLMAP_MOUSE = ROOT.parent / "shared" / "data" / "colmap" / "mouse-myhan1023"
+
+
+def test_cli_solves_a_colmap_model_and_writes_model_points_and_cameras(tmp_path, capsys):
+    if not COLMAP_MOUSE.is_dir():
+        pytest.skip(f"{COLMAP_MOUSE} is absent (the shared COLMAP data is not part of a clone)")
+    from jaxba import colmap
+
+    out_dir = tmp_path / "out"
+    assert main(["solve", str(COLMAP_MOUSE), "--max-iterations", "2", "--json", "--output", str(out_dir)]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["observations"] == 25656 and summary["final_cost"] < summary["initial_cost"]
+    refined = colmap.read(summary["output_model"])
+    original = colmap.read(COLMAP_MOUSE)
+    assert refined.num_observations == original.num_observations
+    header = open(summary["output_ply"]).read(400)
+    assert "element vertex 4443" in header and "property uchar red" in header
+    centres = ply.read_points(summary["output_cameras_ply"])
+    np.testing.assert_allclose(centres, colmap.camera_centers(refined), atol=1e-9)
+    # A second run into the same directory refuses rather than overwrite.
+    assert main(["solve", str(COLMAP_MOUSE), "--max-iterations", "1", "--output", str(out_dir)]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_ply_cameras_and_coloured_points_round_trip(tmp_path):
+    points = np.random.default_rng(0).normal(size=(5, 3))
+    colours = np.arange(15).reshape(5, 3)
+    ply.write_points(tmp_path / "p.ply", points, colours)
+    np.testing.assert_allclose(ply.read_points(tmp_path / "p.ply"), points, rtol=1e-9)
+    ply.write_cameras(tmp_path / "c.ply", points[:2])
+    assert "255 64 0" in (tmp_path / "c.ply").read_text()
+    with pytest.raises(ValueError, match="shape"):
+        ply.write_cameras(tmp_path / "d.ply", points[:, :2])
+    with pytest.raises(FileExistsError):
+        ply.write_cameras(tmp_path / "c.ply", points[:2])
