@@ -96,66 +96,8 @@ def similarity_align(source, target):
     return scale * s @ R.T + mu_t
 
 
-def synthetic_pinhole(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fraction=0.8,
-                      pixel_noise=0.0, outlier_fraction=0.0):
-    """Pinhole cameras (+z forward) around points near the origin, intrinsics shared by
-    physical camera (camera i uses row ``i % n_intrinsics``).
-
-    Returns a dict with ``camera_index``, ``point_index``, ``observations``, ``cameras``
-    (aa, t), ``points``, ``intrinsics``, ``camera_intrinsics`` (the per-camera row) and
-    ``outlier`` (per-observation flags).
-    """
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(-1.0, 1.0, (n_pt, 3))
-    cameras = np.zeros((n_cam, 6))
-    for i in range(n_cam):
-        angle = 2 * np.pi * i / n_cam * 0.25 - 0.4
-        center = np.array([6.0 * np.sin(angle), rng.normal(0, 0.3), -6.0 * np.cos(angle)])
-        # Look at the origin: the camera z axis points from the centre to the origin.
-        z = -center / np.linalg.norm(center)
-        x = np.cross([0.0, 1.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        R = np.stack([x, y, z])  # rows: camera axes in world coordinates
-        aa = _matrix_to_angle_axis(R)
-        cameras[i, :3] = aa
-        cameras[i, 3:6] = -R @ center
-    dim = 6 if radial else 4
-    intrinsics = np.zeros((n_intrinsics, dim))
-    for j in range(n_intrinsics):
-        f = 500.0 + 40.0 * j
-        intrinsics[j, :4] = [f, f * 1.02, 320.0 + 5 * j, 240.0 - 3 * j]
-        if radial:
-            intrinsics[j, 4:] = [-0.05 + 0.01 * j, 0.01]
-    camera_intrinsics = np.arange(n_cam) % n_intrinsics
-    cam_idx, pt_idx = [], []
-    for p in range(n_pt):
-        seen = rng.random(n_cam) < obs_fraction
-        if seen.sum() < 2:
-            seen[rng.choice(n_cam, 2, replace=False)] = True
-        for i in np.flatnonzero(seen):
-            cam_idx.append(i)
-            pt_idx.append(p)
-    cam_idx, pt_idx = np.array(cam_idx), np.array(pt_idx)
-    residual = jaxba.PinholeIntrinsicsReprojection(radial=radial)
-    zeros = jnp.zeros((len(cam_idx), 2))
-    obs = np.asarray(jax.vmap(lambda c, p, o, k: residual(c, p, o, intrinsics=k))(
-        jnp.asarray(cameras[cam_idx]), jnp.asarray(points[pt_idx]), zeros,
-        jnp.asarray(intrinsics[camera_intrinsics[cam_idx]])))
-    obs = obs + pixel_noise * rng.standard_normal(obs.shape)
-    outlier = rng.random(len(cam_idx)) < outlier_fraction
-    obs[outlier] += rng.uniform(-80, 80, (int(outlier.sum()), 2))
-    return dict(camera_index=cam_idx, point_index=pt_idx, observations=obs, cameras=cameras,
-                points=points, intrinsics=intrinsics, camera_intrinsics=camera_intrinsics,
-                outlier=outlier)
-
-
-def _matrix_to_angle_axis(R):
-    angle = np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
-    if angle < 1e-12:
-        return np.zeros(3)
-    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(angle))
-    return angle * axis
+def synthetic_pinhole(*args, **kwargs):
+    return jaxba.synthetic.pinhole_scene(*args, **kwargs)
 
 
 def pinhole_problem(scene, fixed=None, camera_pairs=True, **kwargs):
