@@ -77,6 +77,7 @@ def test_implicit_gradient_matches_central_differences(robust_setup):
         v = {k: (d if k == name else jnp.zeros_like(d)) for k, d in v.items()}
         fd = _central_difference(f, theta, v, steps[name])
         errors[name] = abs(float(_along(grad, v) - fd)) / abs(float(fd))
+    print("relative errors against central differences:", {k: f"{e:.1e}" for k, e in errors.items()})
     assert max(errors.values()) <= 1e-5, f"relative errors against central differences: {errors}"
 
 
@@ -111,6 +112,7 @@ def test_gradient_through_fixed_shared_intrinsics():
     v = jnp.zeros_like(k).at[:, 0].set(1.0).at[:, 1].set(0.5)  # the focal lengths
     fd = _central_difference(jax.jit(outer), k, v, 1e-2)
     error = abs(float(jnp.sum(grad * v) - fd)) / abs(float(fd))
+    print(f"fixed intrinsics: relative error {error:.2e} against central differences")
     assert error <= 1e-5, f"relative error {error:.2e} (gradient {float(jnp.sum(grad * v))}, fd {float(fd)})"
 
 
