@@ -95,3 +95,51 @@ def perturb(params, seed=1, sigma_pose=(0.01,) * 3 + (0.05,) * 3, sigma_point=0.
         params.points + sigma_point * rng.standard_normal(params.points.shape),
         groups,
     )
+
+
+def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, pixel_noise=0.5,
+              point_sigma=0.03, rotation_sigma=1e-2, translation_sigma=0.1, chunk=1_000_000):
+    """A BAL-like problem (Snavely cameras) with known truth, generated in vectorised numpy.
+
+    Cameras stand on a ring around the scene looking at its centre; every point is seen by
+    ``min_views..max_views`` consecutive cameras of the ring (as in a video sequence); pixels
+    get Gaussian noise of `pixel_noise`, and the initial values are the truth perturbed by
+    `point_sigma` (relative to the scene radius), `rotation_sigma` (radians) and
+    `translation_sigma`. Returns a `jaxba.bal.BALData` of the *initial* values and the true
+    ``(cameras, points)`` as numpy arrays.
+    """
+    from .bal import BALData
+    from ._camera import snavely_project
+
+    rng = np.random.default_rng(seed)
+    angle = 2 * np.pi * np.arange(n_cameras) / n_cameras
+    centers = np.stack([10 * np.cos(angle), rng.normal(0, 0.5, n_cameras), 10 * np.sin(angle)], axis=1)
+    # Snavely cameras look down -z: the camera z axis points from the scene centre to the camera.
+    z = centers / np.linalg.norm(centers, axis=1, keepdims=True)
+    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z], axis=1)  # rows are the camera axes in world coordinates
+    angle_axis = np.stack([_matrix_to_angle_axis(r) for r in R])
+    t = -np.einsum("nij,nj->ni", R, centers)
+    cameras = np.concatenate(
+        [angle_axis, t, rng.uniform(500, 1000, (n_cameras, 1)),
+         rng.normal(0, 1e-2, (n_cameras, 1)), rng.normal(0, 1e-3, (n_cameras, 1))], axis=1)
+    points = rng.uniform(-3, 3, (n_points, 3))
+    views = rng.integers(min_views, max_views + 1, n_points)
+    anchor = rng.integers(0, n_cameras, n_points)
+    point_index = np.repeat(np.arange(n_points), views)
+    offset = np.arange(point_index.size) - np.repeat(np.cumsum(views) - views, views)
+    camera_index = (np.repeat(anchor - views // 2, views) + offset) % n_cameras
+    project = jax.jit(jax.vmap(snavely_project))
+    observations = np.concatenate([
+        np.asarray(project(jnp.asarray(cameras[camera_index[s:s + chunk]]), jnp.asarray(points[point_index[s:s + chunk]])))
+        for s in range(0, point_index.size, chunk)
+    ])
+    observations += pixel_noise * rng.standard_normal(observations.shape)
+    start_cameras = cameras.copy()
+    start_cameras[:, :3] += rotation_sigma * rng.standard_normal((n_cameras, 3))
+    start_cameras[:, 3:6] += translation_sigma * rng.standard_normal((n_cameras, 3))
+    start_points = points + point_sigma * 3 * rng.standard_normal(points.shape)
+    data = BALData(camera_index, point_index, observations, start_cameras, start_points)
+    return data, (cameras, points)

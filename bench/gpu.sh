@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# One prepared GPU run (installs nothing): the shared BAL problems, then synthetic problems of
+# about 1M and 5M observations in float64 and float32, one table each. Needs the venv of the
+# README (.venv with jax[cuda] on the GPU machine, or whatever jax the environment has) and
+# finishes in a few minutes on one H100. Usage: bash bench/gpu.sh [PYTHON]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY="${1:-.venv/bin/python}"
+"$PY" -c "import jax; print('devices:', jax.devices())"
+echo "## shared BAL problems (float64)"
+"$PY" bench/bal.py --repeats 1
+echo
+echo "## synthetic, float64"
+"$PY" bench/scaling.py --no-ceres --observations 1e6 5e6 --max-iterations 20
+echo
+echo "## synthetic, float32"
+"$PY" bench/scaling.py --no-ceres --float32 --observations 1e6 5e6 --max-iterations 20
