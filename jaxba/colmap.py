@@ -616,13 +616,19 @@ def _read_points_text(path: Path, locate: _Locator) -> dict:
 
 def read_text(path) -> Reconstruction:
     """Read ``cameras.txt``, ``images.txt`` and ``points3D.txt`` from a directory."""
-    paths = _files(Path(path), ".txt")
+    return _read(path, ".txt", (_read_cameras_text, _read_images_text, _read_points_text))
+
+
+def _read(path, suffix, readers) -> Reconstruction:
+    """Read the three files with `readers` (cameras, images, points3D), then check the model."""
+    paths = _files(Path(path), suffix)
     _check_exists(paths)
-    locate = _Locator(paths, binary=False)
+    locate = _Locator(paths, binary=suffix == ".bin")
+    read_cameras, read_images, read_points = readers
     rec = Reconstruction(
-        _read_cameras_text(paths["cameras"], locate),
-        _read_images_text(paths["images"], locate),
-        _read_points_text(paths["points3D"], locate),
+        read_cameras(paths["cameras"], locate),
+        read_images(paths["images"], locate),
+        read_points(paths["points3D"], locate),
     )
     _check_records(rec, locate)
     _check_links(rec, locate)
@@ -784,17 +790,7 @@ def _read_points_binary(path: Path, locate: _Locator) -> dict:
 
 def read_binary(path) -> Reconstruction:
     """Read ``cameras.bin``, ``images.bin`` and ``points3D.bin`` from a directory."""
-    paths = _files(Path(path), ".bin")
-    _check_exists(paths)
-    locate = _Locator(paths, binary=True)
-    rec = Reconstruction(
-        _read_cameras_binary(paths["cameras"], locate),
-        _read_images_binary(paths["images"], locate),
-        _read_points_binary(paths["points3D"], locate),
-    )
-    _check_records(rec, locate)
-    _check_links(rec, locate)
-    return rec
+    return _read(path, ".bin", (_read_cameras_binary, _read_images_binary, _read_points_binary))
 
 
 # ---------------------------------------------------------------------------------------

@@ -40,15 +40,7 @@ def pinhole_scene(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fr
         if radial:
             intrinsics[j, 4:] = [-0.05 + 0.01 * j, 0.01]
     camera_intrinsics = np.arange(n_cam) % n_intrinsics
-    cam_idx, pt_idx = [], []
-    for p in range(n_pt):
-        seen = rng.random(n_cam) < obs_fraction
-        if seen.sum() < 2:
-            seen[rng.choice(n_cam, 2, replace=False)] = True
-        for i in np.flatnonzero(seen):
-            cam_idx.append(i)
-            pt_idx.append(p)
-    cam_idx, pt_idx = np.array(cam_idx), np.array(pt_idx)
+    cam_idx, pt_idx = random_views(rng, n_cam, n_pt, obs_fraction)
     residual = PinholeIntrinsicsReprojection(radial=radial)
     zeros = jnp.zeros((len(cam_idx), 2))
     obs = np.asarray(jax.vmap(lambda c, p, o, k: residual(c, p, o, intrinsics=k))(
@@ -60,6 +52,20 @@ def pinhole_scene(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fr
     return dict(camera_index=cam_idx, point_index=pt_idx, observations=obs, cameras=cameras,
                 points=points, intrinsics=intrinsics, camera_intrinsics=camera_intrinsics,
                 outlier=outlier)
+
+
+def random_views(rng, n_cameras, n_points, fraction):
+    """Each camera sees each point with probability `fraction`, and every point is seen by at
+    least two cameras. Returns ``(camera_index, point_index)`` sorted by point."""
+    cam_idx, pt_idx = [], []
+    for p in range(n_points):
+        seen = rng.random(n_cameras) < fraction
+        if seen.sum() < 2:
+            seen[rng.choice(n_cameras, 2, replace=False)] = True
+        for i in np.flatnonzero(seen):
+            cam_idx.append(i)
+            pt_idx.append(p)
+    return np.array(cam_idx), np.array(pt_idx)
 
 
 def _matrix_to_angle_axis(R):

@@ -25,15 +25,7 @@ def synthetic_bal(seed=0, n_cam=5, n_pt=40, obs_fraction=1.0, pixel_noise=0.0):
         cameras[i, 6] = 400.0 + 20.0 * rng.standard_normal()
         cameras[i, 7] = 1e-2 * rng.standard_normal()
         cameras[i, 8] = 1e-3 * rng.standard_normal()
-    cam_idx, pt_idx = [], []
-    for j in range(n_pt):
-        seen = rng.random(n_cam) < obs_fraction
-        if seen.sum() < 2:
-            seen[rng.choice(n_cam, 2, replace=False)] = True
-        for i in np.flatnonzero(seen):
-            cam_idx.append(i)
-            pt_idx.append(j)
-    cam_idx, pt_idx = np.array(cam_idx), np.array(pt_idx)
+    cam_idx, pt_idx = jaxba.synthetic.random_views(rng, n_cam, n_pt, obs_fraction)
     obs = np.asarray(
         jax.vmap(jaxba.snavely_project)(jnp.asarray(cameras[cam_idx]), jnp.asarray(points[pt_idx]))
     )
