@@ -9,6 +9,11 @@ REFERENCE.md are printed alongside for the cost target (final ≤ 1.001 × best 
 measured on another run of a similar machine, so their time ratio is only a guide.
 """
 
+
+import os
+
+# One OpenBLAS thread: see jaxba/_cli.py (busy-waiting BLAS threads on shared cores).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import json
 import sys
@@ -123,11 +128,8 @@ def main():
                         help="camera pose parameterisation; 'both' runs each and compares final costs")
     args = parser.parse_args()
     poses = ["angle_axis", "se3"] if args.pose == "both" else [args.pose]
-    try:
-        import pycolmap  # noqa: F401
-        print("note: pycolmap is installed but its Ceres peer is not wired up yet (issue 4)", file=sys.stderr)
-    except ImportError:
-        print("note: pycolmap not installed: no same-run Ceres peer; Ceres figures are REFERENCE.md's", file=sys.stderr)
+    print("note: Ceres columns are REFERENCE.md's figures; bench/peers.py runs Ceres (C++ and pycolmap), "
+          "SciPy and GTSAM side by side in one run", file=sys.stderr)
 
     rows = []
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}, float64, linear solver {args.linear_solver}, "

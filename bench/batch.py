@@ -7,6 +7,11 @@ different sizes, padded to one shape by `jaxba.stack`). Both sides are compiled 
 timed warm; the ratio is what matters (the machine is shared).
 """
 
+
+import os
+
+# One OpenBLAS thread: see jaxba/_cli.py (busy-waiting BLAS threads on shared cores).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import sys
 import time

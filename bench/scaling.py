@@ -13,6 +13,11 @@ binary is missing. Times are warm for jaxba (compiled first, the compile time re
 and Ceres' own total time. Ratios in one run are what to compare.
 """
 
+
+import os
+
+# One OpenBLAS thread: see jaxba/_cli.py (busy-waiting BLAS threads on shared cores).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import json
 import os

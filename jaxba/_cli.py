@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -150,6 +151,11 @@ def _load(args):
 
 
 def _solve(args) -> int:
+    # jax's CPU LAPACK kernels (the Cholesky of DenseSchur) run on SciPy's OpenBLAS, whose
+    # threads busy-wait: on cores shared with other work a 441×441 Cholesky made the Ladybug
+    # shrink-1800 solve 18× slower (4.5 s vs 0.25 s, bench/bal.py). One thread costs nothing
+    # at these sizes. Set OPENBLAS_NUM_THREADS to override.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
