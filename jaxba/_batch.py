@@ -28,17 +28,12 @@ def _pad_rows(x, n):
     return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
 
 
-def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int) -> Fix:
-    """The `Fix` of a padded group: the old one, plus every row from ``old_rows`` on."""
-    start = jnp.asarray(old_rows, jnp.int32)
-    if fix is None:
-        return Fix(rows=jnp.zeros((0,), jnp.int32), fixed_from=start)
-    if fix.mask is not None:
-        pad = jnp.ones((new_rows - fix.mask.shape[0], fix.mask.shape[1]), bool)
-        return Fix(mask=jnp.concatenate([fix.mask.astype(bool), pad]))
-    if fix.fixed_from is not None:
-        start = fix.fixed_from
-    return Fix(rows=fix.rows, coordinates=fix.coordinates, fixed_from=start)
+def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int, dim: int) -> Fix:
+    """The `Fix` of a padded group as a boolean ``(new_rows, dim)`` mask: the old fixed
+    coordinates, plus every padded row. A mask has the same shape whatever is fixed, so padded
+    problems that fix different rows still stack."""
+    old = jnp.zeros((old_rows, dim), bool) if fix is None else fix.resolve(old_rows, dim, jnp.float32) > 0
+    return Fix(mask=jnp.concatenate([old, jnp.ones((new_rows - old_rows, dim), bool)]))
 
 
 def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observation: int) -> CameraPairs:
@@ -90,9 +85,12 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     weights = jnp.ones((n_obs,), params.points.dtype) if problem.weights is None else problem.weights
     weights = jnp.concatenate([weights, jnp.zeros((extra,), weights.dtype)])
     order = jnp.concatenate([problem.observation_order, jnp.arange(n_obs, num_observations, dtype=jnp.int32)])
+    dims = {"cameras": problem.camera_manifold.tangent_dim(params.cameras.shape[1]), "points": 3}
+    dims |= {name: problem.group_manifolds[name].tangent_dim(params.groups[name].shape[1])
+             for name, _ in problem.group_rows}
     sizes = {"cameras": (problem.num_cameras, num_cameras), "points": (problem.num_points, num_points)}
     sizes |= {name: (rows, group_rows[name]) for name, rows in problem.group_rows}
-    fixed = {name: _fix_from(problem.fixed.get(name), old, new) for name, (old, new) in sizes.items()}
+    fixed = {name: _fix_from(problem.fixed.get(name), old, new, dims[name]) for name, (old, new) in sizes.items()}
     padded = Problem(
         residual=problem.residual,
         camera_index=_pad_rows(problem.camera_index, num_observations),

@@ -180,7 +180,11 @@ def _solve(args) -> int:
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
                                       callback=monitor)
-    chosen = type(linear_solver if linear_solver is not None else jaxba.DenseSchur()).__name__
+    from jaxba._problem import camera_tangent_dim, group_layout
+    from jaxba._schur import choose_linear_solver
+
+    reduced = problem.num_cameras * camera_tangent_dim(problem, params) + group_layout(problem, params).size
+    chosen = type(choose_linear_solver(problem, reduced, linear_solver)).__name__
     dtype = "float32" if args.float32 else "float64"
     print(f"jaxba {jaxba.__version__}: {args.file}: {counts['cameras']} cameras, {counts['points']} "
           f"points, {counts['observations']} observations; {chosen}, {dtype}. "

@@ -63,6 +63,12 @@ class ImplicitAdjoint(eqx.Module):
       with the gauge fixed (fix a camera and a scale). ``None``: 1e-8 in float64, 1e-4 in float32.
     - `linear_solver`: as for the forward solve; ``None`` picks `DenseSchur` when the problem has
       pair lists and is small, else a tight `SchurPCG`.
+
+    The theorem holds at a minimum: differentiate a converged solve. Stopped short of one (few
+    iterations, an ill-posed problem), the exact Hessian can be indefinite; `DenseSchur`'s
+    Cholesky then fails and the derivative is NaN, and PCG's is meaningless. Use
+    ``hessian="gauss_newton"`` (always positive semi-definite) or `UnrolledAdjoint` for the
+    derivative of a deliberately truncated solve.
     """
 
     hessian: str = eqx.field(static=True, default="exact")

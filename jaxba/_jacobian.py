@@ -228,6 +228,8 @@ def jacobian_rmatvec(problem: Problem, lin: Linearization, y):
 # Export as jax.experimental.sparse matrices (interchange; not on the hot path)
 # ---------------------------------------------------------------------------------------
 # Columns are ordered cameras first (camera i owns columns i·dc .. i·dc+dc-1), then points.
+# Parameter groups are not exported (their columns would follow the points); fixed coordinates
+# appear as zero columns.
 
 
 def _block_coordinates(block_row, block_col, rows, cols, row_offset=0, col_offset=0):

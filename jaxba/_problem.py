@@ -70,8 +70,6 @@ class Fix(eqx.Module):
     rows: Optional[Int[Array, " k"]] = None
     coordinates: Optional[tuple] = eqx.field(static=True, default=None)
     mask: Optional[Array] = None
-    # Every row from this index on is wholly fixed (the padded rows of `jaxba.pad`).
-    fixed_from: Optional[Int[Array, ""]] = None
 
     def resolve(self, num_rows: int, dim: int, dtype) -> Float[Array, "rows dim"]:
         """The mask as ``1.0`` (fixed) / ``0.0`` (free), shape ``(num_rows, dim)``."""
@@ -94,11 +92,7 @@ class Fix(eqx.Module):
             rows = jnp.ones((num_rows,), dtype)
         else:
             rows = jnp.zeros((num_rows,), dtype).at[self.rows].set(1)
-        mask = rows[:, None] * coordinates[None, :]
-        if self.fixed_from is not None:
-            padded = (jnp.arange(num_rows) >= self.fixed_from).astype(dtype)
-            mask = jnp.maximum(mask, padded[:, None])
-        return mask
+        return rows[:, None] * coordinates[None, :]
 
 
 class CameraPairs(eqx.Module):

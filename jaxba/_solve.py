@@ -439,6 +439,13 @@ def solve(
 
 
 def _check_shapes(problem: Problem, params: BAParams):
+    dtypes = {leaf.dtype for leaf in jax.tree_util.tree_leaves(problem.observations)
+              if jnp.issubdtype(leaf.dtype, jnp.inexact)}
+    if dtypes - {params.points.dtype}:
+        raise ValueError(
+            f"the observations are {sorted(map(str, dtypes))} but the parameters "
+            f"{params.points.dtype}; use one floating-point dtype for both."
+        )
     if params.cameras.ndim != 2 or params.cameras.shape[0] != problem.num_cameras:
         raise ValueError(
             f"params.cameras must have shape ({problem.num_cameras}, dc) for this problem, got "

@@ -22,7 +22,8 @@ from ._camera import SnavelyReprojection, SnavelySE3Reprojection
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem
 
-__all__ = ["BALData", "read", "load", "write", "save", "normalize", "perturb"]
+__all__ = ["BALData", "read", "load", "to_problem", "from_params", "write", "save", "camera_centers",
+           "normalize", "perturb"]
 
 
 class BALData:

@@ -12,10 +12,10 @@ from helpers import perturbed, synthetic_bal
 SOLVER = jaxba.LevenbergMarquardt(max_iterations=15, linear_solver=jaxba.DenseSchur())
 
 
-def small_problem(seed, n_cam, n_pt):
+def small_problem(seed, n_cam, n_pt, fixed_cameras=(0,)):
     ci, pi, obs, cams, pts = synthetic_bal(seed, n_cam=n_cam, n_pt=n_pt, obs_fraction=0.7, pixel_noise=0.3)
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=True,
-                                  fixed={"cameras": [0]})
+                                  fixed={"cameras": list(fixed_cameras)})
     truth = jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts))
     return problem, perturbed(truth, seed=seed + 100)
 
@@ -41,7 +41,9 @@ def test_padded_solve_equals_unpadded():
 
 
 def test_vmap_over_problems_of_different_sizes_equals_a_loop():
-    items = [small_problem(seed, n_cam, n_pt) for seed, n_cam, n_pt in [(1, 3, 20), (2, 4, 26), (3, 4, 18)]]
+    # Different sizes, and different numbers of fixed cameras: padding turns them into masks.
+    items = [small_problem(seed, n_cam, n_pt, fixed) for seed, n_cam, n_pt, fixed in
+             [(1, 3, 20, (0,)), (2, 4, 26, (0, 1)), (3, 4, 18, (0,))]]
     problems, inits = jaxba.stack([p for p, _ in items], [x for _, x in items])
     batched = solve_batch(problems, inits)
     for i, (problem, init) in enumerate(items):
