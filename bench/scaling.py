@@ -45,6 +45,7 @@ def worker(args):
 
     jax.config.update("jax_enable_x64", not args.float32)
     import jaxba
+    from jaxba._schur import choose_linear_solver
 
     data, _ = jaxba.synthetic.bal_scene(args.seed, args.cameras, args.points)
     if args.write_bal:
@@ -61,7 +62,7 @@ def worker(args):
     stats = jax.devices()[0].memory_stats() or {}
     print(json.dumps(dict(
         observations=problem.num_observations, cameras=problem.num_cameras, points=problem.num_points,
-        linear_solver="DenseSchur" if problem.camera_pairs is not None and problem.num_cameras * 9 <= 1000 else "SchurPCG",
+        linear_solver=type(choose_linear_solver(problem, problem.num_cameras * 9, None)).__name__,
         dtype="float32" if args.float32 else "float64", platform=jax.devices()[0].platform,
         initial_cost=float(solution.initial_cost), final_cost=float(solution.final_cost),
         iterations=int(solution.iterations), compile_s=compile_s, warm_s=warm_s,

@@ -24,8 +24,10 @@ MAX_CAMERA_PAIRS = 20_000_000
 # Reduced camera systems up to this size are solved by dense Cholesky when the solver is chosen
 # automatically. Measured with bench/bal.py on 2 CPU cores: dense Schur is faster than PCG at 73
 # BAL cameras (657) and reaches Ceres' SPARSE_SCHUR cost where truncated PCG stops 0.3% above
-# it; PCG is ~1.2x faster at 49 cameras. jaxls and GTSAM put the cross-over near 1000-2000.
-DENSE_SCHUR_MAX_SIZE = 1000
+# it; PCG is ~1.2x faster at 49 cameras. At 177 cameras (1593 unknowns, 1M observations of
+# bench/scaling.py) dense took 8.2 s against PCG's 23.3 s (4 vs 7 LM iterations), at parity with
+# Ceres' SPARSE_SCHUR (8.6 s). jaxls and GTSAM put the cross-over near 1000-2000.
+DENSE_SCHUR_MAX_SIZE = 2000
 
 
 class BAParams(eqx.Module):
