@@ -191,9 +191,7 @@ class _ReducedSystem(eqx.Module):
         return out_cam, out_grp
 
     def camera_diagonal_blocks(self):
-        """The diagonal blocks ``S_ii = U*_i - Σ_k W_k V*⁻¹ W_kᵀ`` over camera i's observations."""
-        per_obs = blocks.matmul_bt(self.WV_inv, self.lin.W)
-        return self.U_damped - sum_per_camera(self.problem, per_obs)
+        return schur_jacobi_blocks(self.problem, self.lin, self.U_damped, self.WV_inv)
 
     def group_diagonal(self):
         """The diagonal of ``U*`` for the group unknowns, an upper bound of ``S``'s; Jacobi
@@ -215,7 +213,7 @@ def reduced_camera_matrix(problem: Problem, lin: Linearization, U_damped, WV_inv
     X = jnp.zeros((n_cam, n_cam, dc, dc), lin.W.dtype)
     X = X.at[pairs.block_row, pairs.block_col].add(summed)
     S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
-    diagonal = U_damped - sum_per_camera(problem, blocks.matmul_bt(WV_inv, lin.W))
+    diagonal = schur_jacobi_blocks(problem, lin, U_damped, WV_inv)
     S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(diagonal)
     return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
 
