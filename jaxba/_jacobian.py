@@ -114,7 +114,8 @@ def _tangent_zeros(problem: Problem, params: BAParams, layout):
 
 
 def _mask_columns(J, fixed, index):
-    """Zero the Jacobian columns of fixed coordinates: ``fixed`` is ``(rows, d)`` or ``None``."""
+    """Zero the Jacobian columns of fixed coordinates: ``fixed`` is ``(rows, d)`` (or the flat
+    group mask, with ``index`` an observation's flat group indices), or ``None``."""
     if fixed is None or J is None:
         return J
     return J * (1 - fixed[index])[:, None, :]
@@ -138,8 +139,7 @@ def jacobian_blocks(problem: Problem, params: BAParams):
     J_grp = None
     if layout.names:
         J_grp = jnp.concatenate([J_groups[name] for name in layout.names], axis=-1)
-        if masks.groups is not None:
-            J_grp = J_grp * (1 - masks.groups[group_flat_index(problem, layout)])[:, None, :]
+        J_grp = _mask_columns(J_grp, masks.groups, group_flat_index(problem, layout))
     return r, J_cam, J_pt, J_grp
 
 

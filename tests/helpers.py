@@ -92,24 +92,6 @@ def synthetic_pinhole(*args, **kwargs):
     return jaxba.synthetic.pinhole_scene(*args, **kwargs)
 
 
-def pinhole_problem(scene, fixed=None, camera_pairs=True, **kwargs):
-    problem = jaxba.Problem.build(
-        jaxba.PinholeIntrinsicsReprojection(radial=scene["intrinsics"].shape[1] == 6),
-        scene["camera_index"], scene["point_index"], scene["observations"],
-        groups={"intrinsics": jaxba.ParameterGroup(scene["camera_intrinsics"], per="camera")},
-        fixed=fixed, camera_pairs=camera_pairs, **kwargs,
-    )
-    params = jaxba.BAParams(jnp.asarray(scene["cameras"]), jnp.asarray(scene["points"]),
-                            {"intrinsics": jnp.asarray(scene["intrinsics"])})
-    return problem, params
-
-
-def perturb_pinhole(params, seed=1, sigma_pose=(0.01,) * 3 + (0.05,) * 3, sigma_point=0.05,
-                    sigma_intrinsics=(10.0, 10.0, 3.0, 3.0, 0.01, 0.001)):
-    rng = np.random.default_rng(seed)
-    k = params.groups["intrinsics"]
-    return jaxba.BAParams(
-        params.cameras + np.asarray(sigma_pose) * rng.standard_normal(params.cameras.shape),
-        params.points + sigma_point * rng.standard_normal(params.points.shape),
-        {"intrinsics": k + np.asarray(sigma_intrinsics[: k.shape[1]]) * rng.standard_normal(k.shape)},
-    )
+# The scene helpers of the library, under the names the tests use.
+pinhole_problem = jaxba.synthetic.pinhole_problem
+perturb_pinhole = jaxba.synthetic.perturb
