@@ -6,6 +6,7 @@ fuse and vectorise instead. Measured on jaxlib 0.10 (bench/micro.py): 2-3× fast
 ``einsum`` and than a broadcast-multiply followed by ``jnp.sum`` over the short axis.
 """
 
+import jax
 import jax.numpy as jnp
 
 
@@ -32,3 +33,42 @@ def matmul_bt(A, B):
 def matmul_at(A, B):
     """``Aᵀ B`` per batch element: ``(n, k, a), (n, k, b) -> (n, a, b)``."""
     return sum(A[:, k, :, None] * B[:, k, None, :] for k in range(A.shape[1]))
+
+
+# Items per chunk of `chunked_segment_sum`: 65536 9×9 blocks are 42 MB in float64.
+CHUNK_SIZE = 1 << 16
+
+
+def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=False,
+                        chunk_size=None):
+    """``Σ_k block_of(k)`` into ``out[segment_ids[k]]`` for ``k < len(segment_ids)``, computing
+    `block_of` on `chunk_size` indices at a time (inside a loop of static length).
+
+    A sum over millions of per-item ``9×9`` blocks (the camera-pair products of the reduced camera
+    matrix, ``W V⁻¹ Wᵀ`` per observation) would otherwise materialise every block at once:
+    4.6 GB of temporaries on a 1M-observation problem. `block_of` maps an ``(m,)`` array of item
+    indices to ``(m, ...)`` blocks. `chunk_size` defaults to `CHUNK_SIZE`, read at trace time.
+    """
+    chunk_size = CHUNK_SIZE if chunk_size is None else chunk_size
+    n = segment_ids.shape[0]
+    if n <= chunk_size:
+        return jax.ops.segment_sum(
+            block_of(jnp.arange(n)), segment_ids, num_segments=num_segments,
+            indices_are_sorted=indices_are_sorted,
+        )
+    n_chunks = -(-n // chunk_size)
+    # Indices past the end are clamped onto the last item and sent to a spare segment that is
+    # dropped at the end, so every chunk has the same shape.
+    padded_ids = jnp.concatenate(
+        [segment_ids, jnp.full((n_chunks * chunk_size - n,), num_segments, segment_ids.dtype)]
+    )
+    shape = jax.eval_shape(block_of, jax.ShapeDtypeStruct((chunk_size,), jnp.int32))
+
+    def body(chunk, total):
+        start = chunk * chunk_size
+        items = jnp.minimum(start + jnp.arange(chunk_size, dtype=jnp.int32), n - 1)
+        ids = jax.lax.dynamic_slice_in_dim(padded_ids, start, chunk_size)
+        return total.at[ids].add(block_of(items), indices_are_sorted=indices_are_sorted)
+
+    total = jnp.zeros((num_segments + 1, *shape.shape[1:]), shape.dtype)
+    return jax.lax.fori_loop(0, n_chunks, body, total)[:num_segments]

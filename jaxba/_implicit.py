@@ -25,6 +25,8 @@ from ._jacobian import (
     Linearization,
     _tangent_zeros,
     assemble,
+    camera_point_matvec,
+    camera_point_rmatvec,
     linearize,
     observation_function,
     sum_per_camera,
@@ -179,16 +181,16 @@ def exact_hessian_blocks(problem: Problem, x: BAParams, masks: FixedMasks) -> Li
         groups = dict(H_cg=H[:, c, g], H_gg=H[:, g, g], H_gp=H[:, g, p],
                       g_grp=jnp.zeros((problem.num_observations, K), H.dtype))
     return assemble(problem, x, jnp.zeros((), H.dtype), None, None, None, None,
-                    H_cc=H[:, c, c], H_pp=H[:, p, p], H_cp=H[:, c, p], g_cam=zeros,
-                    g_pt=zeros[:, :3], **groups)
+                    U=sum_per_camera(problem, H[:, c, c]), V=sum_per_point(problem, H[:, p, p]),
+                    H_cp=H[:, c, p], g_cam=zeros, g_pt=zeros[:, :3], **groups)
 
 
 def normal_matvec(problem: Problem, lin: Linearization, v, masks: FixedMasks):
     """``H v`` from the blocks of `lin`, with a unit diagonal on fixed coordinates."""
     v_cam, v_pt, v_grp = v
     ci, pi = problem.camera_index, problem.point_index
-    per_cam = blocks.matvec(lin.W, v_pt[pi])
-    per_pt = blocks.rmatvec(lin.W, v_cam[ci])
+    per_cam = camera_point_matvec(lin, v_pt[pi])
+    per_pt = camera_point_rmatvec(lin, v_cam[ci])
     out_grp = None
     if lin.W_grp is not None:
         v_grp_obs = v_grp[lin.group_index]

@@ -40,6 +40,10 @@ class Linearization(eqx.Module):
     columns. The ``*_grp`` fields are ``None`` unless the problem has further parameter groups;
     their ``K`` columns are an observation's group rows (see `_problem.group_flat_index`), and
     their blocks join the cameras' in the reduced system.
+
+    The camera-point blocks ``W`` of ``JᵀJ`` are not stored (``W is None``): products with them
+    go through ``J_cam`` and ``J_pt`` (`camera_point_matvec`), which is cheaper for residuals of
+    dimension 2 and saves 216 MB per copy at 1M observations. An exact Hessian stores them.
     """
 
     cost: Float[Array, ""]
@@ -48,7 +52,7 @@ class Linearization(eqx.Module):
     J_pt: Optional[Float[Array, "n_obs r 3"]]
     U: Float[Array, "n_cam dc dc"]
     V: Float[Array, "n_pt 3 3"]
-    W: Float[Array, "n_obs dc 3"]
+    W: Optional[Float[Array, "n_obs dc 3"]]  # None: W_k = J_cam_kᵀ J_pt_k, never stored
     g_cam: Float[Array, "n_cam dc"]
     g_pt: Float[Array, "n_pt 3"]
     J_grp: Optional[Float[Array, "n_obs r K"]] = None
@@ -82,6 +86,45 @@ def sum_per_camera(problem: Problem, values):
 def sum_per_point(problem: Problem, values):
     return jax.ops.segment_sum(
         values, problem.point_index, num_segments=problem.num_points, indices_are_sorted=True
+    )
+
+
+def camera_point_blocks(lin: Linearization, k):
+    """The camera-point blocks ``W_k`` (``dc×3``) of observations `k`: stored, or
+    ``J_cam_kᵀ J_pt_k``."""
+    if lin.W is not None:
+        return lin.W[k]
+    return blocks.matmul_at(lin.J_cam[k], lin.J_pt[k])
+
+
+def camera_point_matvec(lin: Linearization, x):
+    """``W_k x_k`` per observation: ``(n, 3) -> (n, dc)``."""
+    if lin.W is not None:
+        return blocks.matvec(lin.W, x)
+    return blocks.rmatvec(lin.J_cam, blocks.matvec(lin.J_pt, x))
+
+
+def camera_point_rmatvec(lin: Linearization, y):
+    """``W_kᵀ y_k`` per observation: ``(n, dc) -> (n, 3)``."""
+    if lin.W is not None:
+        return blocks.rmatvec(lin.W, y)
+    return blocks.rmatvec(lin.J_pt, blocks.matvec(lin.J_cam, y))
+
+
+def sum_of_products_per_camera(problem: Problem, A, B):
+    """``Σ_k A_kᵀ B_k`` over each camera's observations, a chunk of observations at a time: the
+    per-observation ``dc×dc`` products of a 1M-observation problem alone would be 650 MB (see
+    `_blocks.chunked_segment_sum`)."""
+    return blocks.chunked_segment_sum(
+        lambda k: blocks.matmul_at(A[k], B[k]), problem.camera_index, problem.num_cameras
+    )
+
+
+def sum_of_products_per_point(problem: Problem, A, B):
+    """``Σ_k A_kᵀ B_k`` over each point's observations, a chunk at a time."""
+    return blocks.chunked_segment_sum(
+        lambda k: blocks.matmul_at(A[k], B[k]), problem.point_index, problem.num_points,
+        indices_are_sorted=True,
     )
 
 
@@ -144,9 +187,10 @@ def jacobian_blocks(problem: Problem, params: BAParams):
 
 
 def assemble(problem: Problem, params: BAParams, cost, residuals, J_cam, J_pt, J_grp,
-             H_cc, H_pp, H_cp, g_cam, g_pt, H_cg=None, H_gg=None, H_gp=None, g_grp=None):
-    """A `Linearization` from per-observation blocks of the normal matrix (``JᵀJ`` or an exact
-    Hessian) and per-observation gradients, summed per camera and per point."""
+             U, V, H_cp, g_cam, g_pt, H_cg=None, H_gg=None, H_gp=None, g_grp=None):
+    """A `Linearization` from the camera and point blocks ``U`` and ``V`` (already summed), the
+    per-observation blocks of the rest of the normal matrix (``JᵀJ`` or an exact Hessian) and
+    the per-observation gradients, summed per camera and per point."""
     groups = {}
     if problem.group_names:
         layout = group_layout(problem, params)
@@ -165,8 +209,8 @@ def assemble(problem: Problem, params: BAParams, cost, residuals, J_cam, J_pt, J
         residuals=residuals,
         J_cam=J_cam,
         J_pt=J_pt,
-        U=sum_per_camera(problem, H_cc),
-        V=sum_per_point(problem, H_pp),
+        U=U,
+        V=V,
         W=H_cp,
         g_cam=sum_per_camera(problem, g_cam),
         g_pt=sum_per_point(problem, g_pt),
@@ -194,9 +238,9 @@ def linearize(problem: Problem, params: BAParams) -> Linearization:
         )
     return assemble(
         problem, params, total, r, J_cam, J_pt, J_grp,
-        H_cc=_transpose_times(J_cam, J_cam),
-        H_pp=_transpose_times(J_pt, J_pt),
-        H_cp=_transpose_times(J_cam, J_pt),
+        U=sum_of_products_per_camera(problem, J_cam, J_cam),
+        V=sum_of_products_per_point(problem, J_pt, J_pt),
+        H_cp=None,
         g_cam=_transpose_times_vector(J_cam, r),
         g_pt=_transpose_times_vector(J_pt, r),
         **grp,
@@ -272,12 +316,13 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
             _block_coordinates(pt_of_obs, cam_of_obs, 3, dc, off, 0),
         ]
     )
+    W = camera_point_blocks(lin, jnp.arange(problem.num_observations))
     data = jnp.concatenate(
         [
             lin.U.reshape(-1),
             lin.V.reshape(-1),
-            lin.W.reshape(-1),
-            jnp.swapaxes(lin.W, 1, 2).reshape(-1),
+            W.reshape(-1),
+            jnp.swapaxes(W, 1, 2).reshape(-1),
         ]
     )
     matrix = sparse.BCOO((data, jnp.asarray(index.astype(np.int32))), shape=(n, n))

@@ -24,7 +24,15 @@ import lineax as lx
 from jaxtyping import Array, Float
 
 from . import _blocks as blocks
-from ._jacobian import Linearization, sum_per_camera, sum_per_group_unknown, sum_per_point
+from ._jacobian import (
+    Linearization,
+    camera_point_blocks,
+    camera_point_matvec,
+    camera_point_rmatvec,
+    sum_per_camera,
+    sum_per_group_unknown,
+    sum_per_point,
+)
 from ._problem import DENSE_SCHUR_MAX_SIZE, FixedMasks, Problem
 
 
@@ -129,7 +137,7 @@ def damped_step(
     else:
         x, iterations = _solve_pcg(system, linear_solver)
     delta_cameras, delta_groups = x
-    t = blocks.rmatvec(lin.W, delta_cameras[problem.camera_index])
+    t = camera_point_rmatvec(lin, delta_cameras[problem.camera_index])
     if delta_groups is not None:
         t = t + blocks.rmatvec(lin.W_grp, delta_groups[lin.group_index])
     delta_points = -blocks.matvec(system.V_inv, lin.g_pt + sum_per_point(problem, t))
@@ -145,7 +153,6 @@ class _ReducedSystem(eqx.Module):
     U_damped: Array  # per camera, dc×dc
     D_grp_damped: Optional[Array]  # damping and fixed identity of the flat group unknowns
     V_inv: Array
-    WV_inv: Array  # W V*⁻¹ per observation, dc×3
     WgV_inv: Optional[Array]  # W_grp V*⁻¹ per observation, K×3
     b: tuple
 
@@ -154,16 +161,14 @@ class _ReducedSystem(eqx.Module):
         U_damped = _add_to_diagonal(lin.U, _plus(damping * D_cam, masks.cameras))
         V_inv = _inverse_3x3(_add_to_diagonal(lin.V, _plus(damping * D_pt, masks.points)))
         V_inv_g = blocks.matvec(V_inv, lin.g_pt)[problem.point_index]
-        b_cam = -lin.g_cam + sum_per_camera(problem, blocks.matvec(lin.W, V_inv_g))
-        V_inv_obs = V_inv[problem.point_index]
+        b_cam = -lin.g_cam + sum_per_camera(problem, camera_point_matvec(lin, V_inv_g))
         D_grp_damped = WgV_inv = b_grp = None
         if lin.W_grp is not None:
             D_grp_damped = _plus(damping * D_grp, masks.groups)
-            WgV_inv = blocks.matmul(lin.W_grp, V_inv_obs)
+            WgV_inv = blocks.matmul(lin.W_grp, V_inv[problem.point_index])
             b_grp = -lin.g_grp + sum_per_group_unknown(lin, blocks.matvec(lin.W_grp, V_inv_g))
         return _ReducedSystem(
-            problem, lin, U_damped, D_grp_damped, V_inv, blocks.matmul(lin.W, V_inv_obs),
-            WgV_inv, (b_cam, b_grp),
+            problem, lin, U_damped, D_grp_damped, V_inv, WgV_inv, (b_cam, b_grp),
         )
 
     def S_times(self, x):
@@ -172,12 +177,12 @@ class _ReducedSystem(eqx.Module):
         x_cam, x_grp = x
         ci, pi = problem.camera_index, problem.point_index
         x_cam_obs = x_cam[ci]
-        t = blocks.rmatvec(lin.W, x_cam_obs)
+        t = camera_point_rmatvec(lin, x_cam_obs)
         if x_grp is not None:
             x_grp_obs = x_grp[lin.group_index]
             t = t + blocks.rmatvec(lin.W_grp, x_grp_obs)
         z = blocks.matvec(self.V_inv, sum_per_point(problem, t))[pi]
-        per_camera = -blocks.matvec(lin.W, z)
+        per_camera = -camera_point_matvec(lin, z)
         out_grp = None
         if x_grp is not None:
             per_camera = per_camera + blocks.matvec(lin.U_cg, x_grp_obs)
@@ -191,7 +196,7 @@ class _ReducedSystem(eqx.Module):
         return out_cam, out_grp
 
     def camera_diagonal_blocks(self):
-        return schur_jacobi_blocks(self.problem, self.lin, self.U_damped, self.WV_inv)
+        return schur_jacobi_blocks(self.problem, self.lin, self.U_damped, self.V_inv)
 
     def group_diagonal(self):
         """The diagonal of ``U*`` for the group unknowns, an upper bound of ``S``'s; Jacobi
@@ -200,22 +205,35 @@ class _ReducedSystem(eqx.Module):
         return sum_per_group_unknown(self.lin, diag) + self.D_grp_damped
 
 
-def reduced_camera_matrix(problem: Problem, lin: Linearization, U_damped, WV_inv):
+def reduced_camera_matrix(problem: Problem, lin: Linearization, U_damped, V_inv):
     """The explicit camera block ``U* - W V*⁻¹ Wᵀ`` as an ``(n_cam·dc, n_cam·dc)`` matrix."""
     pairs = problem.camera_pairs
-    n_cam, dc = problem.num_cameras, lin.W.shape[1]
+    n_cam, dc = problem.num_cameras, lin.U.shape[1]
     # One dc×dc product per pair a < b of observations of the same point, summed per camera
     # block; the blocks of the pairs b > a are their transposes, so S = D - (X + Xᵀ).
-    products = blocks.matmul_bt(WV_inv[pairs.observation_a], lin.W[pairs.observation_b])
-    summed = jax.ops.segment_sum(
-        products, pairs.block_index, num_segments=pairs.num_blocks, indices_are_sorted=True
+    summed = blocks.chunked_segment_sum(
+        lambda k: schur_products(problem, lin, V_inv, pairs.observation_a[k], pairs.observation_b[k]),
+        pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
     )
-    X = jnp.zeros((n_cam, n_cam, dc, dc), lin.W.dtype)
+    X = jnp.zeros((n_cam, n_cam, dc, dc), U_damped.dtype)
     X = X.at[pairs.block_row, pairs.block_col].add(summed)
     S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
-    diagonal = schur_jacobi_blocks(problem, lin, U_damped, WV_inv)
+    diagonal = schur_jacobi_blocks(problem, lin, U_damped, V_inv)
     S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(diagonal)
     return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
+
+
+def schur_products(problem: Problem, lin: Linearization, V_inv, a, b):
+    """``W_a V*⁻¹ W_bᵀ`` for arrays `a`, `b` of observations of the same points.
+
+    With ``W`` not stored, as ``J_cam,aᵀ (J_pt,a V*⁻¹ J_pt,bᵀ) J_cam,b``: the middle factor is
+    ``r×r`` (2×2 for reprojections), and nothing per observation needs storing.
+    """
+    V_inv_ab = V_inv[problem.point_index[a]]
+    if lin.W is not None:
+        return blocks.matmul_bt(blocks.matmul(lin.W[a], V_inv_ab), lin.W[b])
+    middle = blocks.matmul_bt(blocks.matmul(lin.J_pt[a], V_inv_ab), lin.J_pt[b])
+    return blocks.matmul(blocks.matmul_at(lin.J_cam[a], middle), lin.J_cam[b])
 
 
 def _scatter_blocks(S, rows, cols, values):
@@ -228,24 +246,28 @@ def reduced_matrix(system: "_ReducedSystem"):
     `reduced_camera_matrix`, the group blocks scattered entry by entry from every observation
     and every ordered pair of observations of one point."""
     problem, lin = system.problem, system.lin
-    S_cc = reduced_camera_matrix(problem, lin, system.U_damped, system.WV_inv)
+    S_cc = reduced_camera_matrix(problem, lin, system.U_damped, system.V_inv)
     if lin.W_grp is None:
         return S_cc
     pairs = problem.camera_pairs
-    dc = lin.W.shape[1]
+    dc = lin.U.shape[1]
+    all_observations = jnp.arange(problem.num_observations)
+    WV_inv = blocks.matmul(
+        camera_point_blocks(lin, all_observations), system.V_inv[problem.point_index]
+    )
     n_c, n_g = S_cc.shape[0], lin.num_group_unknowns
     cam_rows = problem.camera_index[:, None] * dc + jnp.arange(dc)[None, :]
     grp = lin.group_index
     a, b = pairs.observation_a, pairs.observation_b
     # Camera-group block: U_cg of each observation, minus W V⁻¹ W_gᵀ over ordered pairs.
-    S_cg = jnp.zeros((n_c, n_g), lin.W.dtype)
-    S_cg = _scatter_blocks(S_cg, cam_rows, grp, lin.U_cg - blocks.matmul_bt(system.WV_inv, lin.W_grp))
-    S_cg = _scatter_blocks(S_cg, cam_rows[a], grp[b], -blocks.matmul_bt(system.WV_inv[a], lin.W_grp[b]))
-    S_cg = _scatter_blocks(S_cg, cam_rows[b], grp[a], -blocks.matmul_bt(system.WV_inv[b], lin.W_grp[a]))
+    S_cg = jnp.zeros((n_c, n_g), S_cc.dtype)
+    S_cg = _scatter_blocks(S_cg, cam_rows, grp, lin.U_cg - blocks.matmul_bt(WV_inv, lin.W_grp))
+    S_cg = _scatter_blocks(S_cg, cam_rows[a], grp[b], -blocks.matmul_bt(WV_inv[a], lin.W_grp[b]))
+    S_cg = _scatter_blocks(S_cg, cam_rows[b], grp[a], -blocks.matmul_bt(WV_inv[b], lin.W_grp[a]))
     # Group-group block: symmetric, so the pairs a < b and their transposes.
-    X = jnp.zeros((n_g, n_g), lin.W.dtype)
+    X = jnp.zeros((n_g, n_g), S_cc.dtype)
     X = _scatter_blocks(X, grp[a], grp[b], blocks.matmul_bt(system.WgV_inv[a], lin.W_grp[b]))
-    S_gg = jnp.zeros((n_g, n_g), lin.W.dtype)
+    S_gg = jnp.zeros((n_g, n_g), S_cc.dtype)
     S_gg = _scatter_blocks(S_gg, grp, grp, lin.U_gg - blocks.matmul_bt(system.WgV_inv, lin.W_grp))
     S_gg = S_gg - X - X.T + jnp.diag(system.D_grp_damped)
     return jnp.block([[S_cc, S_cg], [S_cg.T, S_gg]])
@@ -265,10 +287,11 @@ def _solve_dense(problem, lin, system: "_ReducedSystem"):
     return (x[:n_c].reshape(b_cam.shape), x_grp), jnp.asarray(1, jnp.int32)
 
 
-def schur_jacobi_blocks(problem, lin, U_damped, WV_inv):
+def schur_jacobi_blocks(problem, lin, U_damped, V_inv):
     """The diagonal blocks ``S_ii = U*_i - Σ_k W_k V*⁻¹ W_kᵀ`` over camera i's observations."""
-    per_obs = blocks.matmul_bt(WV_inv, lin.W)
-    return U_damped - sum_per_camera(problem, per_obs)
+    return U_damped - blocks.chunked_segment_sum(
+        lambda k: schur_products(problem, lin, V_inv, k, k), problem.camera_index, problem.num_cameras
+    )
 
 
 def _tree_dot(a, b):

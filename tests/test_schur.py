@@ -49,7 +49,7 @@ def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
     S_expected = Hd[:n, :n] - Hd[:n, n:] @ np.linalg.solve(Hd[n:, n:], Hd[n:, :n])
     U_damped = _add_to_diagonal(lin.U, lam * D_cam)
     V_inv = _inverse_3x3(_add_to_diagonal(lin.V, lam * D_pt))
-    S = reduced_camera_matrix(problem, lin, U_damped, blocks.matmul(lin.W, V_inv[problem.point_index]))
+    S = reduced_camera_matrix(problem, lin, U_damped, V_inv)
     np.testing.assert_allclose(S, S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
 
 
@@ -85,3 +85,40 @@ def test_block_products_match_einsum():
     np.testing.assert_allclose(blocks.matmul_at(A, A), jnp.einsum("nka,nkb->nab", A, A), rtol=1e-13)
     M = jnp.asarray(rng.standard_normal((10, 3, 3))) + 3 * jnp.eye(3)
     np.testing.assert_allclose(_inverse_3x3(M), np.linalg.inv(np.asarray(M)), rtol=1e-10)
+
+
+@pytest.mark.parametrize("sorted_ids", [False, True])
+def test_chunked_segment_sum_equals_segment_sum(sorted_ids):
+    """Against the one-shot segment_sum: a length that is not a multiple of the chunk (the
+    padded tail must go nowhere), under jit, and its gradient."""
+    rng = np.random.default_rng(3)
+    values = jnp.asarray(rng.standard_normal((50, 2, 3)))
+    ids = rng.integers(0, 6, 50)
+    ids = jnp.asarray(np.sort(ids) if sorted_ids else ids, jnp.int32)
+
+    def chunked(values):
+        return blocks.chunked_segment_sum(lambda k: values[k] ** 2, ids, 6, sorted_ids, chunk_size=7)
+
+    expected = jax.ops.segment_sum(values**2, ids, num_segments=6)
+    np.testing.assert_allclose(jax.jit(chunked)(values), expected, rtol=1e-13)
+    weights = jnp.asarray(rng.standard_normal((6, 2, 3)))
+    grad = jax.grad(lambda v: jnp.sum(weights * chunked(v)))(values)
+    np.testing.assert_allclose(grad, 2 * values * weights[ids], rtol=1e-13)
+
+
+def test_schur_step_in_small_chunks_equals_dense_solve(setup, monkeypatch):
+    """The chunked sums of linearize and of the reduced camera matrix (used from 65536 items on),
+    here forced by a chunk of 7 items, give the same step as the dense solve."""
+    problem, lin, D_cam, D_pt, H, g, D = setup
+    monkeypatch.setattr(blocks, "CHUNK_SIZE", 7)
+    lam = 1e-2
+    expected = np.linalg.solve(H + lam * np.diag(D), -g)
+    params = perturbed(synthetic_problem(seed=1, n_cam=5, n_pt=30, obs_fraction=0.6)[1])
+    # A new function for jit, so that no trace made with the default chunk size is reused.
+    lin_chunked = jax.jit(lambda problem, params: jaxba.linearize(problem, params))(problem, params)
+    np.testing.assert_allclose(lin_chunked.U, lin.U, rtol=1e-12)
+    np.testing.assert_allclose(lin_chunked.V, lin.V, rtol=1e-12)
+    assert problem.camera_pairs.observation_a.shape[0] > 7 and problem.num_observations > 7
+    step = jax.jit(lambda lin: damped_step(problem, lin, D_cam, D_pt, lam, jaxba.DenseSchur()))(lin_chunked)
+    got = np.concatenate([np.asarray(step.delta_cameras).ravel(), np.asarray(step.delta_points).ravel()])
+    assert np.linalg.norm(got - expected) <= 1e-10 * np.linalg.norm(expected)
