@@ -11,7 +11,7 @@ echo "## shared BAL problems (float64)"
 "$PY" bench/bal.py --repeats 1
 echo
 echo "## synthetic, float64"
-"$PY" bench/scaling.py --no-ceres --observations 1e6 5e6 --max-iterations 20
+"$PY" bench/scaling.py --no-ceres --no-trace --observations 1e6 5e6 --max-iterations 20
 echo
 echo "## synthetic, float32"
-"$PY" bench/scaling.py --no-ceres --float32 --observations 1e6 5e6 --max-iterations 20
+"$PY" bench/scaling.py --no-ceres --no-trace --float32 --observations 1e6 5e6 --max-iterations 20

@@ -33,6 +33,7 @@ reading, setup, compilation (jaxba) and solve. Every solver process runs with BL
 
 import argparse
 import bz2
+import dataclasses
 import gzip
 import importlib.metadata
 import importlib.util
@@ -170,6 +171,11 @@ def worker_jaxba(data, cfg, variant):
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    # A fresh persistent compilation cache: the first compile is cold (and writes it), a second
+    # after jax.clear_caches() loads it, as `jaxba solve --compilation-cache` does in a later run.
+    cache_dir = tempfile.mkdtemp(prefix="jaxba-xla-cache-")
+    jax.config.update("jax_compilation_cache_dir", cache_dir)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     sys.path.insert(0, str(ROOT))
     import jaxba
     from jaxba import bal
@@ -195,6 +201,14 @@ def worker_jaxba(data, cfg, variant):
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
     compile_s = time.perf_counter() - t0
+    extras = cfg.get("extras", True)  # the cached compile and the traced run
+    cached_compile_s = None
+    if extras:
+        jax.clear_caches()
+        t0 = time.perf_counter()
+        jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+        cached_compile_s = time.perf_counter() - t0
+    shutil.rmtree(cache_dir, ignore_errors=True)
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(problem, params))
     first_s = time.perf_counter() - t0
@@ -204,6 +218,7 @@ def worker_jaxba(data, cfg, variant):
         sol = jax.block_until_ready(compiled(problem, params))
         times.append(time.perf_counter() - t0)
     solve_s = min(times)
+    trace, trace_total_s = traced_run(jax, jaxba, problem, params, solver) if extras else (None, None)
     n = int(sol.iterations)
     name = type(linear_solver).__name__
     if isinstance(linear_solver, jaxba.SchurPCG):
@@ -214,10 +229,32 @@ def worker_jaxba(data, cfg, variant):
         initial_cost=float(sol.initial_cost), final_cost=float(sol.final_cost), iterations=n, solve_times_s=times,
         linear_iterations=int(np.asarray(sol.history.linear_iterations[: n + 1]).sum()),
         termination=sol.termination_reason.name, solve_s=solve_s, compile_s=compile_s, first_run_s=first_s,
+        cached_compile_s=cached_compile_s,
+        trace=trace, trace_total_s=trace_total_s,
         settings=(f"LM, {name}, angle-axis + addition, float64, XLA CPU ({os.cpu_count()} cores); "
                   f"compiled, run once, then timed" + (f" (min of {cfg['repeats']})" if cfg["repeats"] > 1 else "")),
     )
     return np.asarray(sol.params.cameras), np.asarray(sol.params.points), meta
+
+
+def traced_run(jax, jaxba, problem, params, solver):
+    """Cost against time: one more warm solve whose callback notes the host clock after every
+    iteration (the same solver with a callback, compiled apart). Returns the trace
+    ``[[seconds, cost, accepted], ...]`` (entry 0: the start) and that run's total seconds; the
+    callbacks make it slower than the timed runs (the difference is printed)."""
+    trace = []
+
+    def note(info):
+        trace.append([time.perf_counter(), float(info.cost), bool(info.accepted)])
+
+    traced = jax.jit(jaxba.solve, static_argnames="solver").lower(
+        problem, params, solver=dataclasses.replace(solver, callback=note)).compile()
+    jax.block_until_ready(traced(problem, params))
+    trace.clear()
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(traced(problem, params))
+    total = time.perf_counter() - t0
+    return [[0.0, float(sol.initial_cost), True]] + [[t - t0, c, a] for t, c, a in trace], total
 
 
 def worker_scipy(data, cfg, variant):
@@ -559,6 +596,7 @@ def run_once(row, files, cfg, timeout, tmp):
             version=f"Ceres {info['ceres_version']} (system)", threads=str(info["threads"]),
             initial_cost=info["initial_cost"], final_cost=info["final_cost"], iterations=info["iterations"],
             termination=f"{info['termination']}: {info['message']}", solve_s=info["solve_seconds"],
+            trace=info.get("trace"),
             peak_rss_mib=info["peak_rss_kib"] / 1024.0 if info.get("peak_rss_kib", -1) > 0 else rss,
             settings=(f"Ceres {info['ceres_version']} C++ (bench/peers/ceres_bal): LM, {solver}, "
                       f"{info['threads']} threads, autodiff Snavely, 9-vector cameras, points eliminated first"),
@@ -569,6 +607,73 @@ def run_once(row, files, cfg, timeout, tmp):
     if meta.get("peak_rss_mib") is None:
         meta["peak_rss_mib"] = rss
     return dict(solver=row, cameras=cameras, points=points, process_wall_s=wall, **meta)
+
+
+TARGET_TOLERANCE = 1e-3  # "Ceres' final cost within 0.1 %"
+
+
+def time_to_reach(trace, target):
+    """The first time in `trace` ([[seconds, cost, accepted], ...]) at which the cost is at most
+    `target`, or None."""
+    for seconds, cost, _ in trace or ():
+        if cost <= target:
+            return seconds
+    return None
+
+
+def iterations_to_reach(trace, target):
+    """The first iteration of `trace` whose cost is at most `target`, or None."""
+    return next((i for i, (_, cost, _) in enumerate(trace or ()) if cost <= target), None)
+
+
+def compute_time_to_target(results, rerun_jaxba):
+    """Seconds until each traced solver's cost is within 0.1 % of the best final cost of the
+    Ceres rows. Ceres: from its iteration summaries. jaxba: the iteration k at which its trace
+    reaches the target, then the warm time of the same solve stopped after k iterations
+    (`rerun_jaxba(row, k)`; LM is deterministic, so those are the same k iterations), so that no
+    callback is timed. Returns the target cost, or None without a Ceres row."""
+    ceres = [r for r in results if "skipped" not in r and r["solver"].startswith("ceres-cpp")]
+    if not ceres:
+        return None
+    target = min(r["bal_cost"] for r in ceres) * (1 + TARGET_TOLERANCE)
+    for r in results:
+        if "skipped" in r or not r.get("trace"):
+            continue
+        k = iterations_to_reach(r["trace"], target)
+        r["iterations_to_target"] = k
+        if k is None:
+            r["time_to_target_s"] = None
+        elif r["solver"].startswith("jaxba"):
+            r["time_to_target_s"] = r["solve_s"] if k >= r["iterations"] else rerun_jaxba(r, k)
+        else:
+            r["time_to_target_s"] = r["trace"][k][0]
+    return target
+
+
+def print_time_to_target(results, target):
+    """The table of `compute_time_to_target`, with ratios to the fastest Ceres row."""
+    if target is None:
+        print("(time to target: needs a Ceres C++ row)")
+        return
+    reached = [r["time_to_target_s"] for r in results
+               if r["solver"].startswith("ceres-cpp") and r.get("time_to_target_s") is not None]
+    best_ceres = min(reached) if reached else None
+    print(f"Time to reach Ceres' best final cost within {TARGET_TOLERANCE:.1%} (cost <= {target:.8g}); "
+          f"Ceres: its IterationSummary::cumulative_time_in_seconds at the first such iteration; jaxba: "
+          f"the warm solve time with max_iterations set to that iteration:")
+    print()
+    print("| solver | iterations to target | seconds to target | / fastest Ceres |")
+    print("|---|---:|---:|---:|")
+    for r in results:
+        if "iterations_to_target" not in r:
+            continue
+        t = r["time_to_target_s"]
+        if t is None:
+            print(f"| {r['solver']} | not reached | | |")
+            continue
+        ratio = f"{t / best_ceres:.2f}" if best_ceres else "n/a"
+        r["time_to_target_ratio"] = t / best_ceres if best_ceres else None
+        print(f"| {r['solver']} | {r['iterations_to_target']} | {t:.3f} | {ratio} |")
 
 
 def main():
@@ -678,6 +783,14 @@ def main():
                       f"{r['solve_s']:.3f} s, peak RSS {fmt_mib(r['peak_rss_mib'])} MiB", file=sys.stderr, flush=True)
             results.append(r)
 
+        def rerun_jaxba(row, k):
+            print(f"running {row['solver']} stopped after {k} iterations (time to target) ...",
+                  file=sys.stderr, flush=True)
+            again = run_once(row["solver"], files, dict(cfg, max_iterations=k, extras=False), args.timeout, tmp)
+            return None if "skipped" in again else again["solve_s"]
+
+        target = compute_time_to_target(results, rerun_jaxba)
+
     base = next((r for r in results if r["solver"] == "jaxba" and "skipped" not in r), None)
     print()
     print("| solver | settings | initial cost (own) | final cost (own) | BAL cost of result (jaxba.cost) | "
@@ -685,7 +798,11 @@ def main():
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
         if "skipped" in r:
-            print(f"| {r['solver']} | skipped: {r['skipped']} | | | | | | | | |")
+            # One line in the table (a failing worker's message is a traceback's tail; the JSON
+            # keeps all of it).
+            lines = [line.strip() for line in r["skipped"].splitlines() if line.strip()]
+            why = lines[0] if len(lines) == 1 else f"{lines[0]} ... {lines[-1]}"
+            print(f"| {r['solver']} | skipped: {why.replace('|', '/')} | | | | | | | | |")
             continue
         ratio = f"{r['solve_s'] / base['solve_s']:.2f}" if base and base["solve_s"] > 0 else "n/a"
         r["time_ratio_to_jaxba"] = None if ratio == "n/a" else r["solve_s"] / base["solve_s"]
@@ -693,13 +810,18 @@ def main():
               f"{r['bal_cost']:.8g} | {r['behind_at_end']} | {r['iterations']} | {r['solve_s']:.3f} | "
               f"{fmt_mib(r['peak_rss_mib'])} | {ratio} |")
     print()
+    print_time_to_target(results, target)
+    print()
     for r in results:
         if "compile_s" in r:
             timed = ", ".join(f"{t:.3f}" for t in r["solve_times_s"])
-            note = (f"{r['solver']}: compile {r['compile_s']:.2f} s, first run {r['first_run_s']:.3f} s, "
+            note = (f"{r['solver']}: compile {r['compile_s']:.2f} s (from a warm persistent cache "
+                    f"{r['cached_compile_s']:.2f} s), first run {r['first_run_s']:.3f} s, "
                     f"timed run(s) {timed} s")
             if r["linear_solver"].startswith("SchurPCG"):
                 note += f"; {r['linear_iterations']} PCG iterations"
+            if r.get("trace_total_s"):
+                note += f"; the traced run (a host callback per iteration) took {r['trace_total_s']:.3f} s"
             notes.append(note)
         elif len(r.get("solve_times_s", [])) > 1:
             notes.append(f"{r['solver']}: solve s of the {len(r['solve_times_s'])} runs: "

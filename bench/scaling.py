@@ -46,12 +46,15 @@ def worker(args):
     jax.config.update("jax_enable_x64", not args.float32)
     import jaxba
     from jaxba._schur import choose_linear_solver
+    from peers import traced_run
 
     data, _ = jaxba.synthetic.bal_scene(args.seed, args.cameras, args.points)
     if args.write_bal:
         jaxba.bal.write(args.write_bal, data)
-    problem, params = jaxba.bal.to_problem(data)
-    solver = jaxba.LevenbergMarquardt(max_iterations=args.max_iterations)
+    linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": jaxba.SchurPCG()}[args.linear_solver]
+    problem, params = jaxba.bal.to_problem(
+        data, camera_pairs={"auto": "auto", "dense": True, "pcg": False}[args.linear_solver])
+    solver = jaxba.LevenbergMarquardt(max_iterations=args.max_iterations, linear_solver=linear_solver)
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
     compile_s = time.perf_counter() - t0
@@ -60,13 +63,14 @@ def worker(args):
     solution = jax.block_until_ready(compiled(problem, params))
     warm_s = time.perf_counter() - t0
     stats = jax.devices()[0].memory_stats() or {}
+    trace, trace_total_s = traced_run(jax, jaxba, problem, params, solver) if args.trace else (None, None)
     print(json.dumps(dict(
         observations=problem.num_observations, cameras=problem.num_cameras, points=problem.num_points,
-        linear_solver=type(choose_linear_solver(problem, problem.num_cameras * 9, None)).__name__,
+        linear_solver=type(choose_linear_solver(problem, problem.num_cameras * 9, linear_solver)).__name__,
         dtype="float32" if args.float32 else "float64", platform=jax.devices()[0].platform,
         initial_cost=float(solution.initial_cost), final_cost=float(solution.final_cost),
         iterations=int(solution.iterations), compile_s=compile_s, warm_s=warm_s,
-        device_peak_bytes=stats.get("peak_bytes_in_use"),
+        device_peak_bytes=stats.get("peak_bytes_in_use"), trace=trace, trace_total_s=trace_total_s,
     )))
 
 
@@ -84,14 +88,40 @@ def measured(cmd):
     return report["out"], report["rss_mib"]
 
 
+def to_target_columns(row):
+    """Seconds to reach Ceres' best final cost + 0.1 % (jaxba: from its traced run; Ceres: from
+    its iteration summaries), their ratio, and the ratio of peak memory."""
+    peers = [row[k] for k in ("ceres_sparse_schur", "ceres_iterative_schur") if k in row]
+    if not peers or not row.get("trace"):
+        return " | | | |"
+    from peers import TARGET_TOLERANCE, time_to_reach
+
+    target = min(p["final_cost"] for p in peers) * (1 + TARGET_TOLERANCE)
+    ceres_times = [t for t in (time_to_reach(p.get("trace"), target) for p in peers) if t is not None]
+    jaxba_t = time_to_reach(row["trace"], target)
+    row["target_cost"], row["jaxba_time_to_target_s"] = target, jaxba_t
+    row["ceres_time_to_target_s"] = min(ceres_times) if ceres_times else None
+    cells = [jaxba_t, row["ceres_time_to_target_s"]]
+    text = " ".join("not reached |" if t is None else f"{t:.3f} |" for t in cells)
+    ratio = "" if None in cells else f"{cells[0] / cells[1]:.2f}"
+    memory = ""
+    if "ceres_sparse_schur" in row:
+        memory = f"{row['peak_rss_mib'] / row['ceres_sparse_schur']['peak_rss_mib']:.2f}"
+    return f" {text} {ratio} | {memory} |"
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--observations", type=float, nargs="*", default=[1e4, 1e5, 3e5, 1e6])
     parser.add_argument("--max-iterations", type=int, default=20)
     parser.add_argument("--float32", action="store_true")
+    parser.add_argument("--linear-solver", choices=("auto", "dense", "pcg"), default="auto",
+                        help="jaxba's linear solver (auto: DenseSchur up to 2000 reduced unknowns, else SchurPCG)")
     parser.add_argument("--no-ceres", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="also write the rows to this file")
+    parser.add_argument("--no-trace", dest="trace", action="store_false",
+                        help="skip jaxba's traced run (cost per iteration against time, for the time to Ceres' cost)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--cameras", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--points", type=int, help=argparse.SUPPRESS)
@@ -108,8 +138,9 @@ def main():
     print()
     print("| observations | cameras | points | jaxba solver | jaxba final cost | iters | compile s | warm s | s/iter | "
           "peak RSS MiB | device peak MiB | ceres sparse s | s/iter | cost | peak RSS MiB | ceres iterative s | "
-          "s/iter | cost | ceres best / jaxba warm |")
-    print("|" + "---|" * 19)
+          "s/iter | cost | ceres best / jaxba warm | jaxba s to target | ceres best s to target | "
+          "jaxba / ceres to target | jaxba / ceres sparse peak RSS |")
+    print("|" + "---|" * 23)
     rows = []
     for target in args.observations:
         n_cameras, n_points = sizes_for(target)
@@ -117,6 +148,9 @@ def main():
             bal_path = Path(tmp) / "problem.txt"
             cmd = [sys.executable, __file__, "--worker", "--cameras", str(n_cameras), "--points", str(n_points),
                    "--max-iterations", str(args.max_iterations), "--seed", str(args.seed)]
+            if not args.trace:
+                cmd.append("--no-trace")
+            cmd += ["--linear-solver", args.linear_solver]
             if args.float32:
                 cmd.append("--float32")
             if ceres:
@@ -128,7 +162,10 @@ def main():
                 out, rss = measured([str(CERES), str(bal_path), "--linear-solver", solver, "--threads", "2",
                                      "--max-iterations", str(args.max_iterations)])
                 peer = json.loads(out.strip().splitlines()[-1])
-                peer["peak_rss_mib"] = rss
+                # The program's own VmHWM where it reports one (the child's ru_maxrss starts at
+                # the forking probe's high-water mark).
+                own = peer.get("peak_rss_kib", -1)
+                peer["peak_rss_mib"] = own / 1024 if own and own > 0 else rss
                 row[f"ceres_{solver}"] = peer
         rows.append(row)
         it = max(row["iterations"], 1)
@@ -149,7 +186,7 @@ def main():
                 line += f" {peer['peak_rss_mib']:.0f} |"
             best = peer["solve_seconds"] if best is None else min(best, peer["solve_seconds"])
         ratio = "" if best is None else f"{best / row['warm_s']:.2f}"
-        line += f" {ratio} |"
+        line += f" {ratio} |" + to_target_columns(row)
         print(line, flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2))

@@ -72,6 +72,13 @@ def _parser():
     p.add_argument("--fix-intrinsics", action="store_true",
                    help="COLMAP: hold the intrinsics fixed (they are refined by default)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.add_argument("--compilation-cache", metavar="DIR",
+                   default=os.environ.get("JAXBA_COMPILATION_CACHE") or None,
+                   help="keep compiled solvers in DIR (JAX's persistent compilation cache), so "
+                        "that a later run on a problem of the same sizes loads its solver instead "
+                        "of compiling it; default $JAXBA_COMPILATION_CACHE, else none. The solve "
+                        "then runs without host callbacks (JAX does not keep executables that have "
+                        "them): the iteration lines are printed after it, without times")
     return parser
 
 
@@ -159,6 +166,11 @@ def _solve(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
+    if args.compilation_cache:
+        jax.config.update("jax_compilation_cache_dir", str(Path(args.compilation_cache).expanduser()))
+        # JAX skips caching compilations under a second by default; ours take 2-5 s, the
+        # lowering that still runs on a hit about 0.5 s.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     import numpy as np
 
     import jaxba
@@ -179,7 +191,7 @@ def _solve(args) -> int:
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
-                                      callback=monitor)
+                                      callback=None if args.compilation_cache else monitor)
     from jaxba._problem import camera_tangent_dim, group_layout
     from jaxba._schur import choose_linear_solver
 
@@ -203,6 +215,8 @@ def _solve(args) -> int:
 
     termination = sol.termination_reason
     iterations = int(sol.iterations)
+    if args.compilation_cache and not args.quiet:
+        _print_history(monitor, sol.history, iterations)
     accepted = int(np.asarray(sol.history.accepted[1 : iterations + 1]).sum())
     linear_iterations = int(np.asarray(sol.history.linear_iterations[1 : iterations + 1]).sum())
     summary = {
@@ -224,8 +238,9 @@ def _solve(args) -> int:
         "load_seconds": load_seconds,
         "compile_seconds": compile_seconds,
         "solve_seconds": solve_seconds,
-        "linear_solve_seconds": monitor.linear_solve_seconds,
-        "evaluation_seconds": monitor.evaluation_seconds,
+        "linear_solve_seconds": None if args.compilation_cache else monitor.linear_solve_seconds,
+        "evaluation_seconds": None if args.compilation_cache else monitor.evaluation_seconds,
+        "compilation_cache": args.compilation_cache,
         "cost_convention": "0.5*sum(residual^2)",
     }
     if outputs is not None:
@@ -239,8 +254,24 @@ def _solve(args) -> int:
     return 0
 
 
+def _print_history(monitor, history, iterations):
+    """The iteration lines of a solve run without callbacks, from its history (no times)."""
+    import numpy as np
+
+    h = {name: np.asarray(getattr(history, name)) for name in (
+        "cost", "cost_change", "gradient_max_norm", "step_norm", "relative_decrease", "radius",
+        "linear_iterations")}
+    for i in range(1, iterations + 1):
+        line = (f"{i:4d} {h['cost'][i]:14.6e} {h['cost_change'][i]:11.3e} "
+                f"{h['gradient_max_norm'][i]:10.3e} {h['step_norm'][i]:10.3e} "
+                f"{h['relative_decrease'][i]:9.2e} {h['radius'][i]:9.2e} "
+                f"{int(h['linear_iterations'][i]):7d} {'':>8}")
+        print(line, file=monitor.stream, flush=True)
+
+
 def _print_summary(s):
-    other = s["solve_seconds"] - s["linear_solve_seconds"] - s["evaluation_seconds"]
+    phases = s["linear_solve_seconds"] is not None
+    other = s["solve_seconds"] - (s["linear_solve_seconds"] + s["evaluation_seconds"] if phases else 0.0)
     rows = [
         ("", ""),
         ("Solver Summary (jaxba)", ""),
@@ -264,10 +295,11 @@ def _print_summary(s):
         ("", ""),
         ("Time (seconds)", ""),
         ("  Loading", f"{s['load_seconds']:.3f}"),
-        ("  Compilation", f"{s['compile_seconds']:.3f}"),
-        ("  Linear solves", f"{s['linear_solve_seconds']:.3f}"),
-        ("  Evaluation + linearisation", f"{s['evaluation_seconds']:.3f}"),
-        ("  Other", f"{max(other, 0.0):.3f}"),
+        ("  Compilation", f"{s['compile_seconds']:.3f}"
+         + (f" (cache: {s['compilation_cache']})" if s["compilation_cache"] else "")),
+        *([("  Linear solves", f"{s['linear_solve_seconds']:.3f}"),
+           ("  Evaluation + linearisation", f"{s['evaluation_seconds']:.3f}"),
+           ("  Other", f"{max(other, 0.0):.3f}")] if phases else []),
         ("  Solve total", f"{s['solve_seconds']:.3f}"),
         ("", ""),
         ("Termination", f"{s['termination']} ({s['termination_message']})"),

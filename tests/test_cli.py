@@ -80,6 +80,28 @@ def test_module_entry_point_in_float32(small_file):
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
 
 
+def test_compilation_cache_is_written_and_reused(small_file, tmp_path):
+    """Two processes with --compilation-cache: the first writes the solver into the cache, the
+    second (same sizes) gets the same result and adds no new solver entry; iteration lines come
+    from the history. Subprocesses, because the cache is global JAX configuration."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    cache = tmp_path / "cache"
+    cmd = [sys.executable, "-m", "jaxba", "solve", str(small_file), "--max-iterations", "5",
+           "--compilation-cache", str(cache)]
+    first = subprocess.run(cmd + ["--json"], capture_output=True, text=True, env=env, timeout=600)
+    assert first.returncode == 0, first.stderr
+    solver_entries = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_solve"))
+    assert len(solver_entries) == 1, sorted(p.name for p in cache.iterdir())
+    second = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert second.returncode == 0, second.stderr
+    assert sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_solve")) == solver_entries
+    summary = json.loads(first.stdout)
+    assert summary["compilation_cache"] == str(cache) and summary["linear_solve_seconds"] is None
+    assert f"{summary['final_cost']:.6e}" in second.stdout
+    lines = [l for l in second.stdout.splitlines() if l.strip().split(" ")[0] in {"1", "2"}]
+    assert len(lines) == 2, second.stdout
+
+
 @pytest.mark.slow
 def test_cli_on_the_shipped_problem(tmp_path, capsys):
     assert main(["solve", str(SHIPPED_BAL), "--json", "--quiet", "--output", str(tmp_path)]) == 0

@@ -270,7 +270,15 @@ int main(int argc, char** argv) {
        << ", \"termination\": \"" << ceres::TerminationTypeToString(summary.termination_type) << "\""
        << ", \"message\": \"" << JsonEscape(summary.message) << "\""
        << ", \"peak_rss_kib\": " << PeakRssKib()
-       << ", \"usable\": " << (summary.IsSolutionUsable() ? "true" : "false") << "}";
+       << ", \"usable\": " << (summary.IsSolutionUsable() ? "true" : "false");
+  // Per iteration (0: the initial state): seconds since Solve() was called, cost, accepted.
+  json << ", \"trace\": [";
+  for (size_t i = 0; i < summary.iterations.size(); ++i) {
+    const ceres::IterationSummary& it = summary.iterations[i];
+    json << (i ? ", " : "") << "[" << Number(it.cumulative_time_in_seconds) << ", " << Number(it.cost) << ", "
+         << (it.step_is_successful ? "true" : "false") << "]";
+  }
+  json << "]}";
   std::cout << json.str() << std::endl;
   return summary.IsSolutionUsable() ? 0 : 1;
 }
