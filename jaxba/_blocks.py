@@ -57,6 +57,8 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
             indices_are_sorted=indices_are_sorted,
         )
     n_chunks = -(-n // chunk_size)
+    # Equal chunks of at most chunk_size items, so that at most n_chunks - 1 are padding.
+    chunk_size = -(-n // n_chunks)
     # Indices past the end are clamped onto the last item and sent to a spare segment that is
     # dropped at the end, so every chunk has the same shape.
     padded_ids = jnp.concatenate(

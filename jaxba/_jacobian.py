@@ -2,8 +2,9 @@
 
 One ``r×dc`` camera block and one ``r×3`` point block per observation, from
 ``vmap(jacrev(residual))`` over gathered camera/point pairs, in tangent coordinates. The normal
-equations ``JᵀJ`` are kept as blocks: ``U`` (camera-camera, one per camera), ``V`` (point-point,
-one per point) and ``W`` (camera-point, one per observation), accumulated with ``segment_sum``.
+equations ``JᵀJ`` are kept as blocks: ``U`` (camera-camera, one per camera) and ``V``
+(point-point, one per point), accumulated with ``segment_sum``; the camera-point blocks
+``W = J_camᵀ J_pt`` (one per observation) are applied through the Jacobian blocks, not stored.
 
 Products of the small blocks go through `_blocks.py` (see there why).
 """

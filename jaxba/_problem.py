@@ -18,16 +18,20 @@ from jaxtyping import Array, Float, Int
 from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
 
-# The dense Schur solver builds one d×d block per pair of observations of the same point; above
-# this many pairs the pair lists cost more memory than they are worth and PCG is the choice.
-MAX_CAMERA_PAIRS = 20_000_000
+# The dense Schur solver sums one d×d block per pair of observations of the same point (a chunk
+# of pairs at a time); its pair lists hold 12 bytes per pair on the device and ~40 while
+# Problem.build makes them. Above this many pairs (1.2 GB of lists) PCG is the choice.
+MAX_CAMERA_PAIRS = 100_000_000
 # Reduced camera systems up to this size are solved by dense Cholesky when the solver is chosen
 # automatically. Measured with bench/bal.py on 2 CPU cores: dense Schur is faster than PCG at 73
 # BAL cameras (657) and reaches Ceres' SPARSE_SCHUR cost where truncated PCG stops 0.3% above
 # it; PCG is ~1.2x faster at 49 cameras. At 177 cameras (1593 unknowns, 1M observations of
 # bench/scaling.py) dense took 8.2 s against PCG's 23.3 s (4 vs 7 LM iterations), at parity with
-# Ceres' SPARSE_SCHUR (8.6 s). jaxls and GTSAM put the cross-over near 1000-2000.
-DENSE_SCHUR_MAX_SIZE = 2000
+# Ceres' SPARSE_SCHUR (8.6 s); at 299 cameras (2691 unknowns, 2M observations) 11.7 s against
+# 71.0 s, at 502 cameras (4518, 4M) dense took 27.8 s. Past ~5000 unknowns the O(n³) factorisation
+# and the O(n²) matrix (200 MB at 5000) take over. jaxls and GTSAM put the cross-over lower
+# (1000-2000), with sparse Cholesky in the comparison; jaxba's alternative is PCG.
+DENSE_SCHUR_MAX_SIZE = 5000
 
 
 class BAParams(eqx.Module):

@@ -73,7 +73,7 @@ class LevenbergMarquardt(eqx.Module):
 
     - `linear_solver`: `SchurPCG()` or `DenseSchur()`; ``None`` chooses by size: dense Cholesky
       when the problem has camera-pair lists and ``num_cameras × dc`` is at most
-      ``DENSE_SCHUR_MAX_SIZE`` (2000), else PCG.
+      ``DENSE_SCHUR_MAX_SIZE`` (5000), else PCG.
     - `max_iterations`: iterations, accepted and rejected together (Ceres counts both).
     - `function_tolerance`: stop when ``|Δcost| ≤ function_tolerance · cost`` on a step.
     - `gradient_tolerance`: stop when ``max|Jᵀr| ≤ gradient_tolerance``.
