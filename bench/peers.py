@@ -171,11 +171,6 @@ def worker_jaxba(data, cfg, variant):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    # A fresh persistent compilation cache: the first compile is cold (and writes it), a second
-    # after jax.clear_caches() loads it, as `jaxba solve --compilation-cache` does in a later run.
-    cache_dir = tempfile.mkdtemp(prefix="jaxba-xla-cache-")
-    jax.config.update("jax_compilation_cache_dir", cache_dir)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     sys.path.insert(0, str(ROOT))
     import jaxba
     from jaxba import bal
@@ -204,11 +199,19 @@ def worker_jaxba(data, cfg, variant):
     extras = cfg.get("extras", True)  # the cached compile and the traced run
     cached_compile_s = None
     if extras:
-        jax.clear_caches()
-        t0 = time.perf_counter()
-        jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
-        cached_compile_s = time.perf_counter() - t0
-    shutil.rmtree(cache_dir, ignore_errors=True)
+        # A fresh persistent compilation cache, filled by one more compile; after
+        # jax.clear_caches() the next compile loads it, as a later `jaxba solve
+        # --compilation-cache DIR` run would.
+        cache_dir = tempfile.mkdtemp(prefix="jaxba-xla-cache-")
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        for _ in range(2):
+            jax.clear_caches()
+            t0 = time.perf_counter()
+            jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+            cached_compile_s = time.perf_counter() - t0
+        jax.config.update("jax_compilation_cache_dir", None)
+        shutil.rmtree(cache_dir, ignore_errors=True)
     t0 = time.perf_counter()
     jax.block_until_ready(compiled(problem, params))
     first_s = time.perf_counter() - t0

@@ -1,7 +1,7 @@
 """Figures from the JSON files of `bench/peers.py` and `bench/scaling.py`.
 
     python bench/plots.py --peers bench/results/peers-problem-49-7776-pre.json \
-                          --scaling bench/results/scaling.json --out bench/figures
+                          --scaling bench/results/scaling.json [more.json] --out bench/figures
 
 writes ``cost-vs-time-<problem>.png`` (each solver's cost against seconds on one problem: lines
 for the solvers with per-iteration traces, jaxba and Ceres, a marker at the end of every other
@@ -124,7 +124,8 @@ def summary_table(reports):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--peers", nargs="*", default=[], help="JSON files written by bench/peers.py --json")
-    parser.add_argument("--scaling", help="the JSON file written by bench/scaling.py --json")
+    parser.add_argument("--scaling", nargs="*", default=[],
+                        help="JSON files written by bench/scaling.py --json (their rows are joined)")
     parser.add_argument("--out", default="bench/figures", help="directory for the PNG files")
     parser.add_argument("--plot-problems", nargs="*", default=[],
                         help="draw cost against time only for these problems (default: every --peers file)")
@@ -143,7 +144,9 @@ def main():
     if reports:
         print(summary_table(reports))
     if args.scaling:
-        print("wrote", time_per_iteration(json.loads(Path(args.scaling).read_text()), out, plt))
+        rows = [row for name in args.scaling for row in json.loads(Path(name).read_text())]
+        rows.sort(key=lambda row: row["observations"])
+        print("wrote", time_per_iteration(rows, out, plt))
 
 
 if __name__ == "__main__":

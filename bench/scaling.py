@@ -116,8 +116,10 @@ def main():
     parser.add_argument("--max-iterations", type=int, default=20)
     parser.add_argument("--float32", action="store_true")
     parser.add_argument("--linear-solver", choices=("auto", "dense", "pcg"), default="auto",
-                        help="jaxba's linear solver (auto: DenseSchur up to 2000 reduced unknowns, else SchurPCG)")
+                        help="jaxba's linear solver (auto: DenseSchur up to 5000 reduced unknowns, else SchurPCG)")
     parser.add_argument("--no-ceres", action="store_true")
+    parser.add_argument("--ceres-solvers", default="sparse_schur,iterative_schur",
+                        help="the Ceres linear solvers to run (ITERATIVE_SCHUR took 5.4 min at 4M observations)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="also write the rows to this file")
     parser.add_argument("--no-trace", dest="trace", action="store_false",
@@ -158,7 +160,7 @@ def main():
             out, rss = measured(cmd)
             row = json.loads(out.strip().splitlines()[-1])
             row["peak_rss_mib"] = rss
-            for solver in ("sparse_schur", "iterative_schur") if ceres else ():
+            for solver in args.ceres_solvers.split(",") if ceres else ():
                 out, rss = measured([str(CERES), str(bal_path), "--linear-solver", solver, "--threads", "2",
                                      "--max-iterations", str(args.max_iterations)])
                 peer = json.loads(out.strip().splitlines()[-1])
