@@ -618,10 +618,8 @@ TARGET_TOLERANCE = 1e-3  # "Ceres' final cost within 0.1 %"
 def time_to_reach(trace, target):
     """The first time in `trace` ([[seconds, cost, accepted], ...]) at which the cost is at most
     `target`, or None."""
-    for seconds, cost, _ in trace or ():
-        if cost <= target:
-            return seconds
-    return None
+    k = iterations_to_reach(trace, target)
+    return None if k is None else trace[k][0]
 
 
 def iterations_to_reach(trace, target):

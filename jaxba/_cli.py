@@ -33,12 +33,14 @@ class _Monitor:
             self.linear_solve_seconds += now - self._last
         self._last = now
 
-    def line(self, iteration, cost, cost_change, gradient, step, ratio, radius, ls_iter):
+    def line(self, iteration, cost, cost_change, gradient, step, ratio, radius, ls_iter, timed=True):
+        """One iteration line; ``timed=False`` leaves the time column blank (lines printed after
+        a solve, from its history)."""
         if self.quiet:
             return
-        elapsed = time.perf_counter() - self.start_time
+        elapsed = f"{time.perf_counter() - self.start_time:8.3f}" if timed else " " * 8
         print(f"{iteration:4d} {cost:14.6e} {cost_change:11.3e} {gradient:10.3e} {step:10.3e} "
-              f"{ratio:9.2e} {radius:9.2e} {ls_iter:7d} {elapsed:8.3f}", file=self.stream, flush=True)
+              f"{ratio:9.2e} {radius:9.2e} {ls_iter:7d} {elapsed}", file=self.stream, flush=True)
 
     def __call__(self, info):
         now = time.perf_counter()
@@ -262,11 +264,9 @@ def _print_history(monitor, history, iterations):
         "cost", "cost_change", "gradient_max_norm", "step_norm", "relative_decrease", "radius",
         "linear_iterations")}
     for i in range(1, iterations + 1):
-        line = (f"{i:4d} {h['cost'][i]:14.6e} {h['cost_change'][i]:11.3e} "
-                f"{h['gradient_max_norm'][i]:10.3e} {h['step_norm'][i]:10.3e} "
-                f"{h['relative_decrease'][i]:9.2e} {h['radius'][i]:9.2e} "
-                f"{int(h['linear_iterations'][i]):7d} {'':>8}")
-        print(line, file=monitor.stream, flush=True)
+        monitor.line(i, float(h["cost"][i]), float(h["cost_change"][i]), float(h["gradient_max_norm"][i]),
+                     float(h["step_norm"][i]), float(h["relative_decrease"][i]), float(h["radius"][i]),
+                     int(h["linear_iterations"][i]), timed=False)
 
 
 def _print_summary(s):
