@@ -12,7 +12,7 @@ measured on another run of a similar machine, so their time ratio is only a guid
 
 import os
 
-# One OpenBLAS thread: see jaxba/_cli.py (busy-waiting BLAS threads on shared cores).
+# One OpenBLAS thread: see jaxba/_blas.py (busy-waiting BLAS threads on shared cores).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import json

@@ -10,7 +10,7 @@ timed warm; the ratio is what matters (the machine is shared).
 
 import os
 
-# One OpenBLAS thread: see jaxba/_cli.py (busy-waiting BLAS threads on shared cores).
+# One OpenBLAS thread: see jaxba/_blas.py (busy-waiting BLAS threads on shared cores).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import sys

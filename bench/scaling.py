@@ -16,7 +16,7 @@ and Ceres' own total time. Ratios in one run are what to compare.
 
 import os
 
-# One OpenBLAS thread: see jaxba/_cli.py (busy-waiting BLAS threads on shared cores).
+# One OpenBLAS thread: see jaxba/_blas.py (busy-waiting BLAS threads on shared cores).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse
 import json

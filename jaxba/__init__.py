@@ -4,6 +4,7 @@ from . import bal as bal
 from . import colmap as colmap
 from . import ply as ply
 from . import synthetic as synthetic
+from ._blas import limit_blas_threads as limit_blas_threads
 from ._batch import pad as pad, stack as stack, unpad as unpad
 from ._camera import (
     PinholeIntrinsicsReprojection as PinholeIntrinsicsReprojection,

@@ -81,7 +81,23 @@ def _parser():
                         "of compiling it; default $JAXBA_COMPILATION_CACHE, else none. The solve "
                         "then runs without host callbacks (JAX does not keep executables that have "
                         "them): the iteration lines are printed after it, without times")
+    p.add_argument("--blas-threads", type=_positive_int, default=_default_blas_threads(),
+                   help="threads of the BLAS behind jax's CPU LAPACK (the DenseSchur "
+                        "factorisation) during the solve; default $OPENBLAS_NUM_THREADS if set, "
+                        "else 1 (OpenBLAS threads busy-wait and slow the solve on shared cores)")
     return parser
+
+
+def _positive_int(text):
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _default_blas_threads():
+    value = os.environ.get("OPENBLAS_NUM_THREADS", "").strip()
+    return int(value) if value.isdigit() and int(value) >= 1 else 1
 
 
 def main(argv=None) -> int:
@@ -122,12 +138,13 @@ def _load(args):
     from jaxba import bal, colmap, ply
 
     pairs = {"auto": "auto", "dense": True, "pcg": False}[args.linear_solver]
+    dtype = np.float32 if args.float32 else np.float64
     path = Path(args.file)
     if path.is_dir():
         rec = colmap.read(path)
         binary = (path / "images.bin").exists()
         problem, params, index = colmap.to_problem(
-            rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs)
+            rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs, dtype=dtype)
         counts = dict(cameras=len(rec.images), points=len(rec.points3D), observations=rec.num_observations)
 
         def write(outputs, solution_params):
@@ -145,7 +162,7 @@ def _load(args):
     if args.fix_intrinsics:
         raise ValueError("--fix-intrinsics applies to COLMAP models; BAL cameras hold f, k1, k2 in the camera rows.")
     data = bal.read(path)
-    problem, params = bal.to_problem(data, camera_pairs=pairs)
+    problem, params = bal.to_problem(data, camera_pairs=pairs, dtype=dtype)
     counts = dict(cameras=data.num_cameras, points=data.num_points, observations=data.num_observations)
 
     def write(outputs, solution_params):
@@ -160,11 +177,6 @@ def _load(args):
 
 
 def _solve(args) -> int:
-    # jax's CPU LAPACK kernels (the Cholesky of DenseSchur) run on SciPy's OpenBLAS, whose
-    # threads busy-wait: on cores shared with other work a 441×441 Cholesky made the Ladybug
-    # shrink-1800 solve 18× slower (4.5 s vs 0.25 s, bench/bal.py). One thread costs nothing
-    # at these sizes. Set OPENBLAS_NUM_THREADS to override.
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
@@ -176,6 +188,7 @@ def _solve(args) -> int:
     import numpy as np
 
     import jaxba
+    from jaxba._blas import blas_thread_counts
 
     if args.max_iterations < 0:
         raise ValueError(f"--max-iterations must be >= 0, got {args.max_iterations}.")
@@ -209,11 +222,13 @@ def _solve(args) -> int:
     compile_seconds = time.perf_counter() - t0
     if not args.quiet:
         print(_Monitor.header, file=log, flush=True)
-    monitor.reset(time.perf_counter())
-    t0 = time.perf_counter()
-    sol = compiled(problem, params)
-    jax.block_until_ready(sol)
-    solve_seconds = time.perf_counter() - t0
+    # The compiled function runs outside jaxba.solve's own BLAS limit (see jaxba/_blas.py).
+    with jaxba.limit_blas_threads(args.blas_threads):
+        blas_threads = blas_thread_counts()
+        monitor.reset(time.perf_counter())
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(compiled(problem, params))
+        solve_seconds = time.perf_counter() - t0
 
     termination = sol.termination_reason
     iterations = int(sol.iterations)
@@ -243,6 +258,7 @@ def _solve(args) -> int:
         "linear_solve_seconds": None if args.compilation_cache else monitor.linear_solve_seconds,
         "evaluation_seconds": None if args.compilation_cache else monitor.evaluation_seconds,
         "compilation_cache": args.compilation_cache,
+        "blas_threads": blas_threads,
         "cost_convention": "0.5*sum(residual^2)",
     }
     if outputs is not None:

@@ -34,6 +34,42 @@ MAX_CAMERA_PAIRS = 100_000_000
 DENSE_SCHUR_MAX_SIZE = 5000
 
 
+_warned_float32 = False
+
+
+def float_dtype(dtype=None, caller: str = "jaxba") -> np.dtype:
+    """The floating-point dtype a loader builds its problem in, made explicit.
+
+    ``None`` means float64, the precision bundle adjustment wants; with JAX's x64 mode off that
+    cannot be had, so it means float32 and says so once per process (float32 BA may stop at
+    the iteration limit at a worse cost). An explicit float64 with x64 off is refused rather
+    than silently truncated.
+    """
+    global _warned_float32
+    x64 = bool(jax.config.jax_enable_x64)
+    if dtype is None:
+        if x64:
+            return np.dtype(np.float64)
+        if not _warned_float32:
+            _warned_float32 = True
+            warnings.warn(
+                f"{caller}: JAX's x64 mode is off, so the problem is built in float32; call "
+                "jax.config.update('jax_enable_x64', True) first for float64 bundle adjustment, "
+                "or pass dtype=numpy.float32 to choose float32 explicitly.",
+                stacklevel=3,
+            )
+        return np.dtype(np.float32)
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise ValueError(f"{caller}: dtype must be float32 or float64, got {dtype}.")
+    if dtype == np.float64 and not x64:
+        raise ValueError(
+            f"{caller}: dtype=float64 needs JAX's x64 mode; call "
+            "jax.config.update('jax_enable_x64', True) before building the problem."
+        )
+    return dtype
+
+
 class BAParams(eqx.Module):
     """The optimisation variable: one row per camera, one per point, and one per row of each
     further parameter group (``groups[name]``, e.g. intrinsics shared by several cameras)."""

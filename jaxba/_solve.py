@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._blas import limit_blas_threads
 from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_unknown
 from ._problem import (
     BAParams,
@@ -383,12 +384,13 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt, unrolle
     )
 
 
-@eqx.filter_jit
 def solve(
     problem: Problem,
     params: BAParams,
     solver: Optional[LevenbergMarquardt] = None,
     adjoint: Optional[ImplicitAdjoint | UnrolledAdjoint] = None,
+    *,
+    blas_threads: Optional[int] = 1,
 ) -> Solution:
     """Refine `params` by Levenberg-Marquardt; jit-compiled, and usable inside `jax.jit`.
 
@@ -402,11 +404,28 @@ def solve(
       linearisation) or `UnrolledAdjoint()` (through every iteration of a ``lax.scan``).
       Derivatives flow to every floating-point array of `problem` (observations, weights, loss
       scales, array fields of the residual) and to the values of fixed parameters in `params`.
+    - `blas_threads`: called with concrete arrays (not under `jax.jit`, `vmap` or `grad`), the
+      solve runs with the BLAS behind jax's CPU LAPACK kernels limited to this many threads
+      and returns once it has finished; the previous thread counts are restored afterwards.
+      OpenBLAS's busy-waiting threads otherwise slow a `DenseSchur` solve up to 8x on shared
+      cores. ``None`` leaves BLAS alone. Under a transformation this has no effect: wrap the
+      call of your compiled function in `jaxba.limit_blas_threads` instead.
 
     **Returns:** a `Solution` with the refined `params`, the `termination` code (see
     `Termination`), the number of `iterations`, the initial and final cost ``0.5·Σ‖r‖²`` and the
     per-iteration `history`.
     """
+    leaves = jax.tree_util.tree_leaves((problem, params))
+    if blas_threads is None or any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+        return _solve(problem, params, solver, adjoint)
+    with limit_blas_threads(blas_threads):
+        # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
+        # otherwise run after the limit is lifted.
+        return jax.block_until_ready(_solve(problem, params, solver, adjoint))
+
+
+@eqx.filter_jit
+def _solve(problem, params, solver, adjoint) -> Solution:
     if solver is None:
         solver = LevenbergMarquardt()
     if not isinstance(solver, LevenbergMarquardt):

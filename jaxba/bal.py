@@ -20,7 +20,7 @@ import numpy as np
 
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
-from ._problem import BAParams, Problem
+from ._problem import BAParams, Problem, float_dtype
 
 __all__ = ["BALData", "read", "load", "to_problem", "from_params", "write", "save", "camera_centers",
            "normalize", "perturb"]
@@ -175,13 +175,15 @@ def read(path) -> BALData:
     return BALData(camera_index, point_index, observations, cameras, points)
 
 
-def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto"):
+def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dtype=None):
     """A `Problem` and initial `BAParams` from `BALData`.
 
     `pose="angle_axis"` keeps BAL's 9-number cameras, updated by addition (as Ceres' BAL
     example); `pose="se3"` stores ``(quaternion, t, f, k1, k2)`` and retracts on SE(3).
+    `dtype`: float64 by default (float32, with a warning, when JAX's x64 mode is off);
+    ``numpy.float32`` chooses float32; float64 with x64 off raises `ValueError`.
     """
-    dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
+    dtype = float_dtype(dtype, "jaxba.bal")
     if pose == "angle_axis":
         residual, cameras = SnavelyReprojection(), data.cameras
     elif pose == "se3":
@@ -204,9 +206,9 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto"):
     return problem, params
 
 
-def load(path, pose: str = "angle_axis", camera_pairs="auto"):
+def load(path, pose: str = "angle_axis", camera_pairs="auto", dtype=None):
     """Read a BAL file and return ``(problem, params)``; see `read` and `to_problem`."""
-    return to_problem(read(path), pose=pose, camera_pairs=camera_pairs)
+    return to_problem(read(path), pose=pose, camera_pairs=camera_pairs, dtype=dtype)
 
 
 def from_params(problem: Problem, params: BAParams) -> BALData:

@@ -30,7 +30,7 @@ import numpy as np
 
 from ._geometry import se3_act
 from ._manifold import AbstractManifold, SE3Prefix
-from ._problem import BAParams, ParameterGroup, Problem
+from ._problem import BAParams, ParameterGroup, Problem, float_dtype
 
 __all__ = [
     "CAMERA_MODELS",
@@ -1075,7 +1075,7 @@ class ProblemIndex:
         return getattr(self, key)
 
 
-def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pairs="auto"):
+def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pairs="auto", dtype=None):
     """A bundle-adjustment problem of a COLMAP model: ``(problem, params, index)``.
 
     One camera row per image, ``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` on SE(3)
@@ -1084,6 +1084,8 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
     camera's images; one observation per track element ``(image_id, point2D_idx)``, whose pixel
     is ``images[image_id].xys[point2D_idx]``. All cameras must have one model. With
     ``refine_intrinsics=False`` the intrinsics are held fixed. `index` is a `ProblemIndex`.
+    `dtype` as for `jaxba.bal.to_problem` (float64 by default; float32 with a warning when
+    JAX's x64 mode is off).
     """
     check(rec)
     image_ids = np.array(sorted(rec.images), dtype=np.int64)
@@ -1115,7 +1117,7 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
 
     camera_row = {int(c): r for r, c in enumerate(camera_ids.tolist())}
     intrinsics_index = np.array([camera_row[rec.images[i].camera_id] for i in image_ids.tolist()], np.int64)
-    dtype = np.float64 if jax.config.jax_enable_x64 else np.float32
+    dtype = float_dtype(dtype, "jaxba.colmap")
     poses = np.stack([np.concatenate([rec.images[i].qvec / np.linalg.norm(rec.images[i].qvec),
                                       rec.images[i].tvec]) for i in image_ids.tolist()])
     points = np.stack([rec.points3D[p].xyz for p in point_ids.tolist()])

@@ -170,3 +170,26 @@ def test_problem_build_sorts_by_point_and_remembers_the_order():
     np.testing.assert_array_equal(problem.point_index, [0, 0, 1, 1])
     np.testing.assert_array_equal(problem.observations, obs[np.asarray(problem.observation_order)])
     np.testing.assert_array_equal(problem.camera_index, cam[np.asarray(problem.observation_order)])
+
+
+def test_precision_is_explicit_when_x64_is_off(tmp_path, monkeypatch):
+    import jax
+    import warnings
+
+    from jaxba import _problem
+
+    path = _write(tmp_path, GOOD)
+    assert bal.load(path)[1].points.dtype == np.float64  # x64 on (conftest): float64
+    monkeypatch.setattr(_problem, "_warned_float32", False)
+    with jax.enable_x64(False):
+        with pytest.warns(UserWarning, match="x64 mode is off.*float32"):
+            problem, params = bal.load(path)
+        assert params.points.dtype == np.float32 and problem.observations.dtype == np.float32
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            bal.load(path)  # said once per process, not at every load
+            assert bal.load(path, dtype=np.float32)[1].cameras.dtype == np.float32
+        with pytest.raises(ValueError, match="dtype=float64 needs JAX's x64 mode"):
+            bal.load(path, dtype=np.float64)
+    with pytest.raises(ValueError, match="float32 or float64"):
+        bal.load(path, dtype=np.int32)

@@ -35,6 +35,7 @@ def test_json_summary_and_output_files(small_file, tmp_path, capsys):
     refined = bal.read(summary["output_bal"])
     np.testing.assert_allclose(ply.read_points(summary["output_ply"]), refined.points, rtol=1e-9)
     assert small_file.read_bytes() == before
+    assert set(summary["blas_threads"].values()) == {1}
     # A second run into the same directory refuses to overwrite the earlier results.
     assert main(["solve", str(small_file), "--json", "--output", str(out_dir)]) == 2
     assert "already exists" in capsys.readouterr().err
@@ -69,11 +70,17 @@ def test_bad_file_gives_a_clear_error_and_exit_code(tmp_path, capsys):
 
 def test_module_entry_point_in_float32(small_file):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop("OPENBLAS_NUM_THREADS", None)
     run = subprocess.run([sys.executable, "-m", "jaxba", "solve", str(small_file), "--float32", "--json",
                           "--quiet"], capture_output=True, text=True, env=env, timeout=600)
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
     assert summary["dtype"] == "float32"
+    # A fresh process with nothing exported: every BLAS, the OpenBLAS behind jax's LAPACK among
+    # them, runs on the one thread jaxba chose (setting OPENBLAS_NUM_THREADS after numpy had
+    # loaded it did nothing).
+    assert any("scipy.libs" in path for path in summary["blas_threads"]), summary["blas_threads"]
+    assert set(summary["blas_threads"].values()) == {1}, summary["blas_threads"]
     assert summary["final_cost"] < 1e-2 * summary["initial_cost"]
     bad = subprocess.run([sys.executable, "-m", "jaxba", "solve", "/nonexistent.txt"],
                          capture_output=True, text=True, env=env, timeout=600)
