@@ -183,10 +183,8 @@ def worker_jaxba(data, cfg, variant):
     else:
         # LevenbergMarquardt's own choice (as bench/bal.py runs it), made explicit so that PCG
         # gets --eta: DenseSchur for small reduced systems with camera-pair lists, else SchurPCG.
-        from jaxba._schur import choose_linear_solver
-
         problem, params = bal.to_problem(bal_data, camera_pairs="auto")
-        linear_solver = choose_linear_solver(problem, 9 * bal_data.num_cameras, None)
+        linear_solver = problem.structure.linear_solver
         if isinstance(linear_solver, jaxba.SchurPCG):
             linear_solver = jaxba.SchurPCG(eta=cfg["eta"])
     solver = jaxba.LevenbergMarquardt(

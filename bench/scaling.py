@@ -45,7 +45,6 @@ def worker(args):
 
     jax.config.update("jax_enable_x64", not args.float32)
     import jaxba
-    from jaxba._schur import choose_linear_solver
     from peers import traced_run
 
     data, _ = jaxba.synthetic.bal_scene(args.seed, args.cameras, args.points)
@@ -66,7 +65,7 @@ def worker(args):
     trace, trace_total_s = traced_run(jax, jaxba, problem, params, solver) if args.trace else (None, None)
     print(json.dumps(dict(
         observations=problem.num_observations, cameras=problem.num_cameras, points=problem.num_points,
-        linear_solver=type(choose_linear_solver(problem, problem.num_cameras * 9, linear_solver)).__name__,
+        linear_solver=type(solution.linear_solver).__name__,
         dtype="float32" if args.float32 else "float64", platform=jax.devices()[0].platform,
         initial_cost=float(solution.initial_cost), final_cost=float(solution.final_cost),
         iterations=int(solution.iterations), compile_s=compile_s, warm_s=warm_s,

@@ -57,7 +57,12 @@ from ._problem import (
     cost as cost,
     residuals as residuals,
 )
-from ._schur import DenseSchur as DenseSchur, SchurPCG as SchurPCG
+from ._linear_solvers import (
+    AbstractReducedSolver as AbstractReducedSolver,
+    DenseSchur as DenseSchur,
+    SchurPCG as SchurPCG,
+)
+from ._structure import Structure as Structure, structure_of as structure_of
 from ._solve import (
     History as History,
     IterationInfo as IterationInfo,

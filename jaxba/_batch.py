@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._problem import BAParams, CameraPairs, Fix, Problem
+from ._structure import structure_of
 
 
 def _pad_rows(x, n):
@@ -85,9 +86,9 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     weights = jnp.ones((n_obs,), params.points.dtype) if problem.weights is None else problem.weights
     weights = jnp.concatenate([weights, jnp.zeros((extra,), weights.dtype)])
     order = jnp.concatenate([problem.observation_order, jnp.arange(n_obs, num_observations, dtype=jnp.int32)])
-    dims = {"cameras": problem.camera_manifold.tangent_dim(params.cameras.shape[1]), "points": 3}
-    dims |= {name: problem.group_manifolds[name].tangent_dim(params.groups[name].shape[1])
-             for name, _ in problem.group_rows}
+    structure = structure_of(problem, params)
+    dims = {"cameras": structure.camera_tangent_dim, "points": structure.point_dim}
+    dims |= dict(zip(structure.groups.names, structure.groups.dims))
     sizes = {"cameras": (problem.num_cameras, num_cameras), "points": (problem.num_points, num_points)}
     sizes |= {name: (rows, group_rows[name]) for name, rows in problem.group_rows}
     fixed = {name: _fix_from(problem.fixed.get(name), old, new, dims[name]) for name, (old, new) in sizes.items()}
@@ -107,6 +108,7 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         num_cameras=num_cameras,
         num_points=num_points,
         group_rows=tuple((name, group_rows[name]) for name, _ in problem.group_rows),
+        stored_dims=problem.stored_dims,
     )
     padded_params = BAParams(
         cameras=_pad_rows(params.cameras, num_cameras),

@@ -2,8 +2,11 @@
 
 A residual is a pure function ``residual(camera, point, observation) -> r`` of one observation;
 jaxba gathers and vmaps it. Each residual class names the update rule of its camera rows in
-``camera_manifold``.
+``camera_manifold`` and, where it is fixed, their stored dimension in ``camera_dim`` (which lets
+`Problem.build` know the problem's `Structure` without an example of the parameters).
 """
+
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -39,6 +42,7 @@ class SnavelyReprojection(eqx.Module):
     Euclidean (the angle-axis is updated by addition, as in Ceres' BAL example)."""
 
     camera_manifold: AbstractManifold = Euclidean()
+    camera_dim: ClassVar[int] = 9
 
     def __call__(self, camera, point, observation):
         return snavely_project(camera, point) - observation
@@ -49,6 +53,7 @@ class SnavelySE3Reprojection(eqx.Module):
     ``(qw, qx, qy, qz, tx, ty, tz, f, k1, k2)`` = ``T_cam_world`` then intrinsics; 9 tangent."""
 
     camera_manifold: AbstractManifold = SE3Prefix()
+    camera_dim: ClassVar[int] = 10
 
     def __call__(self, camera, point, observation):
         p_cam = se3_act(camera[:7], point)
@@ -67,6 +72,7 @@ class PinholeReprojection(eqx.Module):
     cx: Float[Array, ""]
     cy: Float[Array, ""]
     camera_manifold: AbstractManifold = Euclidean()
+    camera_dim: ClassVar[int] = 6
 
     def __init__(self, fx, fy, cx, cy):
         self.fx, self.fy = jnp.asarray(fx), jnp.asarray(fy)

@@ -200,18 +200,14 @@ def _solve(args) -> int:
     load_seconds = time.perf_counter() - t0
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
                      "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
-    if linear_solver is None and problem.camera_pairs is None:
+    if linear_solver is None and not jaxba.structure_of(problem, params).dense_schur_fits:
         linear_solver = jaxba.SchurPCG(eta=args.eta)
     monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet)
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
                                       callback=None if args.compilation_cache else monitor)
-    from jaxba._problem import camera_tangent_dim, group_layout
-    from jaxba._schur import choose_linear_solver
-
-    reduced = problem.num_cameras * camera_tangent_dim(problem, params) + group_layout(problem, params).size
-    chosen = type(choose_linear_solver(problem, reduced, linear_solver)).__name__
+    chosen = type(jaxba.structure_of(problem, params).resolve_linear_solver(linear_solver)).__name__
     dtype = "float32" if args.float32 else "float64"
     print(f"jaxba {jaxba.__version__}: {args.file}: {counts['cameras']} cameras, {counts['points']} "
           f"points, {counts['observations']} observations; {chosen}, {dtype}. "

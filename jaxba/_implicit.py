@@ -23,7 +23,6 @@ from jaxtyping import Array
 from . import _blocks as blocks
 from ._jacobian import (
     Linearization,
-    _tangent_zeros,
     assemble,
     camera_point_matvec,
     camera_point_rmatvec,
@@ -33,21 +32,10 @@ from ._jacobian import (
     sum_per_group_unknown,
     sum_per_point,
 )
-from ._problem import (
-    BAParams,
-    FixedMasks,
-    Problem,
-    camera_tangent_dim,
-    cost,
-    fixed_masks,
-    gathered,
-    group_flat_index,
-    group_layout,
-    is_plain_least_squares,
-    retract,
-    split_groups,
-)
-from ._schur import DenseSchur, SchurPCG, choose_linear_solver, damped_step
+from ._linear_solvers import AbstractReducedSolver, SchurPCG
+from ._problem import BAParams, Problem, cost, gathered, is_plain_least_squares, retract
+from ._schur import damped_step
+from ._structure import FixedMasks, Structure, fixed_masks, group_flat_index, split_groups
 
 
 class ImplicitAdjoint(eqx.Module):
@@ -76,7 +64,7 @@ class ImplicitAdjoint(eqx.Module):
     hessian: str = eqx.field(static=True, default="exact")
     damping: Optional[float] = eqx.field(static=True, default=None)
     refinement_steps: int = eqx.field(static=True, default=2)
-    linear_solver: Optional[SchurPCG | DenseSchur] = eqx.field(static=True, default=None)
+    linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.hessian not in ("exact", "gauss_newton"):
@@ -96,17 +84,17 @@ def _stop_gradient(tree):
     return eqx.combine(jax.lax.stop_gradient(arrays), static)
 
 
-def _ambient_fixed(problem: Problem, params: BAParams, masks: FixedMasks):
+def _ambient_fixed(problem: Problem, structure: Structure, masks: FixedMasks):
     """Fixed masks in stored coordinates (``None`` where nothing of a kind is fixed)."""
     cameras = None
     if masks.cameras is not None:
-        cameras = problem.camera_manifold.ambient_mask(masks.cameras, params.cameras.shape[1])
+        cameras = problem.camera_manifold.ambient_mask(masks.cameras, structure.camera_dim)
     groups = {}
     if masks.groups is not None:
-        layout = group_layout(problem, params)
+        layout = structure.groups
+        stored = dict(zip(layout.names, layout.stored_dims))
         for name, mask in split_groups(layout, masks.groups).items():
-            manifold = problem.group_manifolds[name]
-            groups[name] = manifold.ambient_mask(mask, params.groups[name].shape[1])
+            groups[name] = problem.group_manifolds[name].ambient_mask(mask, stored[name])
     return cameras, masks.points, groups
 
 
@@ -122,28 +110,26 @@ def _with_fixed_from(x: BAParams, params0: BAParams, fixed) -> BAParams:
     )
 
 
-def tangent_gradient(problem: Problem, x: BAParams, masks: FixedMasks):
+def tangent_gradient(problem: Problem, structure: Structure, x: BAParams, masks: FixedMasks):
     """``G(x)``: the gradient of the cost in tangent coordinates at ``x``, zero where fixed."""
-    layout = group_layout(problem, x)
-    dc = camera_tangent_dim(problem, x)
     dtype = x.points.dtype
     zeros = (
-        jnp.zeros((problem.num_cameras, dc), dtype),
-        jnp.zeros((problem.num_points, 3), dtype),
-        jnp.zeros((layout.size,), dtype),
+        jnp.zeros((structure.num_cameras, structure.camera_tangent_dim), dtype),
+        jnp.zeros((structure.num_points, 3), dtype),
+        jnp.zeros((structure.groups.size,), dtype),
     )
-    g_cam, g_pt, g_grp = jax.grad(lambda d: cost(problem, retract(problem, x, *d)))(zeros)
+    g_cam, g_pt, g_grp = jax.grad(lambda d: cost(problem, retract(problem, structure, x, *d)))(zeros)
     free = lambda g, mask: g if mask is None else g * (1 - mask)
     return free(g_cam, masks.cameras), free(g_pt, masks.points), free(g_grp, masks.groups)
 
 
-def exact_hessian_blocks(problem: Problem, x: BAParams, masks: FixedMasks) -> Linearization:
+def exact_hessian_blocks(problem: Problem, structure: Structure, x: BAParams,
+                         masks: FixedMasks) -> Linearization:
     """The Hessian of the (robust, weighted) cost in tangent coordinates, as the blocks of a
     `Linearization` (gradients zero): one ``jax.hessian`` per observation, of size
     ``dc + 3 + K``."""
-    layout = group_layout(problem, x)
-    zero_cam, zero_pt, zero_groups = _tangent_zeros(problem, x, layout)
-    dc, K = zero_cam.shape[0], sum(layout.dims)
+    layout = structure.groups
+    dc, K = structure.camera_tangent_dim, sum(layout.dims)
     f = observation_function(problem, x, lambda r: r)
     plain = is_plain_least_squares(problem)
 
@@ -180,7 +166,7 @@ def exact_hessian_blocks(problem: Problem, x: BAParams, masks: FixedMasks) -> Li
     if K:
         groups = dict(H_cg=H[:, c, g], H_gg=H[:, g, g], H_gp=H[:, g, p],
                       g_grp=jnp.zeros((problem.num_observations, K), H.dtype))
-    return assemble(problem, x, jnp.zeros((), H.dtype), None, None, None, None,
+    return assemble(problem, structure, jnp.zeros((), H.dtype), None, None, None, None,
                     U=sum_per_camera(problem, H[:, c, c]), V=sum_per_point(problem, H[:, p, p]),
                     H_cp=H[:, c, p], g_cam=zeros, g_pt=zeros[:, :3], **groups)
 
@@ -241,7 +227,8 @@ def _solve_normal(problem, lin, masks, b, adjoint: ImplicitAdjoint, linear_solve
     return x
 
 
-def implicit_solution(problem: Problem, params0: BAParams, x_star: BAParams, adjoint: ImplicitAdjoint):
+def implicit_solution(problem: Problem, structure: Structure, params0: BAParams, x_star: BAParams,
+                      adjoint: ImplicitAdjoint):
     """``x_star`` (already solved) with the implicit-function derivative attached, as a function
     of every floating-point array of `problem` and `params0`."""
     diff, rest = eqx.partition((problem, params0), eqx.is_inexact_array)
@@ -256,36 +243,31 @@ def implicit_solution(problem: Problem, params0: BAParams, x_star: BAParams, adj
         x_star, diff, arrays = primals
         _, diff_dot, _ = tangents
         problem, params0 = eqx.combine(diff, arrays, static)
-        layout = group_layout(problem, x_star)
-        masks = fixed_masks(problem, x_star, layout)
-        fixed = _ambient_fixed(problem, x_star, masks)
+        dtype = x_star.points.dtype
+        masks = fixed_masks(structure, problem.fixed, dtype)
+        fixed = _ambient_fixed(problem, structure, masks)
 
         def G(diff):
             problem, params0 = eqx.combine(diff, arrays, static)
-            return tangent_gradient(problem, _with_fixed_from(x_star, params0, fixed), masks)
+            return tangent_gradient(problem, structure, _with_fixed_from(x_star, params0, fixed), masks)
 
         _, G_dot = jax.jvp(G, (diff,), (diff_dot,))
         if adjoint.hessian == "exact":
-            lin = exact_hessian_blocks(problem, x_star, masks)
+            lin = exact_hessian_blocks(problem, structure, x_star, masks)
         else:
-            lin = linearize(problem, x_star)
-        reduced = problem.num_cameras * camera_tangent_dim(problem, x_star) + layout.size
-        linear_solver = adjoint.linear_solver
-        if linear_solver is None:
-            linear_solver = choose_linear_solver(problem, reduced, None)
-            if isinstance(linear_solver, SchurPCG):
-                linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)
-        else:
-            linear_solver = choose_linear_solver(problem, reduced, linear_solver)
-        dtype = x_star.points.dtype
-        G_dot = G_dot if layout.size else G_dot[:2] + (None,)
+            lin = linearize(problem, x_star, structure, masks)
+        linear_solver = structure.resolve_linear_solver(adjoint.linear_solver)
+        if adjoint.linear_solver is None and isinstance(linear_solver, SchurPCG):
+            # A derivative wants the solve itself, not an LM step's truncated one.
+            linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)
+        G_dot = G_dot if structure.groups.size else G_dot[:2] + (None,)
         solve = lambda matvec, b: _solve_normal(problem, lin, masks, b, adjoint, linear_solver, dtype)
         x_dot = jax.lax.custom_linear_solve(
             lambda v: normal_matvec(problem, lin, v, masks), G_dot, solve, symmetric=True
         )
         delta_dot = jax.tree_util.tree_map(jnp.negative, x_dot)
         zeros = jax.tree_util.tree_map(jnp.zeros_like, delta_dot)
-        _, moved = jax.jvp(lambda d: retract(problem, x_star, *d), (zeros,), (delta_dot,))
+        _, moved = jax.jvp(lambda d: retract(problem, structure, x_star, *d), (zeros,), (delta_dot,))
         params0_dot = diff_dot[1]
         return x_star, _with_fixed_from(moved, params0_dot, fixed)
 

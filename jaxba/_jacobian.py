@@ -20,17 +20,8 @@ from jaxtyping import Array, Float, Int
 
 from . import _blocks as blocks
 from ._loss import robustify
-from ._problem import (
-    BAParams,
-    Problem,
-    _check_groups,
-    camera_tangent_dim,
-    fixed_masks,
-    gathered,
-    group_flat_index,
-    group_layout,
-    is_plain_least_squares,
-)
+from ._problem import BAParams, Problem, _check_groups, gathered, is_plain_least_squares
+from ._structure import FixedMasks, Structure, fixed_masks, group_flat_index, structure_of
 
 
 class Linearization(eqx.Module):
@@ -150,11 +141,10 @@ def observation_function(problem: Problem, params: BAParams, value_of_residual):
     return f
 
 
-def _tangent_zeros(problem: Problem, params: BAParams, layout):
-    dtype = params.points.dtype
-    dc = camera_tangent_dim(problem, params)
+def _tangent_zeros(structure: Structure, dtype):
+    layout = structure.groups
     zero_groups = {name: jnp.zeros((dim,), dtype) for name, dim in zip(layout.names, layout.dims)}
-    return jnp.zeros((dc,), dtype), jnp.zeros((3,), dtype), zero_groups
+    return jnp.zeros((structure.camera_tangent_dim,), dtype), jnp.zeros((3,), dtype), zero_groups
 
 
 def _mask_columns(J, fixed, index):
@@ -165,15 +155,13 @@ def _mask_columns(J, fixed, index):
     return J * (1 - fixed[index])[:, None, :]
 
 
-def jacobian_blocks(problem: Problem, params: BAParams):
+def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, masks: FixedMasks):
     """Residuals ``(n, r)`` and tangent-space blocks ``J_cam (n, r, dc)``, ``J_pt (n, r, 3)`` and,
     with further groups, ``J_grp (n, r, K)`` (else ``None``); fixed columns are zero."""
-    _check_groups(problem, params)
-    layout = group_layout(problem, params)
-    masks = fixed_masks(problem, params, layout)
+    layout = structure.groups
     f = observation_function(problem, params, lambda r: (r, r))
     jac = jax.jacrev(f, argnums=(0, 1, 2), has_aux=True)
-    zero_cam, zero_pt, zero_groups = _tangent_zeros(problem, params, layout)
+    zero_cam, zero_pt, zero_groups = _tangent_zeros(structure, params.points.dtype)
     cameras, points, rows = gathered(problem, params)
     (J_cam, J_pt, J_groups), r = jax.vmap(jac, in_axes=(None, None, None, 0, 0, 0, 0))(
         zero_cam, zero_pt, zero_groups, cameras, points, problem.observations, rows
@@ -187,14 +175,14 @@ def jacobian_blocks(problem: Problem, params: BAParams):
     return r, J_cam, J_pt, J_grp
 
 
-def assemble(problem: Problem, params: BAParams, cost, residuals, J_cam, J_pt, J_grp,
+def assemble(problem: Problem, structure: Structure, cost, residuals, J_cam, J_pt, J_grp,
              U, V, H_cp, g_cam, g_pt, H_cg=None, H_gg=None, H_gp=None, g_grp=None):
     """A `Linearization` from the camera and point blocks ``U`` and ``V`` (already summed), the
     per-observation blocks of the rest of the normal matrix (``JᵀJ`` or an exact Hessian) and
     the per-observation gradients, summed per camera and per point."""
     groups = {}
     if problem.group_names:
-        layout = group_layout(problem, params)
+        layout = structure.groups
         index = group_flat_index(problem, layout)
         groups = dict(
             J_grp=J_grp,
@@ -219,9 +207,18 @@ def assemble(problem: Problem, params: BAParams, cost, residuals, J_cam, J_pt, J
     )
 
 
-def linearize(problem: Problem, params: BAParams) -> Linearization:
-    """Residuals, Jacobian blocks, and the blocks of ``JᵀJ`` and ``Jᵀr``."""
-    r, J_cam, J_pt, J_grp = jacobian_blocks(problem, params)
+def linearize(problem: Problem, params: BAParams, structure: Optional[Structure] = None,
+              masks: Optional[FixedMasks] = None) -> Linearization:
+    """Residuals, Jacobian blocks, and the blocks of ``JᵀJ`` and ``Jᵀr``.
+
+    `structure` and `masks` are those of ``(problem, params)``; the solver passes the ones it
+    built once, a direct call derives them."""
+    if structure is None:
+        _check_groups(problem, params)
+        structure = structure_of(problem, params)
+    if masks is None:
+        masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+    r, J_cam, J_pt, J_grp = jacobian_blocks(problem, structure, params, masks)
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)
     else:
@@ -238,7 +235,7 @@ def linearize(problem: Problem, params: BAParams) -> Linearization:
             g_grp=_transpose_times_vector(J_grp, r),
         )
     return assemble(
-        problem, params, total, r, J_cam, J_pt, J_grp,
+        problem, structure, total, r, J_cam, J_pt, J_grp,
         U=sum_of_products_per_camera(problem, J_cam, J_cam),
         V=sum_of_products_per_point(problem, J_pt, J_pt),
         H_cp=None,

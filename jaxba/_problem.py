@@ -17,22 +17,12 @@ from jaxtyping import Array, Float, Int
 
 from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
+from ._structure import FixedMasks, Structure, make_structure, problem_structure, split_groups
 
 # The dense Schur solver sums one d×d block per pair of observations of the same point (a chunk
 # of pairs at a time); its pair lists hold 12 bytes per pair on the device and ~40 while
 # Problem.build makes them. Above this many pairs (1.2 GB of lists) PCG is the choice.
 MAX_CAMERA_PAIRS = 100_000_000
-# Reduced camera systems up to this size are solved by dense Cholesky when the solver is chosen
-# automatically. Measured with bench/bal.py on 2 CPU cores: dense Schur is faster than PCG at 73
-# BAL cameras (657) and reaches Ceres' SPARSE_SCHUR cost where truncated PCG stops 0.3% above
-# it; PCG is ~1.2x faster at 49 cameras. At 177 cameras (1593 unknowns, 1M observations of
-# bench/scaling.py) dense took 8.2 s against PCG's 23.3 s (4 vs 7 LM iterations), at parity with
-# Ceres' SPARSE_SCHUR (8.6 s); at 299 cameras (2691 unknowns, 2M observations) 11.7 s against
-# 71.0 s, at 502 cameras (4518, 4M) dense took 27.8 s. Past ~5000 unknowns the O(n³) factorisation
-# and the O(n²) matrix (200 MB at 5000) take over. jaxls and GTSAM put the cross-over lower
-# (1000-2000), with sparse Cholesky in the comparison; jaxba's alternative is PCG.
-DENSE_SCHUR_MAX_SIZE = 5000
-
 
 _warned_float32 = False
 
@@ -137,6 +127,23 @@ class Fix(eqx.Module):
         return rows[:, None] * coordinates[None, :]
 
 
+class FunctionResidual(eqx.Module):
+    """A residual given as a plain function, held as static data.
+
+    A function is no JAX type, so as a leaf of `Problem` it made ``jax.jit(jaxba.solve)`` and
+    ``jax.vmap`` refuse the problem; `Problem.build` wraps it in this. Residuals that are
+    Equinox modules stay pytrees, so their array fields remain traced and differentiable."""
+
+    function: Callable = eqx.field(static=True)
+
+    @property
+    def camera_manifold(self):
+        return getattr(self.function, "camera_manifold", Euclidean())
+
+    def __call__(self, camera, point, observation, **group_rows):
+        return self.function(camera, point, observation, **group_rows)
+
+
 class CameraPairs(eqx.Module):
     """For each pair ``a < b`` of observations of one point, the off-diagonal block
     ``(camera_index[a], camera_index[b])`` of the reduced camera matrix it adds to. Sorted by
@@ -173,10 +180,27 @@ class Problem(eqx.Module):
     num_cameras: int = eqx.field(static=True)
     num_points: int = eqx.field(static=True)
     group_rows: tuple = eqx.field(static=True, default=())
+    # (camera_dim, ((group name, dim), ...)): stored dimensions, when Problem.build knew them.
+    stored_dims: Optional[tuple] = eqx.field(static=True, default=None)
 
     @property
     def num_observations(self) -> int:
         return self.camera_index.shape[0]
+
+    @property
+    def structure(self) -> Structure:
+        """The problem's `Structure` (sizes, group layout, the automatic linear solver). Needs
+        the stored dimensions, which `Problem.build` records when given ``params=`` or
+        ``camera_dim=`` (and ``group_dims=``), or when the residual declares ``camera_dim``;
+        `jaxba.bal` and `jaxba.colmap` always do."""
+        if self.stored_dims is None:
+            raise ValueError(
+                "this problem does not know its parameter dimensions; pass params= (or "
+                "camera_dim= and group_dims=) to Problem.build, or use "
+                "jaxba.structure_of(problem, params)."
+            )
+        camera_dim, group_dims = self.stored_dims
+        return problem_structure(self, camera_dim, dict(group_dims))
 
     @classmethod
     def build(
@@ -191,6 +215,8 @@ class Problem(eqx.Module):
         camera_manifold: Optional[AbstractManifold] = None,
         camera_pairs: str | bool = "auto",
         camera_dim: Optional[int] = None,
+        group_dims: Optional[dict] = None,
+        params: Optional["BAParams"] = None,
         loss: Optional[AbstractLoss] = None,
         weights=None,
         groups: Optional[dict] = None,
@@ -209,8 +235,14 @@ class Problem(eqx.Module):
         - `camera_manifold`: how camera rows are updated; by default `residual.camera_manifold`
           or `Euclidean()`.
         - `camera_pairs`: whether to precompute the pair lists for `DenseSchur`: ``True``,
-          ``False`` or ``"auto"`` (when the reduced system is small enough for dense Cholesky;
-          needs `camera_dim`, the tangent dimension of a camera).
+          ``False`` or ``"auto"`` (when the reduced system, cameras and group rows, is small
+          enough for dense Cholesky; needs the dimensions below).
+        - `params`: an example of the parameters (the initial values, say), from which the
+          stored dimensions of cameras and group rows are read; or give them as
+          `camera_dim` (stored dimension of a camera row; by default ``residual.camera_dim``
+          where the residual declares it) and `group_dims` (``{name: stored dimension}``).
+          They make ``problem.structure`` available and let ``camera_pairs="auto"`` decide;
+          without them ``"auto"`` builds no pair lists (with a warning) and `SchurPCG` is used.
         - `loss`: a robust loss (`HuberLoss(scale)`, `CauchyLoss(scale)`, ...); least squares
           by default. It enters the normal equations through Ceres' corrector.
         - `weights`: optional non-negative per-observation weights: the cost of observation
@@ -286,10 +318,25 @@ class Problem(eqx.Module):
 
         if camera_manifold is None:
             camera_manifold = getattr(residual, "camera_manifold", Euclidean())
+        stored_dims = _stored_dims(residual, params, camera_dim, group_dims, tuple(group_rows))
         auto_pairs = camera_pairs == "auto"
         if auto_pairs:
-            size = None if camera_dim is None else num_cameras * camera_dim
-            camera_pairs = size is not None and size <= DENSE_SCHUR_MAX_SIZE
+            if stored_dims is None:
+                warnings.warn(
+                    "jaxba: Problem.build(camera_pairs='auto') does not know the parameter "
+                    "dimensions, so it builds no camera-pair lists and solves will use SchurPCG; "
+                    "pass params= (or camera_dim= and group_dims=), or camera_pairs=True/False.",
+                    stacklevel=2,
+                )
+                camera_pairs = False
+            else:
+                sizing = make_structure(
+                    num_cameras=num_cameras, num_points=num_points, num_observations=n_obs,
+                    camera_manifold=camera_manifold, group_rows=tuple(group_rows),
+                    group_manifolds=group_manifolds, has_camera_pairs=True,
+                    camera_dim=stored_dims[0], group_dims=dict(stored_dims[1]),
+                )
+                camera_pairs = sizing.dense_schur_fits
         pairs = None
         if camera_pairs:
             try:
@@ -305,7 +352,7 @@ class Problem(eqx.Module):
                 stacklevel=2,
             )
         problem = cls(
-            residual=residual,
+            residual=residual if isinstance(residual, eqx.Module) else FunctionResidual(residual),
             camera_index=jnp.asarray(camera_index),
             point_index=jnp.asarray(point_index),
             observations=jax.tree_util.tree_map(jnp.asarray, observations),
@@ -320,6 +367,7 @@ class Problem(eqx.Module):
             num_cameras=int(num_cameras),
             num_points=int(num_points),
             group_rows=tuple(group_rows),
+            stored_dims=stored_dims,
         )
         if n_obs >= _TRIM_AFTER_OBSERVATIONS:
             _return_freed_host_memory()
@@ -328,6 +376,28 @@ class Problem(eqx.Module):
     @property
     def group_names(self) -> tuple:
         return tuple(name for name, _ in self.group_rows)
+
+
+def _stored_dims(residual, params, camera_dim, group_dims, group_rows):
+    """``(camera_dim, ((name, dim), ...))`` from an example of the parameters or the given
+    dimensions; ``None`` where they are not known."""
+    names = [name for name, _ in group_rows]
+    if params is not None:
+        if camera_dim is not None or group_dims is not None:
+            raise ValueError("give the parameter dimensions once: params= or camera_dim=/group_dims=, not both.")
+        camera_dim = np.shape(params.cameras)[-1]
+        missing = sorted(set(names) - set(params.groups))
+        if missing:
+            raise ValueError(f"params.groups lacks the parameter groups {missing}.")
+        group_dims = {name: np.shape(params.groups[name])[-1] for name in names}
+    if camera_dim is None:
+        camera_dim = getattr(residual, "camera_dim", None)
+    group_dims = {} if group_dims is None and not names else group_dims
+    if camera_dim is None or group_dims is None:
+        return None
+    if sorted(group_dims) != sorted(names):
+        raise ValueError(f"group_dims names {sorted(group_dims)}, but the parameter groups are {sorted(names)}.")
+    return int(camera_dim), tuple((name, int(group_dims[name])) for name in names)
 
 
 def _group_index(name, group, camera_index, num_cameras):
@@ -528,76 +598,6 @@ def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
     return 0.5 * jnp.sum(w * rho)
 
 
-def camera_tangent_dim(problem: Problem, params: BAParams) -> int:
-    return problem.camera_manifold.tangent_dim(params.cameras.shape[1])
-
-
-class GroupLayout(eqx.Module):
-    """Where the tangent coordinates of the further groups sit in one flat vector: group
-    ``name`` owns ``offset + row·dim + (0..dim-1)``, in the order of `Problem.group_names`."""
-
-    names: tuple = eqx.field(static=True)
-    rows: tuple = eqx.field(static=True)
-    dims: tuple = eqx.field(static=True)
-    offsets: tuple = eqx.field(static=True)
-    size: int = eqx.field(static=True)
-
-
-def group_layout(problem: Problem, params: BAParams) -> GroupLayout:
-    names, rows, dims, offsets, size = [], [], [], [], 0
-    for name, n in problem.group_rows:
-        dim = problem.group_manifolds[name].tangent_dim(params.groups[name].shape[1])
-        names.append(name)
-        rows.append(n)
-        dims.append(dim)
-        offsets.append(size)
-        size += n * dim
-    return GroupLayout(tuple(names), tuple(rows), tuple(dims), tuple(offsets), size)
-
-
-def group_flat_index(problem: Problem, layout: GroupLayout) -> Int[Array, "n_obs K"]:
-    """For each observation, the flat tangent indices of all its group rows, concatenated."""
-    parts = [
-        offset + problem.group_index[name][:, None] * dim + jnp.arange(dim)[None, :]
-        for name, dim, offset in zip(layout.names, layout.dims, layout.offsets)
-    ]
-    return jnp.concatenate(parts, axis=1).astype(jnp.int32)
-
-
-def split_groups(layout: GroupLayout, flat) -> dict:
-    """A flat group tangent vector as ``{name: (rows, dim)}``."""
-    return {
-        name: flat[offset : offset + n * dim].reshape(n, dim)
-        for name, n, dim, offset in zip(layout.names, layout.rows, layout.dims, layout.offsets)
-    }
-
-
-class FixedMasks(eqx.Module):
-    """``1.0`` where a tangent coordinate is fixed; ``None`` where a whole kind is free."""
-
-    cameras: Optional[Array]
-    points: Optional[Array]
-    groups: Optional[Array]  # flat, in `GroupLayout` order
-
-
-def fixed_masks(problem: Problem, params: BAParams, layout: GroupLayout) -> FixedMasks:
-    dtype = params.points.dtype
-    fixed = problem.fixed
-
-    def resolve(name, rows, dim):
-        return fixed[name].resolve(rows, dim, dtype) if name in fixed else None
-
-    cameras = resolve("cameras", problem.num_cameras, camera_tangent_dim(problem, params))
-    points = resolve("points", problem.num_points, 3)
-    groups = None
-    if any(name in fixed for name in layout.names):
-        groups = jnp.concatenate([
-            (resolve(name, n, dim) if name in fixed else jnp.zeros((n, dim), dtype)).reshape(-1)
-            for name, n, dim in zip(layout.names, layout.rows, layout.dims)
-        ])
-    return FixedMasks(cameras, points, groups)
-
-
 def _retract_rows(manifold, rows, delta, fixed_rows):
     new = jax.vmap(manifold.retract)(rows, delta)
     if fixed_rows is None:
@@ -607,7 +607,7 @@ def _retract_rows(manifold, rows, delta, fixed_rows):
     return jnp.where(whole[:, None], rows, new)
 
 
-def retract(problem: Problem, params: BAParams, delta_cameras, delta_points,
+def retract(problem: Problem, structure: Structure, params: BAParams, delta_cameras, delta_points,
             delta_groups=None, masks: Optional[FixedMasks] = None) -> BAParams:
     masks = masks if masks is not None else FixedMasks(None, None, None)
     cameras = _retract_rows(problem.camera_manifold, params.cameras, delta_cameras, masks.cameras)
@@ -616,7 +616,7 @@ def retract(problem: Problem, params: BAParams, delta_cameras, delta_points,
         points = jnp.where(masks.points > 0, params.points, points)
     groups = {}
     if problem.group_names:
-        layout = group_layout(problem, params)
+        layout = structure.groups
         deltas = split_groups(layout, delta_groups)
         fixed = split_groups(layout, masks.groups) if masks.groups is not None else {}
         for name in layout.names:

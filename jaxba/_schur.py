@@ -9,10 +9,10 @@ the reduced camera system is ``S δc = b`` with ``S = U* - W V*⁻¹ Wᵀ`` and
 ``b = -g_c + W V*⁻¹ g_p``; then ``δp = -V*⁻¹ (g_p + Wᵀ δc)``. ``V*`` is block-diagonal with 3×3
 blocks, inverted in closed form.
 
-Two solvers of the reduced system are offered, chosen by passing an object:
-`SchurPCG` (matrix-free ``S·x`` and a Schur-Jacobi preconditioner, truncated by a forcing
-tolerance, for any size) and `DenseSchur` (explicit ``S`` and a Cholesky factorisation, for small
-camera counts).
+The reduced system is an operator (`ReducedSystem`: ``b``, ``S·x``, its diagonal blocks and the
+explicit matrix); the solvers of it are objects (`_linear_solvers.py`): `SchurPCG`
+(matrix-free, Schur-Jacobi preconditioned, truncated by a forcing tolerance, for any size) and
+`DenseSchur` (explicit ``S`` and a Cholesky factorisation, for small camera counts).
 """
 
 from typing import Optional
@@ -20,7 +20,6 @@ from typing import Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 from jaxtyping import Array, Float
 
 from . import _blocks as blocks
@@ -33,51 +32,9 @@ from ._jacobian import (
     sum_per_group_unknown,
     sum_per_point,
 )
-from ._problem import DENSE_SCHUR_MAX_SIZE, FixedMasks, Problem
-
-
-class SchurPCG(eqx.Module):
-    """Preconditioned conjugate gradients on the reduced camera system, never forming ``S``.
-
-    The preconditioner is Schur-Jacobi: the inverses of the diagonal ``dc×dc`` blocks of ``S``.
-    The iteration stops, as Ceres' does inside Levenberg-Marquardt, when the quadratic model
-    ``Q(x) = ½xᵀSx - bᵀx`` stalls: ``i·(Q_i - Q_{i-1})/Q_i < eta`` (Nash and Sofer's forcing
-    test), or after `max_iterations`. ``eta = 0.1`` is Ceres' default; Ceres' BAL example uses
-    1e-2, which costs about twice the PCG iterations for the same final cost on Ladybug-49.
-    """
-
-    eta: float = eqx.field(static=True, default=1e-1)
-    max_iterations: int = eqx.field(static=True, default=500)
-    min_iterations: int = eqx.field(static=True, default=1)
-
-
-class DenseSchur(eqx.Module):
-    """Forms the reduced camera matrix ``S`` explicitly and solves it by Cholesky (lineax).
-
-    Needs the camera-pair lists of `Problem.build(..., camera_pairs=True)`. Exact, and the
-    fastest choice while ``num_cameras × dc`` is small (up to a few thousand).
-    """
-
-
-def choose_linear_solver(problem: Problem, reduced_size: int, linear_solver=None):
-    """The solver to use: the one given, or dense Cholesky for small reduced systems (of
-    `reduced_size` unknowns: cameras and further groups) that have pair lists, else PCG.
-    Decided at trace time from static sizes."""
-    if linear_solver is not None:
-        if isinstance(linear_solver, DenseSchur) and problem.camera_pairs is None:
-            raise ValueError(
-                "DenseSchur needs the camera-pair lists; build the problem with "
-                "Problem.build(..., camera_pairs=True) (jaxba.bal.load(..., camera_pairs=True))."
-            )
-        if not isinstance(linear_solver, (DenseSchur, SchurPCG)):
-            raise TypeError(
-                f"linear_solver must be jaxba.SchurPCG() or jaxba.DenseSchur(), got "
-                f"{type(linear_solver).__name__}."
-            )
-        return linear_solver
-    if problem.camera_pairs is not None and reduced_size <= DENSE_SCHUR_MAX_SIZE:
-        return DenseSchur()
-    return SchurPCG()
+from ._linear_solvers import AbstractReducedSolver
+from ._problem import Problem
+from ._structure import FixedMasks
 
 
 def _inverse_3x3(A):
@@ -120,7 +77,7 @@ def damped_step(
     D_cam: Float[Array, "n_cam dc"],
     D_pt: Float[Array, "n_pt 3"],
     damping: Float[Array, ""],
-    linear_solver,
+    linear_solver: AbstractReducedSolver,
     D_grp: Optional[Float[Array, " n_grp"]] = None,
     masks: Optional[FixedMasks] = None,
 ) -> DampedStep:
@@ -131,11 +88,8 @@ def damped_step(
     entries of ``g`` are zero, so their step is exactly zero and they do not couple.
     """
     masks = FixedMasks(None, None, None) if masks is None else masks
-    system = _ReducedSystem.build(problem, lin, D_cam, D_pt, damping, D_grp, masks)
-    if isinstance(linear_solver, DenseSchur):
-        x, iterations = _solve_dense(problem, lin, system)
-    else:
-        x, iterations = _solve_pcg(system, linear_solver)
+    system = ReducedSystem.build(problem, lin, D_cam, D_pt, damping, D_grp, masks)
+    x, iterations = linear_solver.solve(system)
     delta_cameras, delta_groups = x
     t = camera_point_rmatvec(lin, delta_cameras[problem.camera_index])
     if delta_groups is not None:
@@ -144,7 +98,7 @@ def damped_step(
     return DampedStep(delta_cameras, delta_points, iterations, delta_groups)
 
 
-class _ReducedSystem(eqx.Module):
+class ReducedSystem(eqx.Module):
     """The reduced system ``S x = b`` over ``x = (cameras, groups)``, points eliminated:
     ``S = U* - W V*⁻¹ Wᵀ`` where ``U*`` also holds the camera-group and group-group blocks."""
 
@@ -167,7 +121,7 @@ class _ReducedSystem(eqx.Module):
             D_grp_damped = _plus(damping * D_grp, masks.groups)
             WgV_inv = blocks.matmul(lin.W_grp, V_inv[problem.point_index])
             b_grp = -lin.g_grp + sum_per_group_unknown(lin, blocks.matvec(lin.W_grp, V_inv_g))
-        return _ReducedSystem(
+        return ReducedSystem(
             problem, lin, U_damped, D_grp_damped, V_inv, WgV_inv, (b_cam, b_grp),
         )
 
@@ -197,6 +151,10 @@ class _ReducedSystem(eqx.Module):
 
     def camera_diagonal_blocks(self):
         return schur_jacobi_blocks(self.problem, self.lin, self.U_damped, self.V_inv)
+
+    def matrix(self):
+        """The explicit reduced matrix (see `reduced_matrix`)."""
+        return reduced_matrix(self)
 
     def group_diagonal(self):
         """The diagonal of ``U*`` for the group unknowns, an upper bound of ``S``'s; Jacobi
@@ -241,7 +199,7 @@ def _scatter_blocks(S, rows, cols, values):
     return S.at[rows[:, :, None], cols[:, None, :]].add(values)
 
 
-def reduced_matrix(system: "_ReducedSystem"):
+def reduced_matrix(system: "ReducedSystem"):
     """The explicit reduced matrix over ``(cameras, groups)``: the camera block as in
     `reduced_camera_matrix`, the group blocks scattered entry by entry from every observation
     and every ordered pair of observations of one point."""
@@ -273,73 +231,8 @@ def reduced_matrix(system: "_ReducedSystem"):
     return jnp.block([[S_cc, S_cg], [S_cg.T, S_gg]])
 
 
-def _solve_dense(problem, lin, system: "_ReducedSystem"):
-    S = reduced_matrix(system)
-    b_cam, b_grp = system.b
-    b = b_cam.reshape(-1) if b_grp is None else jnp.concatenate([b_cam.reshape(-1), b_grp])
-    operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
-    solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
-    # A failed factorisation (S not positive definite) leaves non-finite values, which the
-    # trust-region loop treats as a failed step.
-    x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
-    n_c = b_cam.size
-    x_grp = None if b_grp is None else x[n_c:]
-    return (x[:n_c].reshape(b_cam.shape), x_grp), jnp.asarray(1, jnp.int32)
-
-
 def schur_jacobi_blocks(problem, lin, U_damped, V_inv):
     """The diagonal blocks ``S_ii = U*_i - Σ_k W_k V*⁻¹ W_kᵀ`` over camera i's observations."""
     return U_damped - blocks.chunked_segment_sum(
         lambda k: schur_products(problem, lin, V_inv, k, k), problem.camera_index, problem.num_cameras
     )
-
-
-def _tree_dot(a, b):
-    return sum(jnp.sum(x * y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
-
-
-def _axpy(alpha, x, y):
-    return jax.tree_util.tree_map(lambda u, v: alpha * u + v, x, y)
-
-
-def _solve_pcg(system: "_ReducedSystem", options: SchurPCG):
-    P_inv_cam = jnp.linalg.inv(system.camera_diagonal_blocks())
-    P_inv_grp = None if system.D_grp_damped is None else 1.0 / system.group_diagonal()
-    b = system.b
-
-    def precondition(r):
-        r_cam, r_grp = r
-        return blocks.matvec(P_inv_cam, r_cam), (None if r_grp is None else P_inv_grp * r_grp)
-
-    dot = _tree_dot
-    b_dtype = b[0].dtype
-    x0 = jax.tree_util.tree_map(jnp.zeros_like, b)
-    z0 = precondition(b)
-    # state: x, r, p, rz, Q, iteration, done
-    init = (x0, b, z0, dot(b, z0), jnp.zeros((), b_dtype), jnp.asarray(0, jnp.int32), dot(b, b) == 0)
-
-    def cond(state):
-        *_, i, done = state
-        return (~done) & (i < options.max_iterations)
-
-    def body(state):
-        x, r, p, rz, Q_prev, i, _ = state
-        Sp = system.S_times(p)
-        pSp = dot(p, Sp)
-        curvature_ok = pSp > 0
-        alpha = jnp.where(curvature_ok, rz / jnp.where(curvature_ok, pSp, 1.0), 0.0)
-        x = _axpy(alpha, p, x)
-        r = _axpy(-alpha, Sp, r)
-        i = i + 1
-        Q = -0.5 * (dot(b, x) + dot(r, x))
-        zeta = i * (Q - Q_prev) / jnp.where(Q == 0, 1.0, Q)
-        converged = (zeta < options.eta) & (i >= options.min_iterations)
-        z = precondition(r)
-        rz_new = dot(r, z)
-        beta = rz_new / jnp.where(rz == 0, 1.0, rz)
-        p = _axpy(beta, p, z)
-        done = converged | ~curvature_ok | (rz_new <= 0)
-        return x, r, p, rz_new, Q, i, done
-
-    x, *_, iterations, _ = jax.lax.while_loop(cond, body, init)
-    return x, iterations

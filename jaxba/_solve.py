@@ -18,18 +18,11 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_unknown
-from ._problem import (
-    BAParams,
-    Problem,
-    _check_groups,
-    camera_tangent_dim,
-    cost,
-    fixed_masks,
-    group_layout,
-    retract,
-)
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
-from ._schur import DenseSchur, SchurPCG, choose_linear_solver, damped_step
+from ._linear_solvers import AbstractReducedSolver, DenseSchur
+from ._problem import BAParams, Problem, _check_groups, cost, retract
+from ._schur import damped_step
+from ._structure import Structure, fixed_masks, structure_of
 
 
 class Termination(enum.IntEnum):
@@ -88,7 +81,7 @@ class LevenbergMarquardt(eqx.Module):
       iteration and ``"linear_solve"`` once the damped step is solved, for timing.
     """
 
-    linear_solver: Optional[SchurPCG | DenseSchur] = eqx.field(static=True, default=None)
+    linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
     max_iterations: int = eqx.field(static=True, default=50)
     function_tolerance: float = eqx.field(static=True, default=1e-6)
     gradient_tolerance: float = eqx.field(static=True, default=1e-10)
@@ -126,7 +119,7 @@ class History(eqx.Module):
 
 
 class Solution(eqx.Module):
-    """The result of `solve`."""
+    """The result of `solve`; `linear_solver` is the reduced-system solver it used."""
 
     params: BAParams
     termination: Int[Array, ""]
@@ -134,6 +127,7 @@ class Solution(eqx.Module):
     initial_cost: Float[Array, ""]
     final_cost: Float[Array, ""]
     history: History
+    linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
 
     @property
     def value(self) -> BAParams:
@@ -197,18 +191,16 @@ def _norm(params_like) -> Float[Array, ""]:
     return jnp.sqrt(sum(jnp.sum(x * x) for x in leaves))
 
 
-def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt, unrolled: bool = False) -> Solution:
+def _run(problem: Problem, structure: Structure, params: BAParams, solver: LevenbergMarquardt,
+         unrolled: bool = False) -> Solution:
     dtype = params.points.dtype
-    camera_dim = camera_tangent_dim(problem, params)
-    layout = group_layout(problem, params)
-    masks = fixed_masks(problem, params, layout)
-    linear_solver = choose_linear_solver(
-        problem, problem.num_cameras * camera_dim + layout.size, solver.linear_solver
-    )
+    masks = fixed_masks(structure, problem.fixed, dtype)
+    linear_solver = structure.resolve_linear_solver(solver.linear_solver)
     n_hist = solver.max_iterations + 1
     T = Termination
+    linearize_at = lambda x: linearize(problem, x, structure, masks)
 
-    lin = linearize(problem, params)
+    lin = linearize_at(params)
     cost0 = lin.cost
     D_cam, D_pt, D_grp = _marquardt_diagonal(lin, solver)
     g0 = _gradient_max_norm(lin)
@@ -274,7 +266,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt, unrolle
             step_norm <= solver.parameter_tolerance * (x_norm + solver.parameter_tolerance)
         )
 
-        trial = retract(problem, state.params, dc, dp, dg, masks)
+        trial = retract(problem, structure, state.params, dc, dp, dg, masks)
         trial_cost = cost(problem, trial)
         cost_change = state.cost - trial_cost
         relative_decrease = cost_change / jnp.where(step_valid, model_decrease, 1.0)
@@ -289,7 +281,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt, unrolle
             lambda a, b: jnp.where(accepted, a, b), trial, state.params
         )
         new_lin = jax.lax.cond(
-            accepted, lambda: linearize(problem, trial), lambda: state.lin
+            accepted, lambda: linearize_at(trial), lambda: state.lin
         )
         new_cost = jnp.where(accepted, trial_cost, state.cost)
         new_D_cam, new_D_pt, new_D_grp = _marquardt_diagonal(new_lin, solver)
@@ -381,6 +373,7 @@ def _run(problem: Problem, params: BAParams, solver: LevenbergMarquardt, unrolle
         initial_cost=cost0,
         final_cost=final.cost,
         history=final.history,
+        linear_solver=linear_solver,
     )
 
 
@@ -432,24 +425,23 @@ def _solve(problem, params, solver, adjoint) -> Solution:
         raise TypeError(f"solver must be a jaxba.LevenbergMarquardt, got {type(solver).__name__}.")
     _check_shapes(problem, params)
     _check_groups(problem, params)
+    structure = structure_of(problem, params)
     if adjoint is None:
         adjoint = ImplicitAdjoint()
     if isinstance(adjoint, UnrolledAdjoint):
-        layout = group_layout(problem, params)
-        size = problem.num_cameras * camera_tangent_dim(problem, params) + layout.size
-        if not isinstance(choose_linear_solver(problem, size, solver.linear_solver), DenseSchur):
+        if not isinstance(structure.resolve_linear_solver(solver.linear_solver), DenseSchur):
             raise ValueError(
                 "UnrolledAdjoint needs linear_solver=DenseSchur() (and a problem built with "
                 "camera_pairs=True): PCG's while_loop has no reverse-mode derivative."
             )
-        return _run(problem, params, solver, unrolled=True)
+        return _run(problem, structure, params, solver, unrolled=True)
     if not isinstance(adjoint, ImplicitAdjoint):
         raise TypeError(
             f"adjoint must be jaxba.ImplicitAdjoint() or jaxba.UnrolledAdjoint(), got "
             f"{type(adjoint).__name__}."
         )
-    solution = _run(_stop_gradient(problem), _stop_gradient(params), solver)
-    x = implicit_solution(problem, params, solution.params, adjoint)
+    solution = _run(_stop_gradient(problem), structure, _stop_gradient(params), solver)
+    x = implicit_solution(problem, structure, params, solution.params, adjoint)
     # The value is the solver's; the derivative is that of the cost at the (differentiable)
     # solution, which by the envelope theorem is the derivative of the optimal cost.
     final = cost(problem, x)

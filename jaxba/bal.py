@@ -192,6 +192,7 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
         cameras = np.concatenate([q, data.cameras[:, 3:]], axis=1)
     else:
         raise ValueError(f"pose must be 'angle_axis' or 'se3', got {pose!r}.")
+    params = BAParams(cameras=jax.numpy.asarray(cameras, dtype), points=jax.numpy.asarray(data.points, dtype))
     problem = Problem.build(
         residual,
         data.camera_index,
@@ -200,9 +201,8 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
         num_cameras=data.num_cameras,
         num_points=data.num_points,
         camera_pairs=camera_pairs,
-        camera_dim=9,
+        params=params,
     )
-    params = BAParams(cameras=jax.numpy.asarray(cameras, dtype), points=jax.numpy.asarray(data.points, dtype))
     return problem, params
 
 

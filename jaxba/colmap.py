@@ -1123,6 +1123,11 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
     points = np.stack([rec.points3D[p].xyz for p in point_ids.tolist()])
     intrinsics = np.stack([rec.cameras[c].params for c in camera_ids.tolist()])
 
+    params = BAParams(
+        cameras=jnp.asarray(poses, dtype),
+        points=jnp.asarray(points, dtype),
+        groups={"intrinsics": jnp.asarray(intrinsics, dtype)},
+    )
     problem = Problem.build(
         ColmapReprojection(model),
         camera_index,
@@ -1131,14 +1136,9 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
         num_cameras=int(image_ids.size),
         num_points=int(point_ids.size),
         camera_pairs=camera_pairs,
-        camera_dim=6,
+        params=params,
         groups={"intrinsics": ParameterGroup(intrinsics_index, per="camera")},
         fixed=None if refine_intrinsics else {"intrinsics": True},
-    )
-    params = BAParams(
-        cameras=jnp.asarray(poses, dtype),
-        points=jnp.asarray(points, dtype),
-        groups={"intrinsics": jnp.asarray(intrinsics, dtype)},
     )
     index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1), model)
     return problem, params, index

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxba
-from jaxba._problem import fixed_masks, group_layout
+from jaxba._structure import fixed_masks, structure_of
 from jaxba._schur import damped_step
 from jaxba._solve import _marquardt_diagonal
 from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
@@ -71,8 +71,8 @@ def test_step_with_groups_and_fixed_equals_dense_solve(scene, case, which):
     problem, exact = pinhole_problem(scene, fixed=FIXED_CASES[case])
     params = perturb_pinhole(exact)
     lin = jaxba.linearize(problem, params)
-    layout = group_layout(problem, params)
-    masks = fixed_masks(problem, params, layout)
+    layout = structure_of(problem, params).groups
+    masks = fixed_masks(structure_of(problem, params), problem.fixed, params.points.dtype)
     D_cam, D_pt, D_grp = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
     J = dense_from_blocks(problem, lin, params)
     r = np.asarray(lin.residuals).ravel()

@@ -60,6 +60,24 @@ def test_solve_under_jit_equals_direct(scene):
     assert int(jitted.termination) == int(direct.termination)
 
 
+def test_plain_function_residual_passes_through_jax_jit_and_vmap(scene):
+    problem, truth, start = scene
+
+    def residual(camera, point, observation):
+        return jaxba.snavely_project(camera, point) - observation
+
+    plain = jaxba.Problem.build(residual, problem.camera_index, problem.point_index,
+                                problem.observations, camera_pairs=False)
+    solver = dataclasses.replace(PCG, max_iterations=3)
+    jitted = jax.jit(jaxba.solve, static_argnames="solver")(plain, start, solver=solver)
+    direct = jaxba.solve(problem, start, solver)
+    np.testing.assert_allclose(jitted.params.points, direct.params.points, rtol=1e-9, atol=1e-12)
+    assert type(jitted.linear_solver) is jaxba.SchurPCG
+    batched = jax.vmap(lambda y: jaxba.solve(plain, y, solver))(
+        jax.tree_util.tree_map(lambda *x: jnp.stack(x), start, start))
+    np.testing.assert_allclose(batched.params.points[1], jitted.params.points, rtol=1e-9, atol=1e-12)
+
+
 def test_vmap_over_problems_equals_a_loop(scene):
     problem, truth, start = scene
     starts = [perturbed(truth, seed=s) for s in (11, 12)]

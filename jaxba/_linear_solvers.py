@@ -1,0 +1,118 @@
+"""Solvers of the reduced system ``S x = b`` (the points eliminated), as objects with behaviour.
+
+A solver sees the reduced system only through its interface (`_schur.ReducedSystem`): ``b``,
+``S_times(x)``, the Schur-Jacobi diagonal blocks of the cameras, the diagonal of the group
+unknowns, and ``matrix()`` (the explicit ``S``). A new solver (a sparse factorisation, a
+multi-device PCG) is one more final subclass of `AbstractReducedSolver`; nothing else changes.
+"""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+
+from . import _blocks as blocks
+
+
+class AbstractReducedSolver(eqx.Module):
+    """Solves the reduced camera system of one damped Gauss-Newton step.
+
+    `needs_camera_pairs`: whether the problem must carry the camera-pair lists
+    (`Problem.build(..., camera_pairs=True)`).
+    """
+
+    needs_camera_pairs: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def solve(self, system) -> tuple:
+        """``(x, linear_iterations)`` with ``x = (x_cameras, x_groups or None)``."""
+
+
+def _tree_dot(a, b):
+    return sum(jnp.sum(x * y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def _axpy(alpha, x, y):
+    return jax.tree_util.tree_map(lambda u, v: alpha * u + v, x, y)
+
+
+class SchurPCG(AbstractReducedSolver):
+    """Preconditioned conjugate gradients on the reduced camera system, never forming ``S``.
+
+    The preconditioner is Schur-Jacobi: the inverses of the diagonal ``dc×dc`` blocks of ``S``.
+    The iteration stops, as Ceres' does inside Levenberg-Marquardt, when the quadratic model
+    ``Q(x) = ½xᵀSx - bᵀx`` stalls: ``i·(Q_i - Q_{i-1})/Q_i < eta`` (Nash and Sofer's forcing
+    test), or after `max_iterations`. ``eta = 0.1`` is Ceres' default; Ceres' BAL example uses
+    1e-2, which costs about twice the PCG iterations for the same final cost on Ladybug-49.
+    """
+
+    eta: float = eqx.field(static=True, default=1e-1)
+    max_iterations: int = eqx.field(static=True, default=500)
+    min_iterations: int = eqx.field(static=True, default=1)
+
+    def solve(self, system) -> tuple:
+        P_inv_cam = jnp.linalg.inv(system.camera_diagonal_blocks())
+        P_inv_grp = None if system.D_grp_damped is None else 1.0 / system.group_diagonal()
+        b = system.b
+
+        def precondition(r):
+            r_cam, r_grp = r
+            return blocks.matvec(P_inv_cam, r_cam), (None if r_grp is None else P_inv_grp * r_grp)
+
+        dot = _tree_dot
+        x0 = jax.tree_util.tree_map(jnp.zeros_like, b)
+        z0 = precondition(b)
+        # state: x, r, p, rz, Q, iteration, done
+        init = (x0, b, z0, dot(b, z0), jnp.zeros((), b[0].dtype), jnp.asarray(0, jnp.int32), dot(b, b) == 0)
+
+        def cond(state):
+            *_, i, done = state
+            return (~done) & (i < self.max_iterations)
+
+        def body(state):
+            x, r, p, rz, Q_prev, i, _ = state
+            Sp = system.S_times(p)
+            pSp = dot(p, Sp)
+            curvature_ok = pSp > 0
+            alpha = jnp.where(curvature_ok, rz / jnp.where(curvature_ok, pSp, 1.0), 0.0)
+            x = _axpy(alpha, p, x)
+            r = _axpy(-alpha, Sp, r)
+            i = i + 1
+            Q = -0.5 * (dot(b, x) + dot(r, x))
+            zeta = i * (Q - Q_prev) / jnp.where(Q == 0, 1.0, Q)
+            converged = (zeta < self.eta) & (i >= self.min_iterations)
+            z = precondition(r)
+            rz_new = dot(r, z)
+            beta = rz_new / jnp.where(rz == 0, 1.0, rz)
+            p = _axpy(beta, p, z)
+            done = converged | ~curvature_ok | (rz_new <= 0)
+            return x, r, p, rz_new, Q, i, done
+
+        x, *_, iterations, _ = jax.lax.while_loop(cond, body, init)
+        return x, iterations
+
+
+class DenseSchur(AbstractReducedSolver):
+    """Forms the reduced camera matrix ``S`` explicitly and solves it by Cholesky (lineax).
+
+    Needs the camera-pair lists of `Problem.build(..., camera_pairs=True)`. Exact, and the
+    fastest choice while ``num_cameras × dc`` is small (up to a few thousand).
+    """
+
+    needs_camera_pairs: ClassVar[bool] = True
+
+    def solve(self, system) -> tuple:
+        S = system.matrix()
+        b_cam, b_grp = system.b
+        b = b_cam.reshape(-1) if b_grp is None else jnp.concatenate([b_cam.reshape(-1), b_grp])
+        operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
+        solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
+        # A failed factorisation (S not positive definite) leaves non-finite values, which the
+        # trust-region loop treats as a failed step.
+        x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
+        n_c = b_cam.size
+        x_grp = None if b_grp is None else x[n_c:]
+        return (x[:n_c].reshape(b_cam.shape), x_grp), jnp.asarray(1, jnp.int32)
