@@ -63,11 +63,12 @@ def run_jaxba(path, linear_solver, repeats, eta, pose="angle_axis"):
     pairs = {"auto": "auto", "dense": True, "pcg": False}[linear_solver]
     problem, params = bal.load(path, pose=pose, camera_pairs=pairs)
     ls = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": jaxba.SchurPCG(eta=eta)}[linear_solver]
-    if ls is None and problem.camera_pairs is None:
+    if ls is None and not problem.structure.dense_schur_fits:
         ls = jaxba.SchurPCG(eta=eta)
     solver = jaxba.LevenbergMarquardt(linear_solver=ls)
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile()
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats + 1):  # the first run warms caches; the rest are timed
@@ -76,11 +77,11 @@ def run_jaxba(path, linear_solver, repeats, eta, pose="angle_axis"):
         times.append(time.perf_counter() - t0)
     n = int(sol.iterations)
     return dict(
-        solver=type(ls if ls is not None else jaxba.DenseSchur()).__name__,
+        solver=type(sol.linear_solver).__name__,
         cameras=problem.num_cameras, points=problem.num_points, observations=problem.num_observations,
         initial_cost=float(sol.initial_cost), final_cost=float(sol.final_cost), iterations=n,
-        linear_iterations=int(np.asarray(sol.history.linear_iterations[: n + 1]).sum()),
-        termination=sol.termination_reason.name, compile_s=compile_s,
+        linear_iterations=int(sol.stats.linear_iterations),
+        termination=sol.result_name, compile_s=compile_s,
         warm_s=min(times[1:]) if repeats else times[0],
     )
 

@@ -192,7 +192,8 @@ def worker_jaxba(data, cfg, variant):
         function_tolerance=cfg["function_tolerance"], gradient_tolerance=cfg["gradient_tolerance"],
         parameter_tolerance=cfg["parameter_tolerance"])
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile()
     compile_s = time.perf_counter() - t0
     extras = cfg.get("extras", True)  # the cached compile and the traced run
     cached_compile_s = None
@@ -206,7 +207,8 @@ def worker_jaxba(data, cfg, variant):
         for _ in range(2):
             jax.clear_caches()
             t0 = time.perf_counter()
-            jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+            jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+                problem, params, solver=solver, throw=False).compile()
             cached_compile_s = time.perf_counter() - t0
         jax.config.update("jax_compilation_cache_dir", None)
         shutil.rmtree(cache_dir, ignore_errors=True)
@@ -228,8 +230,8 @@ def worker_jaxba(data, cfg, variant):
         version=f"jaxba {jaxba.__version__}, jax {jax.__version__}",
         linear_solver=name, threads=f"XLA CPU, {os.cpu_count()} cores",
         initial_cost=float(sol.initial_cost), final_cost=float(sol.final_cost), iterations=n, solve_times_s=times,
-        linear_iterations=int(np.asarray(sol.history.linear_iterations[: n + 1]).sum()),
-        termination=sol.termination_reason.name, solve_s=solve_s, compile_s=compile_s, first_run_s=first_s,
+        linear_iterations=int(sol.stats.linear_iterations),
+        termination=sol.result_name, solve_s=solve_s, compile_s=compile_s, first_run_s=first_s,
         cached_compile_s=cached_compile_s,
         trace=trace, trace_total_s=trace_total_s,
         settings=(f"LM, {name}, angle-axis + addition, float64, XLA CPU ({os.cpu_count()} cores); "
@@ -248,8 +250,8 @@ def traced_run(jax, jaxba, problem, params, solver):
     def note(info):
         trace.append([time.perf_counter(), float(info.cost), bool(info.accepted)])
 
-    traced = jax.jit(jaxba.solve, static_argnames="solver").lower(
-        problem, params, solver=dataclasses.replace(solver, callback=note)).compile()
+    traced = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=dataclasses.replace(solver, callback=note), throw=False).compile()
     jax.block_until_ready(traced(problem, params))
     trace.clear()
     t0 = time.perf_counter()

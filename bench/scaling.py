@@ -55,7 +55,8 @@ def worker(args):
         data, camera_pairs={"auto": "auto", "dense": True, "pcg": False}[args.linear_solver])
     solver = jaxba.LevenbergMarquardt(max_iterations=args.max_iterations, linear_solver=linear_solver)
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(problem, params))
     t0 = time.perf_counter()

@@ -64,12 +64,23 @@ from ._linear_solvers import (
 )
 from ._structure import Structure as Structure, structure_of as structure_of
 from ._solve import (
-    History as History,
     IterationInfo as IterationInfo,
     LevenbergMarquardt as LevenbergMarquardt,
     Solution as Solution,
-    Termination as Termination,
+    Monitor as Monitor,
+    RESULTS as RESULTS,
+    Stats as Stats,
+    check as check,
     solve as solve,
 )
 
-__version__ = "0.1.0"
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("jaxba")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "0+unknown"
+
+
+__version__ = _version()

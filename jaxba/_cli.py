@@ -7,8 +7,10 @@ import sys
 import time
 from pathlib import Path
 
+from ._solve import Monitor, result_name
 
-class _Monitor:
+
+class _Monitor(Monitor):
     """Prints one line per iteration and times the phases of each iteration."""
 
     header = (f"{'iter':>4} {'cost':>14} {'cost_change':>11} {'|gradient|':>10} {'|step|':>10} "
@@ -27,29 +29,32 @@ class _Monitor:
         self.linear_solve_seconds = self.evaluation_seconds = 0.0
         self._last = None
 
-    def mark(self, tag):
+    def iteration_started(self):
+        self._last = time.perf_counter()
+
+    def linear_solve_finished(self):
         now = time.perf_counter()
-        if tag == "linear_solve" and self._last is not None:
+        if self._last is not None:
             self.linear_solve_seconds += now - self._last
         self._last = now
 
-    def line(self, iteration, cost, cost_change, gradient, step, ratio, radius, ls_iter, timed=True):
-        """One iteration line; ``timed=False`` leaves the time column blank (lines printed after
-        a solve, from its history)."""
+    def line(self, info, timed=True):
+        """The line of one `IterationInfo`; ``timed=False`` leaves the time column blank (lines
+        printed after a solve, from its history)."""
         if self.quiet:
             return
         elapsed = f"{time.perf_counter() - self.start_time:8.3f}" if timed else " " * 8
-        print(f"{iteration:4d} {cost:14.6e} {cost_change:11.3e} {gradient:10.3e} {step:10.3e} "
-              f"{ratio:9.2e} {radius:9.2e} {ls_iter:7d} {elapsed}", file=self.stream, flush=True)
+        print(f"{int(info.iteration):4d} {float(info.cost):14.6e} {float(info.cost_change):11.3e} "
+              f"{float(info.gradient_max_norm):10.3e} {float(info.step_norm):10.3e} "
+              f"{float(info.relative_decrease):9.2e} {float(info.radius):9.2e} "
+              f"{int(info.linear_iterations):7d} {elapsed}", file=self.stream, flush=True)
 
     def __call__(self, info):
         now = time.perf_counter()
         if self._last is not None:
             self.evaluation_seconds += now - self._last
         self._last = None
-        self.line(int(info.iteration), float(info.cost), float(info.cost_change),
-                  float(info.gradient_max_norm), float(info.step_norm),
-                  float(info.relative_decrease), float(info.radius), int(info.linear_iterations))
+        self.line(info)
 
 
 def _parser():
@@ -200,21 +205,26 @@ def _solve(args) -> int:
     load_seconds = time.perf_counter() - t0
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
                      "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
-    if linear_solver is None and not jaxba.structure_of(problem, params).dense_schur_fits:
+    structure = problem.structure  # the loaders record the dimensions
+    if linear_solver is None and not structure.dense_schur_fits:
         linear_solver = jaxba.SchurPCG(eta=args.eta)
     monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet)
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
                                       callback=None if args.compilation_cache else monitor)
-    chosen = type(jaxba.structure_of(problem, params).resolve_linear_solver(linear_solver)).__name__
+    chosen = type(structure.resolve_linear_solver(linear_solver)).__name__
     dtype = "float32" if args.float32 else "float64"
     print(f"jaxba {jaxba.__version__}: {args.file}: {counts['cameras']} cameras, {counts['points']} "
           f"points, {counts['observations']} observations; {chosen}, {dtype}. "
           f"Costs are 0.5*sum(residual^2), as Ceres reports them.", file=log, flush=True)
 
+    jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, params, solver=solver).compile()
+    # throw=False: a failed solve is explained below; eqx.error_if's host callback would also
+    # keep the executable out of the persistent compilation cache.
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile()
     compile_seconds = time.perf_counter() - t0
     if not args.quiet:
         print(_Monitor.header, file=log, flush=True)
@@ -226,18 +236,20 @@ def _solve(args) -> int:
         sol = jax.block_until_ready(compiled(problem, params))
         solve_seconds = time.perf_counter() - t0
 
-    termination = sol.termination_reason
-    iterations = int(sol.iterations)
+    if bool(sol.failed):
+        jaxba.check(problem, params, residuals_too=True)  # names the first bad observation
+        raise ValueError(sol.message)
+    iterations = int(sol.stats.iterations)
     if args.compilation_cache and not args.quiet:
-        _print_history(monitor, sol.history, iterations)
-    accepted = int(np.asarray(sol.history.accepted[1 : iterations + 1]).sum())
-    linear_iterations = int(np.asarray(sol.history.linear_iterations[1 : iterations + 1]).sum())
+        _print_history(monitor, sol.stats.history, iterations)
+    accepted = int(sol.stats.accepted_iterations)
+    linear_iterations = int(sol.stats.linear_iterations)
     summary = {
         "file": str(args.file),
         **counts,
         "parameters": int(sum(x.size for x in jax.tree_util.tree_leaves(params))),
         "residuals": int(problem.observations.size),
-        "linear_solver": chosen,
+        "linear_solver": type(sol.stats.linear_solver).__name__,
         "dtype": dtype,
         "initial_cost": float(sol.initial_cost),
         "final_cost": float(sol.final_cost),
@@ -245,9 +257,9 @@ def _solve(args) -> int:
         "accepted_iterations": accepted,
         "rejected_iterations": iterations - accepted,
         "linear_solver_iterations": linear_iterations,
-        "termination": termination.name,
-        "termination_message": termination.message,
-        "converged": termination.converged,
+        "termination": result_name(sol.result).upper(),
+        "termination_message": sol.message,
+        "converged": bool(sol.converged),
         "load_seconds": load_seconds,
         "compile_seconds": compile_seconds,
         "solve_seconds": solve_seconds,
@@ -270,15 +282,10 @@ def _solve(args) -> int:
 
 def _print_history(monitor, history, iterations):
     """The iteration lines of a solve run without callbacks, from its history (no times)."""
-    import numpy as np
+    import jax
 
-    h = {name: np.asarray(getattr(history, name)) for name in (
-        "cost", "cost_change", "gradient_max_norm", "step_norm", "relative_decrease", "radius",
-        "linear_iterations")}
     for i in range(1, iterations + 1):
-        monitor.line(i, float(h["cost"][i]), float(h["cost_change"][i]), float(h["gradient_max_norm"][i]),
-                     float(h["step_norm"][i]), float(h["relative_decrease"][i]), float(h["radius"][i]),
-                     int(h["linear_iterations"][i]), timed=False)
+        monitor.line(jax.tree_util.tree_map(lambda x: x[i], history), timed=False)
 
 
 def _print_summary(s):

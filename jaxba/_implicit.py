@@ -34,7 +34,7 @@ from ._jacobian import (
 )
 from ._linear_solvers import AbstractReducedSolver, SchurPCG
 from ._problem import BAParams, Problem, cost, gathered, is_plain_least_squares, retract
-from ._schur import damped_step
+from ._schur import schur_solve
 from ._structure import FixedMasks, Structure, fixed_masks, group_flat_index, split_groups
 
 
@@ -161,14 +161,11 @@ def exact_hessian_blocks(problem: Problem, structure: Structure, x: BAParams,
     H = H * free[:, :, None] * free[:, None, :]
     c, p = slice(0, dc), slice(dc, dc + 3)
     g = slice(dc + 3, dc + 3 + K)
-    zeros = jnp.zeros((problem.num_observations, dc), H.dtype)
-    groups = {}
-    if K:
-        groups = dict(H_cg=H[:, c, g], H_gg=H[:, g, g], H_gp=H[:, g, p],
-                      g_grp=jnp.zeros((problem.num_observations, K), H.dtype))
-    return assemble(problem, structure, jnp.zeros((), H.dtype), None, None, None, None,
-                    U=sum_per_camera(problem, H[:, c, c]), V=sum_per_point(problem, H[:, p, p]),
-                    H_cp=H[:, c, p], g_cam=zeros, g_pt=zeros[:, :3], **groups)
+    groups = dict(U_cg=H[:, c, g], U_gg=H[:, g, g], W_grp=H[:, g, p]) if K else {}
+    # No gradient: the adjoint's right-hand sides go to schur_solve directly.
+    return assemble(problem, structure, cost=jnp.zeros((), H.dtype), residuals=None, J_cam=None,
+                    J_pt=None, J_grp=None, U=sum_per_camera(problem, H[:, c, c]),
+                    V=sum_per_point(problem, H[:, p, p]), W=H[:, c, p], g_cam=None, g_pt=None, **groups)
 
 
 def normal_matvec(problem: Problem, lin: Linearization, v, masks: FixedMasks):
@@ -211,13 +208,9 @@ def _solve_normal(problem, lin, masks, b, adjoint: ImplicitAdjoint, linear_solve
         D_grp = clamp(sum_per_group_unknown(lin, jnp.diagonal(lin.U_gg, axis1=1, axis2=2)))
 
     def damped_inverse(rhs):
-        r_cam, r_pt, r_grp = rhs
-        with_rhs = eqx.tree_at(
-            lambda l: (l.g_cam, l.g_pt), lin, (-r_cam, -r_pt)
-        )
-        if r_grp is not None:
-            with_rhs = eqx.tree_at(lambda l: l.g_grp, with_rhs, -r_grp)
-        step = damped_step(problem, with_rhs, D_cam, D_pt, damping, linear_solver, D_grp, masks)
+        # schur_solve solves (H + damping·D) δ = -g, so g = -rhs gives δ ≈ H⁻¹ rhs.
+        gradient = jax.tree_util.tree_map(jnp.negative, rhs)
+        step = schur_solve(problem, lin, gradient, D_cam, D_pt, damping, linear_solver, D_grp, masks)
         return step.delta_cameras, step.delta_points, step.delta_groups
 
     x = damped_inverse(b)

@@ -175,24 +175,22 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     return r, J_cam, J_pt, J_grp
 
 
-def assemble(problem: Problem, structure: Structure, cost, residuals, J_cam, J_pt, J_grp,
-             U, V, H_cp, g_cam, g_pt, H_cg=None, H_gg=None, H_gp=None, g_grp=None):
+def assemble(problem: Problem, structure: Structure, *, cost, residuals, J_cam, J_pt, J_grp,
+             U, V, W, g_cam, g_pt, U_cg=None, U_gg=None, W_grp=None, g_grp=None) -> Linearization:
     """A `Linearization` from the camera and point blocks ``U`` and ``V`` (already summed), the
-    per-observation blocks of the rest of the normal matrix (``JᵀJ`` or an exact Hessian) and
-    the per-observation gradients, summed per camera and per point."""
+    per-observation blocks of the rest of the normal matrix (``JᵀJ`` or an exact Hessian; the
+    names are `Linearization`'s) and the per-observation gradients, which are summed here per
+    camera, point and group unknown (``None``: a zero gradient, for a Hessian whose right-hand
+    sides come from elsewhere)."""
+    layout = structure.groups
     groups = {}
-    if problem.group_names:
-        layout = structure.groups
+    if layout.names:
         index = group_flat_index(problem, layout)
-        groups = dict(
-            J_grp=J_grp,
-            W_grp=H_gp,
-            U_cg=H_cg,
-            U_gg=H_gg,
-            g_grp=jax.ops.segment_sum(g_grp.reshape(-1), index.reshape(-1), num_segments=layout.size),
-            group_index=index,
-            num_group_unknowns=layout.size,
-        )
+        g = (jnp.zeros((layout.size,), U.dtype) if g_grp is None else
+             jax.ops.segment_sum(g_grp.reshape(-1), index.reshape(-1), num_segments=layout.size))
+        groups = dict(J_grp=J_grp, W_grp=W_grp, U_cg=U_cg, U_gg=U_gg, g_grp=g,
+                      group_index=index, num_group_unknowns=layout.size)
+    zeros = lambda n, d: jnp.zeros((n, d), U.dtype)
     return Linearization(
         cost=cost,
         residuals=residuals,
@@ -200,9 +198,9 @@ def assemble(problem: Problem, structure: Structure, cost, residuals, J_cam, J_p
         J_pt=J_pt,
         U=U,
         V=V,
-        W=H_cp,
-        g_cam=sum_per_camera(problem, g_cam),
-        g_pt=sum_per_point(problem, g_pt),
+        W=W,
+        g_cam=zeros(*U.shape[:2]) if g_cam is None else sum_per_camera(problem, g_cam),
+        g_pt=zeros(*V.shape[:2]) if g_pt is None else sum_per_point(problem, g_pt),
         **groups,
     )
 
@@ -229,16 +227,16 @@ def linearize(problem: Problem, params: BAParams, structure: Optional[Structure]
     grp = {}
     if J_grp is not None:
         grp = dict(
-            H_cg=_transpose_times(J_cam, J_grp),
-            H_gg=_transpose_times(J_grp, J_grp),
-            H_gp=_transpose_times(J_grp, J_pt),
+            U_cg=_transpose_times(J_cam, J_grp),
+            U_gg=_transpose_times(J_grp, J_grp),
+            W_grp=_transpose_times(J_grp, J_pt),
             g_grp=_transpose_times_vector(J_grp, r),
         )
     return assemble(
-        problem, structure, total, r, J_cam, J_pt, J_grp,
+        problem, structure, cost=total, residuals=r, J_cam=J_cam, J_pt=J_pt, J_grp=J_grp,
         U=sum_of_products_per_camera(problem, J_cam, J_cam),
         V=sum_of_products_per_point(problem, J_pt, J_pt),
-        H_cp=None,
+        W=None,  # W_k = J_cam_kᵀ J_pt_k, applied through the Jacobian blocks
         g_cam=_transpose_times_vector(J_cam, r),
         g_pt=_transpose_times_vector(J_pt, r),
         **grp,

@@ -81,20 +81,38 @@ def damped_step(
     D_grp: Optional[Float[Array, " n_grp"]] = None,
     masks: Optional[FixedMasks] = None,
 ) -> DampedStep:
-    """Solve ``(H + damping·D) δ = -g`` by eliminating the points, where ``H`` and ``g`` are
-    the blocks in `lin` (``JᵀJ`` and ``Jᵀr`` from `linearize`, or any matrix of that structure).
+    """The Levenberg-Marquardt step: `schur_solve` with the gradient ``Jᵀr`` of `lin`."""
+    return schur_solve(problem, lin, (lin.g_cam, lin.g_pt, lin.g_grp), D_cam, D_pt, damping,
+                       linear_solver, D_grp, masks)
+
+
+def schur_solve(
+    problem: Problem,
+    lin: Linearization,
+    gradient: tuple,
+    D_cam: Float[Array, "n_cam dc"],
+    D_pt: Float[Array, "n_pt 3"],
+    damping: Float[Array, ""],
+    linear_solver: AbstractReducedSolver,
+    D_grp: Optional[Float[Array, " n_grp"]] = None,
+    masks: Optional[FixedMasks] = None,
+) -> DampedStep:
+    """Solve ``(H + damping·D) δ = -g`` by eliminating the points, where ``H`` is given by the
+    normal-equation blocks of `lin` (``JᵀJ`` from `linearize`, or the exact Hessian of
+    `_implicit.exact_hessian_blocks`) and ``g = (g_cameras, g_points, g_groups or None)`` is
+    any right-hand side: the LM step passes ``Jᵀr``, the implicit adjoint its tangent.
 
     Fixed coordinates (`masks`) get a unit diagonal; their rows and columns of ``H`` and
     entries of ``g`` are zero, so their step is exactly zero and they do not couple.
     """
     masks = FixedMasks(None, None, None) if masks is None else masks
-    system = ReducedSystem.build(problem, lin, D_cam, D_pt, damping, D_grp, masks)
+    system = ReducedSystem.build(problem, lin, gradient, D_cam, D_pt, damping, D_grp, masks)
     x, iterations = linear_solver.solve(system)
     delta_cameras, delta_groups = x
     t = camera_point_rmatvec(lin, delta_cameras[problem.camera_index])
     if delta_groups is not None:
         t = t + blocks.rmatvec(lin.W_grp, delta_groups[lin.group_index])
-    delta_points = -blocks.matvec(system.V_inv, lin.g_pt + sum_per_point(problem, t))
+    delta_points = -blocks.matvec(system.V_inv, gradient[1] + sum_per_point(problem, t))
     return DampedStep(delta_cameras, delta_points, iterations, delta_groups)
 
 
@@ -111,16 +129,17 @@ class ReducedSystem(eqx.Module):
     b: tuple
 
     @staticmethod
-    def build(problem, lin, D_cam, D_pt, damping, D_grp, masks):
+    def build(problem, lin, gradient, D_cam, D_pt, damping, D_grp, masks):
+        g_cam, g_pt, g_grp = gradient
         U_damped = _add_to_diagonal(lin.U, _plus(damping * D_cam, masks.cameras))
         V_inv = _inverse_3x3(_add_to_diagonal(lin.V, _plus(damping * D_pt, masks.points)))
-        V_inv_g = blocks.matvec(V_inv, lin.g_pt)[problem.point_index]
-        b_cam = -lin.g_cam + sum_per_camera(problem, camera_point_matvec(lin, V_inv_g))
+        V_inv_g = blocks.matvec(V_inv, g_pt)[problem.point_index]
+        b_cam = -g_cam + sum_per_camera(problem, camera_point_matvec(lin, V_inv_g))
         D_grp_damped = WgV_inv = b_grp = None
         if lin.W_grp is not None:
             D_grp_damped = _plus(damping * D_grp, masks.groups)
             WgV_inv = blocks.matmul(lin.W_grp, V_inv[problem.point_index])
-            b_grp = -lin.g_grp + sum_per_group_unknown(lin, blocks.matvec(lin.W_grp, V_inv_g))
+            b_grp = -g_grp + sum_per_group_unknown(lin, blocks.matvec(lin.W_grp, V_inv_g))
         return ReducedSystem(
             problem, lin, U_damped, D_grp_damped, V_inv, WgV_inv, (b_cam, b_grp),
         )

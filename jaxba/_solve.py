@@ -8,56 +8,80 @@ predicted decrease exceeds `min_relative_decrease`. On success the radius grows 
 shrinks by a factor that doubles with each consecutive failure, and the parameters stay put.
 """
 
-import enum
 from typing import Callable, Optional
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_unknown
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur
-from ._problem import BAParams, Problem, _check_groups, cost, retract
+from ._problem import BAParams, Problem, _check_groups, cost, residuals, retract
 from ._schur import damped_step
-from ._structure import Structure, fixed_masks, structure_of
+from ._structure import FixedMasks, Structure, fixed_masks, structure_of
 
 
-class Termination(enum.IntEnum):
-    """Why the solve stopped (``Solution.termination`` holds the integer code)."""
+class RESULTS(eqx.Enumeration):
+    """Why a solve stopped: ``Solution.result``, an `eqx.Enumeration` item that works under
+    `jax.jit` and `jax.vmap` (compare it with ``==``: ``sol.result == jaxba.RESULTS.max_iterations``;
+    ``jaxba.RESULTS[sol.result]`` is its message, per problem of a batch)."""
 
-    RUNNING = 0
-    FUNCTION_TOLERANCE = 1
-    GRADIENT_TOLERANCE = 2
-    PARAMETER_TOLERANCE = 3
-    MAX_ITERATIONS = 4
-    MIN_RADIUS = 5
-    NON_FINITE_INITIAL_COST = 6
-
-    @property
-    def message(self) -> str:
-        return _MESSAGES[self]
-
-    @property
-    def converged(self) -> bool:
-        return self in (
-            Termination.FUNCTION_TOLERANCE,
-            Termination.GRADIENT_TOLERANCE,
-            Termination.PARAMETER_TOLERANCE,
-        )
+    running = "still running"
+    function_tolerance = "converged: relative cost change below function_tolerance"
+    gradient_tolerance = "converged: gradient max-norm below gradient_tolerance"
+    parameter_tolerance = "converged: relative step size below parameter_tolerance"
+    max_iterations = "stopped: maximum number of iterations reached"
+    min_radius = "stopped: trust-region radius fell below min_radius"
+    non_finite_initial_cost = (
+        "failed: the initial cost is not finite (a residual, a parameter or an observation is "
+        "NaN or infinite at the start)"
+    )
 
 
-_MESSAGES = {
-    Termination.RUNNING: "still running",
-    Termination.FUNCTION_TOLERANCE: "converged: relative cost change below function_tolerance",
-    Termination.GRADIENT_TOLERANCE: "converged: gradient max-norm below gradient_tolerance",
-    Termination.PARAMETER_TOLERANCE: "converged: relative step size below parameter_tolerance",
-    Termination.MAX_ITERATIONS: "stopped: maximum number of iterations reached",
-    Termination.MIN_RADIUS: "stopped: trust-region radius fell below min_radius",
-    Termination.NON_FINITE_INITIAL_COST: "failed: the initial cost is not finite",
-}
+# In the order RESULTS declares them, so that a name can be found for an item on the host.
+RESULT_NAMES = ("running", "function_tolerance", "gradient_tolerance", "parameter_tolerance",
+                "max_iterations", "min_radius", "non_finite_initial_cost")
+_CONVERGED = ("function_tolerance", "gradient_tolerance", "parameter_tolerance")
+_FAILED = ("non_finite_initial_cost",)
+
+
+def result_name(result) -> str:
+    """The name of a (concrete, unbatched) `RESULTS` item, e.g. ``"max_iterations"``."""
+    for name in RESULT_NAMES:
+        if bool(result == getattr(RESULTS, name)):
+            return name
+    raise ValueError(f"not a jaxba.RESULTS item: {result!r}")
+
+
+def _any_of(result, names) -> Bool[Array, "..."]:
+    out = jnp.zeros(jnp.shape(result._value), bool)
+    for name in names:
+        out = out | (result == getattr(RESULTS, name))
+    return out
+
+
+class Monitor:
+    """Base class of monitors: host objects that `LevenbergMarquardt(callback=...)` calls
+    during a solve (through `jax.debug.callback`, in order).
+
+    ``__call__(info)`` receives the `IterationInfo` after every iteration. Subclasses may also
+    override `iteration_started` and `linear_solve_finished`, which are called at those two
+    points of every iteration, for timing the phases (the command line does). A plain function
+    ``callback(info)`` is also accepted, and gets only the per-iteration calls.
+    """
+
+    def iteration_started(self) -> None:
+        pass
+
+    def linear_solve_finished(self) -> None:
+        pass
+
+    def __call__(self, info: "IterationInfo") -> None:
+        pass
 
 
 class LevenbergMarquardt(eqx.Module):
@@ -65,9 +89,9 @@ class LevenbergMarquardt(eqx.Module):
 
     **Arguments:** (all static: changing one recompiles)
 
-    - `linear_solver`: `SchurPCG()` or `DenseSchur()`; ``None`` chooses by size: dense Cholesky
-      when the problem has camera-pair lists and ``num_cameras × dc`` is at most
-      ``DENSE_SCHUR_MAX_SIZE`` (5000), else PCG.
+    - `linear_solver`: an `AbstractReducedSolver` (`SchurPCG()`, `DenseSchur()`); ``None``
+      takes the problem's `Structure.linear_solver`: dense Cholesky when the problem has
+      camera-pair lists and at most ``DENSE_SCHUR_MAX_SIZE`` (5000) reduced unknowns, else PCG.
     - `max_iterations`: iterations, accepted and rejected together (Ceres counts both).
     - `function_tolerance`: stop when ``|Δcost| ≤ function_tolerance · cost`` on a step.
     - `gradient_tolerance`: stop when ``max|Jᵀr| ≤ gradient_tolerance``.
@@ -75,10 +99,11 @@ class LevenbergMarquardt(eqx.Module):
     - `initial_radius`, `max_radius`, `min_radius`: the trust region; damping is ``1/radius``.
     - `min_diagonal`, `max_diagonal`: the clamp of Marquardt's ``diag(JᵀJ)``.
     - `min_relative_decrease`: the smallest ``ρ`` that accepts a step.
-    - `callback`: an optional host function called after every iteration with an
-      `IterationInfo` (through `jax.debug.callback`); used by the command line for progress. If
-      it has a method ``mark(tag)``, that is called with ``"start"`` at the start of each
-      iteration and ``"linear_solve"`` once the damped step is solved, for timing.
+    - `callback`: an optional `Monitor`, or a host function called with the `IterationInfo`
+      of every iteration (through `jax.debug.callback`); used by the command line for progress.
+
+    The loop is `init`, then `step` until `terminate`, then `postprocess`; the same three serve
+    the ``while_loop`` of a solve and the ``scan`` of `UnrolledAdjoint`.
     """
 
     linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
@@ -103,44 +128,131 @@ class LevenbergMarquardt(eqx.Module):
                 f"{self.max_radius}."
             )
 
+    def init(self, ctx: "_Context", params: BAParams) -> "_State":
+        """The state before the first iteration: linearised at `params`, the initial result
+        (non-finite cost, already converged, no iterations allowed, or running)."""
+        dtype = params.points.dtype
+        lin = ctx.linearize(params)
+        g0 = _gradient_max_norm(lin)
+        result = RESULTS.where(
+            ~jnp.isfinite(lin.cost),
+            RESULTS.non_finite_initial_cost,
+            RESULTS.where(
+                g0 <= self.gradient_tolerance,
+                RESULTS.gradient_tolerance,
+                RESULTS.max_iterations if self.max_iterations == 0 else RESULTS.running,
+            ),
+        )
+        radius = jnp.asarray(self.initial_radius, dtype)
+        zero = jnp.zeros((), dtype)
+        first = IterationInfo(
+            iteration=jnp.asarray(0, jnp.int32), cost=lin.cost, cost_change=zero,
+            gradient_max_norm=g0, step_norm=zero, relative_decrease=zero, radius=radius,
+            accepted=jnp.asarray(False), linear_iterations=jnp.asarray(0, jnp.int32), result=result,
+        )
+        # Entry 0 is the start; entries past the last iteration stay zero (running).
+        history = jax.tree_util.tree_map(
+            lambda x: jnp.zeros((self.max_iterations + 1,) + jnp.shape(x), jnp.asarray(x).dtype).at[0].set(x),
+            first,
+        )
+        return _State(
+            params=params, lin=lin, cost=lin.cost, diagonal=_marquardt_diagonal(lin, self),
+            gradient_max_norm=g0, radius=radius, decrease_factor=jnp.asarray(2.0, dtype),
+            iteration=jnp.asarray(0, jnp.int32), result=result, history=history,
+        )
 
-class History(eqx.Module):
-    """Per-iteration records; entry 0 is the initial state, entry ``i`` iteration ``i``.
-    Entries past ``Solution.iterations`` are unused (zero)."""
+    def terminate(self, state: "_State") -> Bool[Array, ""]:
+        return state.result != RESULTS.running
 
-    cost: Float[Array, " n"]
-    cost_change: Float[Array, " n"]
-    gradient_max_norm: Float[Array, " n"]
-    step_norm: Float[Array, " n"]
-    relative_decrease: Float[Array, " n"]
-    radius: Float[Array, " n"]
-    accepted: Bool[Array, " n"]
-    linear_iterations: Int[Array, " n"]
+    def step(self, ctx: "_Context", state: "_State") -> "_State":
+        """One iteration: solve the damped step, try it, accept or reject it, update the
+        radius, record the iteration and decide whether to stop."""
+        lin = state.lin
+        monitor = self.callback if isinstance(self.callback, Monitor) else None
+        if monitor is not None:
+            jax.debug.callback(lambda _: monitor.iteration_started(), state.cost, ordered=True)
+        D_cam, D_pt, D_grp = state.diagonal
+        step = damped_step(ctx.problem, lin, D_cam, D_pt, 1.0 / state.radius, ctx.linear_solver,
+                           D_grp, ctx.masks)
+        dc, dp, dg = step.delta_cameras, step.delta_points, step.delta_groups
+        step_norm = _norm((dc, dp, dg))
+        if monitor is not None:
+            jax.debug.callback(lambda _: monitor.linear_solve_finished(), step_norm, ordered=True)
+        # Predicted decrease of ½‖r + Jδ‖² from ½‖r‖².
+        Jd = jacobian_matvec(ctx.problem, lin, dc, dp, dg)
+        model_decrease = -jnp.sum(lin.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
+        step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
 
+        x_norm = _norm(state.params)
+        tiny_step = step_valid & (
+            step_norm <= self.parameter_tolerance * (x_norm + self.parameter_tolerance)
+        )
 
-class Solution(eqx.Module):
-    """The result of `solve`; `linear_solver` is the reduced-system solver it used."""
+        trial = retract(ctx.problem, ctx.structure, state.params, dc, dp, dg, ctx.masks)
+        trial_cost = cost(ctx.problem, trial)
+        cost_change = state.cost - trial_cost
+        relative_decrease = cost_change / jnp.where(step_valid, model_decrease, 1.0)
+        accepted = (
+            step_valid
+            & ~tiny_step
+            & jnp.isfinite(trial_cost)
+            & (relative_decrease > self.min_relative_decrease)
+        )
 
-    params: BAParams
-    termination: Int[Array, ""]
-    iterations: Int[Array, ""]
-    initial_cost: Float[Array, ""]
-    final_cost: Float[Array, ""]
-    history: History
-    linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
+        new_params = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), trial, state.params)
+        new_lin = jax.lax.cond(accepted, lambda: ctx.linearize(trial), lambda: state.lin)
+        new_cost = jnp.where(accepted, trial_cost, state.cost)
+        new_g = _gradient_max_norm(new_lin)
 
-    @property
-    def value(self) -> BAParams:
-        return self.params
+        grown = state.radius / jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * relative_decrease - 1.0) ** 3)
+        radius = jnp.where(
+            accepted, jnp.minimum(grown, self.max_radius), state.radius / state.decrease_factor
+        )
+        decrease_factor = jnp.where(accepted, 2.0, 2.0 * state.decrease_factor)
+        iteration = state.iteration + 1
 
-    @property
-    def termination_reason(self) -> Termination:
-        """The `Termination` (host side: needs a concrete value)."""
-        return Termination(int(self.termination))
+        function_converged = accepted & (jnp.abs(cost_change) <= self.function_tolerance * state.cost)
+        # The first condition that holds wins, in this order.
+        stops = [
+            (tiny_step, RESULTS.parameter_tolerance),
+            (function_converged, RESULTS.function_tolerance),
+            (accepted & (new_g <= self.gradient_tolerance), RESULTS.gradient_tolerance),
+            (~accepted & (radius < self.min_radius), RESULTS.min_radius),
+            (iteration >= self.max_iterations, RESULTS.max_iterations),
+        ]
+        result = RESULTS.running
+        for condition, reason in reversed(stops):
+            result = RESULTS.where(condition, reason, result)
+
+        info = IterationInfo(
+            iteration=iteration, cost=new_cost, cost_change=cost_change, gradient_max_norm=new_g,
+            step_norm=step_norm, relative_decrease=relative_decrease, radius=radius,
+            accepted=accepted, linear_iterations=step.linear_iterations, result=result,
+        )
+        history = jax.tree_util.tree_map(lambda h, x: h.at[iteration].set(x), state.history, info)
+        if self.callback is not None:
+            jax.debug.callback(self.callback, info, ordered=True)
+        return _State(
+            params=new_params, lin=new_lin, cost=new_cost, diagonal=_marquardt_diagonal(new_lin, self),
+            gradient_max_norm=new_g, radius=radius, decrease_factor=decrease_factor,
+            iteration=iteration, result=result, history=history,
+        )
+
+    def postprocess(self, ctx: "_Context", initial: "_State", final: "_State") -> "Solution":
+        return Solution(
+            value=final.params,
+            result=final.result,
+            initial_cost=initial.cost,
+            final_cost=final.cost,
+            stats=Stats(iterations=final.iteration, history=final.history,
+                        linear_solver=ctx.linear_solver),
+        )
 
 
 class IterationInfo(eqx.Module):
-    """What the callback receives after each iteration."""
+    """One iteration's record: what a callback receives after each iteration, and, stacked
+    along a leading axis, the history of a solve (``Solution.stats.history``; entry 0 is the
+    start, entry ``i`` iteration ``i``, entries past the last iteration are zero)."""
 
     iteration: Int[Array, ""]
     cost: Float[Array, ""]
@@ -151,22 +263,100 @@ class IterationInfo(eqx.Module):
     radius: Float[Array, ""]
     accepted: Bool[Array, ""]
     linear_iterations: Int[Array, ""]
-    termination: Int[Array, ""]
+    result: RESULTS
+
+
+class Stats(eqx.Module):
+    """Statistics of a solve: the number of `iterations` (accepted and rejected), the
+    per-iteration `history` (an `IterationInfo` of stacked arrays) and the `linear_solver` that
+    solved the reduced systems."""
+
+    iterations: Int[Array, ""]
+    history: IterationInfo
+    linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
+
+    @property
+    def accepted_iterations(self) -> Int[Array, ""]:
+        return jnp.sum(self.history.accepted[..., 1:], axis=-1)
+
+    @property
+    def linear_iterations(self) -> Int[Array, ""]:
+        """Linear-solver iterations over the whole solve (PCG steps; 1 per dense solve)."""
+        return jnp.sum(self.history.linear_iterations[..., 1:], axis=-1)
+
+
+class Solution(eqx.Module):
+    """The result of `solve`, shaped like optimistix's: the refined parameters `value`, the
+    `result` (a `RESULTS` item), the initial and final cost ``½·Σ w·ρ(‖r‖²)`` and the `stats`.
+    Every field works under `jax.jit` and `jax.vmap`."""
+
+    value: BAParams
+    result: RESULTS
+    initial_cost: Float[Array, ""]
+    final_cost: Float[Array, ""]
+    stats: Stats
+
+    @property
+    def params(self) -> BAParams:
+        """The refined parameters (the same as `value`)."""
+        return self.value
+
+    @property
+    def iterations(self) -> Int[Array, ""]:
+        return self.stats.iterations
+
+    @property
+    def history(self) -> IterationInfo:
+        return self.stats.history
+
+    @property
+    def linear_solver(self) -> Optional[AbstractReducedSolver]:
+        return self.stats.linear_solver
+
+    @property
+    def converged(self) -> Bool[Array, "..."]:
+        """Whether a tolerance stopped the solve (per problem of a batch)."""
+        return _any_of(self.result, _CONVERGED)
+
+    @property
+    def failed(self) -> Bool[Array, "..."]:
+        return _any_of(self.result, _FAILED)
+
+    @property
+    def message(self) -> str:
+        """The result's message (host side; one per problem of a batch)."""
+        return RESULTS[self.result]
+
+    @property
+    def result_name(self) -> str:
+        """The result's name, e.g. ``"function_tolerance"`` (host side, one problem)."""
+        return result_name(self.result)
 
 
 class _State(eqx.Module):
     params: BAParams
     lin: Linearization
     cost: Float[Array, ""]
-    D_cam: Array
-    D_pt: Array
-    D_grp: Optional[Array]
+    diagonal: tuple  # Marquardt's clamped diag(JᵀJ): cameras, points, groups (or None)
     gradient_max_norm: Float[Array, ""]
     radius: Float[Array, ""]
     decrease_factor: Float[Array, ""]
     iteration: Int[Array, ""]
-    termination: Int[Array, ""]
-    history: History
+    result: RESULTS
+    history: IterationInfo
+
+
+class _Context(eqx.Module):
+    """What every iteration of one solve reads and never changes: the problem, its structure,
+    the fixed masks and the resolved linear solver."""
+
+    problem: Problem
+    structure: Structure
+    masks: FixedMasks
+    linear_solver: AbstractReducedSolver = eqx.field(static=True)
+
+    def linearize(self, params: BAParams) -> Linearization:
+        return linearize(self.problem, params, self.structure, self.masks)
 
 
 def _gradient_max_norm(lin: Linearization):
@@ -192,189 +382,22 @@ def _norm(params_like) -> Float[Array, ""]:
 
 
 def _run(problem: Problem, structure: Structure, params: BAParams, solver: LevenbergMarquardt,
-         unrolled: bool = False) -> Solution:
-    dtype = params.points.dtype
-    masks = fixed_masks(structure, problem.fixed, dtype)
-    linear_solver = structure.resolve_linear_solver(solver.linear_solver)
-    n_hist = solver.max_iterations + 1
-    T = Termination
-    linearize_at = lambda x: linearize(problem, x, structure, masks)
-
-    lin = linearize_at(params)
-    cost0 = lin.cost
-    D_cam, D_pt, D_grp = _marquardt_diagonal(lin, solver)
-    g0 = _gradient_max_norm(lin)
-    zeros = jnp.zeros((n_hist,), dtype)
-    history = History(
-        cost=zeros.at[0].set(cost0),
-        cost_change=zeros,
-        gradient_max_norm=zeros.at[0].set(g0),
-        step_norm=zeros,
-        relative_decrease=zeros,
-        radius=zeros.at[0].set(solver.initial_radius),
-        accepted=jnp.zeros((n_hist,), bool),
-        linear_iterations=jnp.zeros((n_hist,), jnp.int32),
-    )
-    termination = jnp.where(
-        ~jnp.isfinite(cost0),
-        T.NON_FINITE_INITIAL_COST,
-        jnp.where(
-            g0 <= solver.gradient_tolerance,
-            T.GRADIENT_TOLERANCE,
-            jnp.where(solver.max_iterations == 0, T.MAX_ITERATIONS, T.RUNNING),
-        ),
-    ).astype(jnp.int32)
-    state = _State(
-        params=params,
-        lin=lin,
-        cost=cost0,
-        D_cam=D_cam,
-        D_pt=D_pt,
-        D_grp=D_grp,
-        gradient_max_norm=g0,
-        radius=jnp.asarray(solver.initial_radius, dtype),
-        decrease_factor=jnp.asarray(2.0, dtype),
-        iteration=jnp.asarray(0, jnp.int32),
-        termination=termination,
-        history=history,
-    )
-
-    def cond(state: _State):
-        return state.termination == T.RUNNING
-
-    mark = getattr(solver.callback, "mark", None)
-
-    def body(state: _State) -> _State:
-        lin = state.lin
-        if mark is not None:
-            jax.debug.callback(lambda _: mark("start"), state.cost, ordered=True)
-        step = damped_step(
-            problem, lin, state.D_cam, state.D_pt, 1.0 / state.radius, linear_solver,
-            state.D_grp, masks,
-        )
-        dc, dp, dg = step.delta_cameras, step.delta_points, step.delta_groups
-        step_norm = _norm((dc, dp, dg))
-        if mark is not None:
-            jax.debug.callback(lambda _: mark("linear_solve"), step_norm, ordered=True)
-        # Predicted decrease of ½‖r + Jδ‖² from ½‖r‖².
-        Jd = jacobian_matvec(problem, lin, dc, dp, dg)
-        model_decrease = -jnp.sum(lin.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
-        step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
-
-        x_norm = _norm(state.params)
-        tiny_step = step_valid & (
-            step_norm <= solver.parameter_tolerance * (x_norm + solver.parameter_tolerance)
-        )
-
-        trial = retract(problem, structure, state.params, dc, dp, dg, masks)
-        trial_cost = cost(problem, trial)
-        cost_change = state.cost - trial_cost
-        relative_decrease = cost_change / jnp.where(step_valid, model_decrease, 1.0)
-        accepted = (
-            step_valid
-            & ~tiny_step
-            & jnp.isfinite(trial_cost)
-            & (relative_decrease > solver.min_relative_decrease)
-        )
-
-        new_params = jax.tree_util.tree_map(
-            lambda a, b: jnp.where(accepted, a, b), trial, state.params
-        )
-        new_lin = jax.lax.cond(
-            accepted, lambda: linearize_at(trial), lambda: state.lin
-        )
-        new_cost = jnp.where(accepted, trial_cost, state.cost)
-        new_D_cam, new_D_pt, new_D_grp = _marquardt_diagonal(new_lin, solver)
-        new_g = _gradient_max_norm(new_lin)
-
-        grown = state.radius / jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * relative_decrease - 1.0) ** 3)
-        radius = jnp.where(
-            accepted,
-            jnp.minimum(grown, solver.max_radius),
-            state.radius / state.decrease_factor,
-        )
-        decrease_factor = jnp.where(accepted, 2.0, 2.0 * state.decrease_factor)
-        iteration = state.iteration + 1
-
-        function_converged = accepted & (
-            jnp.abs(cost_change) <= solver.function_tolerance * state.cost
-        )
-        termination = jnp.select(
-            [
-                tiny_step,
-                function_converged,
-                accepted & (new_g <= solver.gradient_tolerance),
-                ~accepted & (radius < solver.min_radius),
-                iteration >= solver.max_iterations,
-            ],
-            [
-                T.PARAMETER_TOLERANCE,
-                T.FUNCTION_TOLERANCE,
-                T.GRADIENT_TOLERANCE,
-                T.MIN_RADIUS,
-                T.MAX_ITERATIONS,
-            ],
-            T.RUNNING,
-        ).astype(jnp.int32)
-
-        h = state.history
-        history = History(
-            cost=h.cost.at[iteration].set(new_cost),
-            cost_change=h.cost_change.at[iteration].set(cost_change),
-            gradient_max_norm=h.gradient_max_norm.at[iteration].set(new_g),
-            step_norm=h.step_norm.at[iteration].set(step_norm),
-            relative_decrease=h.relative_decrease.at[iteration].set(relative_decrease),
-            radius=h.radius.at[iteration].set(radius),
-            accepted=h.accepted.at[iteration].set(accepted),
-            linear_iterations=h.linear_iterations.at[iteration].set(step.linear_iterations),
-        )
-        if solver.callback is not None:
-            info = IterationInfo(
-                iteration=iteration,
-                cost=new_cost,
-                cost_change=cost_change,
-                gradient_max_norm=new_g,
-                step_norm=step_norm,
-                relative_decrease=relative_decrease,
-                radius=radius,
-                accepted=accepted,
-                linear_iterations=step.linear_iterations,
-                termination=termination,
-            )
-            jax.debug.callback(solver.callback, info, ordered=True)
-        return _State(
-            params=new_params,
-            lin=new_lin,
-            cost=new_cost,
-            D_cam=new_D_cam,
-            D_pt=new_D_pt,
-            D_grp=new_D_grp,
-            gradient_max_norm=new_g,
-            radius=radius,
-            decrease_factor=decrease_factor,
-            iteration=iteration,
-            termination=termination,
-            history=history,
-        )
-
+         unrolled: bool = False) -> "Solution":
+    ctx = _Context(problem, structure, fixed_masks(structure, problem.fixed, params.points.dtype),
+                   structure.resolve_linear_solver(solver.linear_solver))
+    initial = solver.init(ctx, params)
+    running = lambda state: ~solver.terminate(state)
+    step = lambda state: solver.step(ctx, state)
     if unrolled:
         # A fixed-length scan so that reverse mode can differentiate through every iteration;
         # iterations after termination pass the state through unchanged.
         def scan_step(state, _):
-            return jax.lax.cond(cond(state), body, lambda s: s, state), None
+            return jax.lax.cond(running(state), step, lambda s: s, state), None
 
-        final, _ = jax.lax.scan(scan_step, state, None, length=solver.max_iterations)
+        final, _ = jax.lax.scan(scan_step, initial, None, length=solver.max_iterations)
     else:
-        final = jax.lax.while_loop(cond, body, state)
-    return Solution(
-        params=final.params,
-        termination=final.termination,
-        iterations=final.iteration,
-        initial_cost=cost0,
-        final_cost=final.cost,
-        history=final.history,
-        linear_solver=linear_solver,
-    )
+        final = jax.lax.while_loop(running, step, initial)
+    return solver.postprocess(ctx, initial, final)
 
 
 def solve(
@@ -383,6 +406,7 @@ def solve(
     solver: Optional[LevenbergMarquardt] = None,
     adjoint: Optional[ImplicitAdjoint | UnrolledAdjoint] = None,
     *,
+    throw: bool = True,
     blas_threads: Optional[int] = 1,
 ) -> Solution:
     """Refine `params` by Levenberg-Marquardt; jit-compiled, and usable inside `jax.jit`.
@@ -397,6 +421,11 @@ def solve(
       linearisation) or `UnrolledAdjoint()` (through every iteration of a ``lax.scan``).
       Derivatives flow to every floating-point array of `problem` (observations, weights, loss
       scales, array fields of the residual) and to the values of fixed parameters in `params`.
+    - `throw`: raise when the solve fails (`Solution.failed`: the initial cost is not
+      finite) or the problem's indices are out of range. Called with concrete arrays this is a
+      `ValueError` naming the first offending observation or parameter; under `jax.jit` a
+      runtime error through `eqx.error_if`. ``False`` (for batches, where one problem should
+      not stop the others) returns the `Solution` with its `result` instead.
     - `blas_threads`: called with concrete arrays (not under `jax.jit`, `vmap` or `grad`), the
       solve runs with the BLAS behind jax's CPU LAPACK kernels limited to this many threads
       and returns once it has finished; the previous thread counts are restored afterwards.
@@ -404,21 +433,27 @@ def solve(
       cores. ``None`` leaves BLAS alone. Under a transformation this has no effect: wrap the
       call of your compiled function in `jaxba.limit_blas_threads` instead.
 
-    **Returns:** a `Solution` with the refined `params`, the `termination` code (see
-    `Termination`), the number of `iterations`, the initial and final cost ``0.5·Σ‖r‖²`` and the
-    per-iteration `history`.
+    **Returns:** a `Solution`: the refined `value` (also `params`), the `result` (see
+    `RESULTS`), the initial and final cost ``0.5·Σ‖r‖²`` and the `stats` (iterations, history,
+    the linear solver used).
     """
     leaves = jax.tree_util.tree_leaves((problem, params))
-    if blas_threads is None or any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
-        return _solve(problem, params, solver, adjoint)
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+        return _solve(problem, params, solver, adjoint, throw)
+    if throw:
+        check(problem, params)
     with limit_blas_threads(blas_threads):
         # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
         # otherwise run after the limit is lifted.
-        return jax.block_until_ready(_solve(problem, params, solver, adjoint))
+        solution = jax.block_until_ready(_solve(problem, params, solver, adjoint, False))
+    if throw and bool(jnp.any(solution.failed)):
+        check(problem, params, residuals_too=True)
+        raise ValueError(f"jaxba.solve: {solution.message}.")
+    return solution
 
 
 @eqx.filter_jit
-def _solve(problem, params, solver, adjoint) -> Solution:
+def _solve(problem, params, solver, adjoint, throw) -> Solution:
     if solver is None:
         solver = LevenbergMarquardt()
     if not isinstance(solver, LevenbergMarquardt):
@@ -426,6 +461,8 @@ def _solve(problem, params, solver, adjoint) -> Solution:
     _check_shapes(problem, params)
     _check_groups(problem, params)
     structure = structure_of(problem, params)
+    if throw:
+        problem = _error_if_out_of_range(problem)
     if adjoint is None:
         adjoint = ImplicitAdjoint()
     if isinstance(adjoint, UnrolledAdjoint):
@@ -434,19 +471,91 @@ def _solve(problem, params, solver, adjoint) -> Solution:
                 "UnrolledAdjoint needs linear_solver=DenseSchur() (and a problem built with "
                 "camera_pairs=True): PCG's while_loop has no reverse-mode derivative."
             )
-        return _run(problem, structure, params, solver, unrolled=True)
-    if not isinstance(adjoint, ImplicitAdjoint):
+        solution = _run(problem, structure, params, solver, unrolled=True)
+    elif isinstance(adjoint, ImplicitAdjoint):
+        solution = _run(_stop_gradient(problem), structure, _stop_gradient(params), solver)
+        x = implicit_solution(problem, structure, params, solution.value, adjoint)
+        # The value is the solver's; the derivative is that of the cost at the (differentiable)
+        # solution, which by the envelope theorem is the derivative of the optimal cost.
+        final = cost(problem, x)
+        final_cost = solution.final_cost + (final - jax.lax.stop_gradient(final))
+        solution = eqx.tree_at(lambda s: (s.value, s.final_cost), solution, (x, final_cost))
+    else:
         raise TypeError(
             f"adjoint must be jaxba.ImplicitAdjoint() or jaxba.UnrolledAdjoint(), got "
             f"{type(adjoint).__name__}."
         )
-    solution = _run(_stop_gradient(problem), structure, _stop_gradient(params), solver)
-    x = implicit_solution(problem, structure, params, solution.params, adjoint)
-    # The value is the solver's; the derivative is that of the cost at the (differentiable)
-    # solution, which by the envelope theorem is the derivative of the optimal cost.
-    final = cost(problem, x)
-    final_cost = solution.final_cost + (final - jax.lax.stop_gradient(final))
-    return eqx.tree_at(lambda s: (s.params, s.final_cost), solution, (x, final_cost))
+    if throw:
+        solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
+    return solution
+
+
+def _error_if_out_of_range(problem: Problem) -> Problem:
+    """The problem, with a runtime error attached where an index is out of range (a problem
+    edited after `Problem.build`): XLA would clamp the gather and solve something else."""
+    for name, index, size in (("camera_index", problem.camera_index, problem.num_cameras),
+                              ("point_index", problem.point_index, problem.num_points)):
+        bad = jnp.any((index < 0) | (index >= size))
+        index = eqx.error_if(index, bad, f"jaxba.solve: problem.{name} holds an index outside 0..{size - 1}.")
+        problem = eqx.tree_at(lambda p: getattr(p, name), problem, index)
+    return problem
+
+
+def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> None:
+    """Check a problem and its parameters on the host, raising `ValueError` that names the
+    first offending observation or row: indices in range and sorted by point (as
+    `Problem.build` leaves them), finite observations, weights and parameters, and (with
+    `residuals_too`) finite residuals at `params`. `solve` runs it on concrete inputs; call it
+    yourself on a problem edited with `eqx.tree_at` before solving it under `jax.jit`."""
+    camera_index = np.asarray(problem.camera_index)
+    point_index = np.asarray(problem.point_index)
+    for name, index, size in (("camera_index", camera_index, problem.num_cameras),
+                              ("point_index", point_index, problem.num_points)):
+        bad = (index < 0) | (index >= size)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"problem.{name}[{k}] is {int(index[k])}, outside 0..{size - 1} "
+                             f"(observation {int(problem.observation_order[k])} of the input).")
+    unsorted = np.flatnonzero(np.diff(point_index) < 0)
+    if unsorted.size:
+        k = int(unsorted[0]) + 1
+        raise ValueError(f"problem.point_index is not sorted at {k} ({int(point_index[k - 1])} then "
+                         f"{int(point_index[k])}); rebuild the problem with Problem.build, which sorts it.")
+    for leaf in jax.tree_util.tree_leaves(problem.observations):
+        leaf = np.asarray(leaf)
+        if np.issubdtype(leaf.dtype, np.inexact):
+            bad = ~np.isfinite(leaf.reshape(leaf.shape[0], -1)).all(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"observation {int(problem.observation_order[k])} (of the input) is "
+                                 f"not finite: {leaf[k]}.")
+    if problem.weights is not None:
+        weights = np.asarray(problem.weights)
+        bad = ~np.isfinite(weights) | (weights < 0)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"the weight of observation {int(problem.observation_order[k])} (of the "
+                             f"input) must be finite and >= 0, got {weights[k]}.")
+    named = [("cameras", params.cameras), ("points", params.points)]
+    named += [(f"groups[{name!r}]", x) for name, x in sorted(params.groups.items())]
+    for name, x in named:
+        bad = ~np.isfinite(np.asarray(x)).reshape(np.shape(x)[0], -1).all(axis=1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"params.{name}[{k}] is not finite: {np.asarray(x)[k]}.")
+    if residuals_too:
+        r = np.asarray(_residuals_jit(problem, params)).reshape(problem.num_observations, -1)
+        bad = ~np.isfinite(r).all(axis=1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"the residual of observation {int(problem.observation_order[k])} (of the input; "
+                f"camera {int(camera_index[k])}, point {int(point_index[k])}) is not finite at the "
+                f"initial parameters: {r[k]}."
+            )
+
+
+_residuals_jit = eqx.filter_jit(residuals)
 
 
 def _check_shapes(problem: Problem, params: BAParams):

@@ -108,7 +108,7 @@ def test_solve_with_shared_intrinsics_reaches_zero_cost(scene, which):
         max_iterations=100, function_tolerance=1e-14)
     sol = jaxba.solve(problem, init, solver)
     assert sol.initial_cost > 1e3
-    assert float(sol.final_cost) < 1e-10, (which, float(sol.final_cost), sol.termination_reason)
+    assert float(sol.final_cost) < 1e-10, (which, float(sol.final_cost), sol.message)
     np.testing.assert_array_equal(sol.params.cameras[0], init.cameras[0])
 
 
@@ -137,8 +137,10 @@ def test_per_observation_data_reaches_the_residual(scene):
     residual = lambda c, p, o, intrinsics: base(c, p, o["pixel"], intrinsics=intrinsics) / o["sigma"]
     group = {"intrinsics": jaxba.ParameterGroup(scene["camera_intrinsics"], per="camera")}
     args = (scene["camera_index"], scene["point_index"])
-    with_data = jaxba.Problem.build(residual, *args, {"pixel": scene["observations"], "sigma": sigma}, groups=group)
-    weighted = jaxba.Problem.build(base, *args, scene["observations"], groups=group, weights=1 / sigma**2)
+    with_data = jaxba.Problem.build(residual, *args, {"pixel": scene["observations"], "sigma": sigma}, groups=group,
+                                     camera_pairs=False)
+    weighted = jaxba.Problem.build(base, *args, scene["observations"], groups=group, weights=1 / sigma**2,
+                                    camera_pairs=False)
     _, exact = pinhole_problem(scene)
     params = perturb_pinhole(exact)
     np.testing.assert_allclose(jaxba.cost(with_data, params), jaxba.cost(weighted, params), rtol=1e-12)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxba
-from jaxba import Termination
+from jaxba import RESULTS
 from conftest import SHIPPED_BAL
 from helpers import perturbed, similarity_align, synthetic_problem
 
@@ -28,7 +28,7 @@ def scene():
 def test_recovers_the_ground_truth_up_to_the_gauge(scene, solver):
     problem, truth, start = scene
     sol = jaxba.solve(problem, start, solver)
-    assert sol.termination_reason.converged, sol.termination_reason
+    assert bool(sol.converged), sol.message
     assert float(sol.final_cost) < 1e-14 * float(sol.initial_cost) + 1e-16
     aligned = similarity_align(sol.params.points, truth.points)
     np.testing.assert_allclose(aligned, truth.points, atol=1e-6)
@@ -57,7 +57,7 @@ def test_solve_under_jit_equals_direct(scene):
     direct = jaxba.solve(problem, start, PCG)
     jitted = jax.jit(jaxba.solve, static_argnames="solver")(problem, start, solver=PCG)
     np.testing.assert_allclose(jitted.params.points, direct.params.points, rtol=1e-12, atol=1e-12)
-    assert int(jitted.termination) == int(direct.termination)
+    assert bool(jitted.result == direct.result)
 
 
 def test_plain_function_residual_passes_through_jax_jit_and_vmap(scene):
@@ -129,32 +129,80 @@ def test_rejected_steps_never_move_the_parameters(scene):
     assert float(sol.final_cost) == float(sol.initial_cost)
     radii = np.asarray(sol.history.radius[:5])
     np.testing.assert_allclose(radii, [1e4, 5e3, 1.25e3, 1.5625e2, 9.765625])  # /2, /4, /8, /16
-    assert sol.termination_reason == Termination.MAX_ITERATIONS
+    assert sol.result_name == "max_iterations"
+    # The history is the callback's IterationInfo, stacked: entry i is iteration i.
+    assert isinstance(sol.stats.history, jaxba.IterationInfo)
+    np.testing.assert_array_equal(np.asarray(sol.stats.history.iteration[:5]), np.arange(5))
+    last = jax.tree_util.tree_map(lambda x: x[4], sol.stats.history)
+    assert bool(last.result == RESULTS.max_iterations) and int(last.iteration) == 4
 
 
 @pytest.mark.parametrize(
     "settings,reason",
     [
-        (dict(max_iterations=0), Termination.MAX_ITERATIONS),
-        (dict(gradient_tolerance=1e30), Termination.GRADIENT_TOLERANCE),
-        (dict(parameter_tolerance=1e30), Termination.PARAMETER_TOLERANCE),
-        (dict(function_tolerance=1.0), Termination.FUNCTION_TOLERANCE),
+        (dict(max_iterations=0), "max_iterations"),
+        (dict(gradient_tolerance=1e30), "gradient_tolerance"),
+        (dict(parameter_tolerance=1e30), "parameter_tolerance"),
+        (dict(function_tolerance=1.0), "function_tolerance"),
     ],
 )
 def test_termination_reasons(scene, settings, reason):
     problem, truth, start = scene
     sol = jaxba.solve(problem, start, jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), **settings))
-    assert sol.termination_reason == reason
-    if reason in (Termination.MAX_ITERATIONS, Termination.GRADIENT_TOLERANCE, Termination.PARAMETER_TOLERANCE):
+    assert sol.result_name == reason and bool(sol.result == getattr(RESULTS, reason))
+    assert sol.message == RESULTS[getattr(RESULTS, reason)]
+    if reason in ("max_iterations", "gradient_tolerance", "parameter_tolerance"):
         np.testing.assert_array_equal(sol.params.points, start.points)
+
+
+def _nan_at_first_observation(problem):
+    marker = problem.observations[0]
+
+    def residual(camera, point, observation):
+        r = jaxba.snavely_project(camera, point) - observation
+        return jnp.where(jnp.all(observation == marker), jnp.nan, r)
+
+    return eqx.tree_at(lambda p: p.residual, problem, jax.tree_util.Partial(residual))
 
 
 def test_non_finite_start_is_reported(scene):
     problem, truth, start = scene
+    solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG())
     bad = jaxba.BAParams(start.cameras, start.points.at[0, 0].set(jnp.nan))
-    sol = jaxba.solve(problem, bad, jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG()))
-    assert sol.termination_reason == Termination.NON_FINITE_INITIAL_COST
+    with pytest.raises(ValueError, match=r"params.points\[0\] is not finite"):
+        jaxba.solve(problem, bad, solver)
+    # Finite inputs, a non-finite residual: named by its observation in the input's order.
+    nan_residual = _nan_at_first_observation(problem)
+    first = int(problem.observation_order[0])
+    with pytest.raises(ValueError, match=rf"residual of observation {first} .* is not finite"):
+        jaxba.solve(nan_residual, start, solver)
+    sol = jaxba.solve(nan_residual, start, solver, throw=False)
+    assert sol.result_name == "non_finite_initial_cost" and bool(sol.failed)
     assert int(sol.iterations) == 0
+    # Under jax.jit the same failure is a runtime error with the result's message.
+    with pytest.raises(Exception, match="initial cost is not finite"):
+        jax.block_until_ready(jax.jit(jaxba.solve, static_argnames="solver")(nan_residual, start, solver=solver))
+
+
+def test_indices_edited_out_of_range_are_caught_at_solve(scene):
+    problem, truth, start = scene
+    edited = eqx.tree_at(lambda p: p.camera_index, problem, problem.camera_index.at[3].set(99))
+    solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), max_iterations=2)
+    with pytest.raises(ValueError, match=r"problem.camera_index\[3\] is 99, outside 0..5"):
+        jaxba.solve(edited, start, solver)
+    with pytest.raises(Exception, match=r"camera_index holds an index outside 0..5"):
+        jax.block_until_ready(jax.jit(jaxba.solve, static_argnames="solver")(edited, start, solver=solver))
+
+
+def test_result_works_under_vmap(scene):
+    problem, truth, start = scene
+    bad = jaxba.BAParams(start.cameras, start.points.at[0, 0].set(jnp.nan))
+    starts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), start, bad)
+    solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), max_iterations=2)
+    batch = jax.vmap(lambda y: jaxba.solve(problem, y, solver, throw=False))(starts)
+    np.testing.assert_array_equal(np.asarray(batch.result == RESULTS.non_finite_initial_cost), [False, True])
+    np.testing.assert_array_equal(np.asarray(batch.failed), [False, True])
+    assert "maximum number of iterations" in batch.message and "not finite" in batch.message
 
 
 def test_bad_arguments_raise_clear_errors(scene):
@@ -177,4 +225,4 @@ def test_shipped_ladybug_problem_reaches_the_ceres_cost(linear_solver):
     sol = jaxba.solve(problem, params, jaxba.LevenbergMarquardt(linear_solver=linear_solver))
     # Ceres 2.1 (same model, no gauge fixing, 50 iterations) reaches 13,344.3 (REFERENCE.md).
     assert float(sol.final_cost) <= 13357.0, float(sol.final_cost)
-    assert sol.termination_reason.converged
+    assert bool(sol.converged), sol.message
