@@ -49,20 +49,32 @@ def test_robust_losses_resist_gross_outliers_on_ladybug():
     corrupted = data.observations.copy()
     corrupted[bad] += rng.choice([-1, 1], (bad.size, 2)) * rng.uniform(50, 200, (bad.size, 2))
 
+    # The gauge is fixed (camera 0, and camera 1's t_x for the scale), so that points can be
+    # compared without an alignment: with it free, the unconverged 50-iteration solves drifted
+    # along it by amounts that changed with the rounding of the Cholesky (one BLAS thread or
+    # two moved Huber's median error from 0.07 to 0.14), and the comparison meant little.
+    gauge = np.zeros((data.num_cameras, 9), bool)
+    gauge[0] = True
+    gauge[1, 3] = True
+
     def solve(observations, loss):
         problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), data.camera_index, data.point_index,
-                                      observations, loss=loss, camera_pairs=True)
+                                      observations, loss=loss, camera_pairs=True,
+                                      fixed={"cameras": jaxba.Fix(mask=jnp.asarray(gauge))})
         params = jaxba.BAParams(jnp.asarray(data.cameras), jnp.asarray(data.points))
         return np.asarray(jaxba.solve(problem, params).params.points)
 
     clean = solve(data.observations, None)
     errors = {}
-    for name, loss in [("trivial", None), ("huber", jaxba.HuberLoss(1.0)), ("cauchy", jaxba.CauchyLoss(1.0))]:
+    # Cauchy is not convex: at scale 1 px (about the inliers' own spread) it converged to a
+    # worse minimum than least squares (median 0.33), at 4 px it resists the outliers.
+    for name, loss in [("trivial", None), ("huber", jaxba.HuberLoss(1.0)), ("soft_l1", jaxba.SoftL1Loss(1.0)),
+                       ("cauchy", jaxba.CauchyLoss(4.0))]:
         points = solve(corrupted, loss)
-        # Same start for every solve, so the gauge stays put; the median ignores the few points
-        # that the outliers push far away (they would dominate a similarity alignment).
+        # The median ignores the few points that the outliers push far away.
         errors[name] = float(np.median(np.linalg.norm(points - clean, axis=1)))
     message = f"median distance of the points to the clean solve's: {errors}"
-    assert errors["huber"] < errors["trivial"], message
+    assert errors["huber"] < 0.5 * errors["trivial"], message
+    assert errors["soft_l1"] < 0.5 * errors["trivial"], message
     assert errors["cauchy"] < errors["trivial"], message
     print(message)
