@@ -54,6 +54,9 @@ def worker(args):
     problem, params = jaxba.bal.to_problem(
         data, camera_pairs={"auto": "auto", "dense": True, "pcg": False}[args.linear_solver])
     solver = jaxba.LevenbergMarquardt(max_iterations=args.max_iterations, linear_solver=linear_solver)
+    from jaxba._memory import return_freed_host_memory
+
+    return_freed_host_memory()  # as jaxba.solve and the CLI do before a large solve
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
         problem, params, solver=solver, throw=False).compile()

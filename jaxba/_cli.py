@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from ._memory import return_freed_host_memory
 from ._solve import Monitor, result_name
 
 
@@ -220,6 +221,7 @@ def _solve(args) -> int:
           f"Costs are 0.5*sum(residual^2), as Ceres reports them.", file=log, flush=True)
 
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
+    return_freed_host_memory()  # the parser's and Problem.build's temporaries
     t0 = time.perf_counter()
     # throw=False: a failed solve is explained below; eqx.error_if's host callback would also
     # keep the executable out of the persistent compilation cache.

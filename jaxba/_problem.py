@@ -369,8 +369,6 @@ class Problem(eqx.Module):
             group_rows=tuple(group_rows),
             stored_dims=stored_dims,
         )
-        if n_obs >= _TRIM_AFTER_OBSERVATIONS:
-            _return_freed_host_memory()
         return problem
 
     @property
@@ -495,27 +493,6 @@ def _check_all_used(index, size, what):
             f"{what} {int(missing[0])} is used by no observation ({missing.size} {what}s "
             f"unused); an unobserved {what} has no defined solution."
         )
-
-
-# Problems from this many observations on give their freed host memory back (see below).
-_TRIM_AFTER_OBSERVATIONS = 100_000
-
-
-def _return_freed_host_memory():
-    """Hand the heap memory freed by `Problem.build`'s numpy temporaries back to the OS.
-
-    Sorting and the pair lists make hundreds of MB of host temporaries at 1M observations.
-    glibc's malloc serves arrays below its (adaptive, up to 32 MB) mmap threshold from its heap
-    and keeps them there once freed, so they stay in the resident set while the solve allocates
-    its own buffers: ``malloc_trim`` lowered the peak RSS of a 1M-observation solve from 1.58 to
-    1.34 GiB (bench/scaling.py). A no-op where the C library has no ``malloc_trim``.
-    """
-    try:
-        import ctypes
-
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):
-        pass
 
 
 def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> CameraPairs:

@@ -20,6 +20,7 @@ from ._blas import limit_blas_threads
 from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_unknown
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur
+from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
 from ._problem import BAParams, Problem, _check_groups, cost, residuals, retract
 from ._schur import damped_step
 from ._structure import FixedMasks, Structure, fixed_masks, structure_of
@@ -442,6 +443,8 @@ def solve(
         return _solve(problem, params, solver, adjoint, throw)
     if throw:
         check(problem, params)
+    if problem.num_observations >= TRIM_AFTER_OBSERVATIONS:
+        return_freed_host_memory()
     with limit_blas_threads(blas_threads):
         # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
         # otherwise run after the limit is lifted.
