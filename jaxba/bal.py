@@ -11,7 +11,6 @@ nothing is silently dropped.
 
 import bz2
 import gzip
-import os
 from pathlib import Path
 from typing import Optional
 
@@ -19,6 +18,7 @@ import jax
 import numpy as np
 
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
+from ._files import write_atomically
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem, float_dtype
 
@@ -230,19 +230,16 @@ def from_params(problem: Problem, params: BAParams) -> BALData:
 
 def write(path, data: BALData, overwrite: bool = False) -> Path:
     """Write `data` as a plain-text BAL file. Refuses to replace an existing file unless
-    `overwrite` is set; writes to a temporary name first so a failure never leaves half a file."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: already exists; jaxba does not overwrite files.")
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w", encoding="ascii") as f:
+    `overwrite` is set; writes to a temporary name first so a failure never leaves half a file
+    (`jaxba._files.write_atomically`)."""
+    def contents(f):
         f.write(f"{data.num_cameras} {data.num_points} {data.num_observations}\n")
         for c, p, (x, y) in zip(data.camera_index, data.point_index, data.observations):
             f.write(f"{int(c)} {int(p)} {float(x)!r} {float(y)!r}\n")
         np.savetxt(f, data.cameras.reshape(-1, 1), fmt="%.17g")
         np.savetxt(f, data.points.reshape(-1, 1), fmt="%.17g")
-    os.replace(tmp, path)
-    return path
+
+    return write_atomically(path, contents, overwrite, encoding="ascii")
 
 
 def save(path, problem: Problem, params: BAParams, overwrite: bool = False) -> Path:
@@ -287,12 +284,22 @@ def perturb(
                     ("point_sigma", point_sigma)):
         if s < 0:
             raise ValueError(f"{name} must be >= 0, got {s}.")
-    rng = np.random.default_rng(seed)
-    points = data.points + point_sigma * rng.standard_normal(data.points.shape)
+    points, rotations, centers = _add_noise(
+        np.random.default_rng(seed),
+        (data.points, point_sigma),
+        (data.cameras[:, :3], rotation_sigma),
+        (camera_centers(data.cameras), translation_sigma),
+    )
     cameras = data.cameras.copy()
-    centers = camera_centers(cameras)
-    cameras[:, :3] += rotation_sigma * rng.standard_normal((data.num_cameras, 3))
-    centers = centers + translation_sigma * rng.standard_normal(centers.shape)
+    cameras[:, :3] = rotations
     aa = jax.numpy.asarray(cameras[:, :3])
     cameras[:, 3:6] = -np.asarray(jax.vmap(angle_axis_rotate)(aa, jax.numpy.asarray(centers)))
     return BALData(data.camera_index, data.point_index, data.observations, cameras, points)
+
+
+def _add_noise(rng: np.random.Generator, *terms) -> list:
+    """Each ``(array, sigma)`` of `terms` plus Gaussian noise of standard deviation `sigma` (a
+    scalar, or one per column), drawn from `rng` in the order of `terms`: the seeded noise of
+    `perturb`, `jaxba.synthetic.perturb` and the initial values of `jaxba.synthetic.bal_scene`
+    (the same draws, so the same numbers, as each drew before)."""
+    return [array + np.asarray(sigma) * rng.standard_normal(array.shape) for array, sigma in terms]

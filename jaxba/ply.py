@@ -1,18 +1,19 @@
 """PLY export of point clouds (ASCII), for viewing results in MeshLab, CloudCompare or Open3D."""
 
-import os
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from ._files import write_atomically
+
 
 def write_points(path, points, colors: Optional[np.ndarray] = None, overwrite: bool = False) -> Path:
     """Write ``points`` (n, 3) and optional ``colors`` (n, 3, values 0-255) as an ASCII PLY file.
 
-    Refuses to replace an existing file unless `overwrite` is set.
+    Refuses to replace an existing file unless `overwrite` is set; writes to a temporary name
+    first so a failure never leaves half a file (`jaxba._files.write_atomically`).
     """
-    path = Path(path)
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (n, 3), got {points.shape}.")
@@ -23,23 +24,21 @@ def write_points(path, points, colors: Optional[np.ndarray] = None, overwrite: b
         if colors.min() < 0 or colors.max() > 255:
             raise ValueError("colors must lie in 0..255.")
         colors = colors.astype(np.uint8)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: already exists; jaxba does not overwrite files.")
     header = ["ply", "format ascii 1.0", f"element vertex {points.shape[0]}",
               "property double x", "property double y", "property double z"]
     if colors is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]
     header.append("end_header")
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w", encoding="ascii") as f:
+
+    def contents(f):
         f.write("\n".join(header) + "\n")
         if colors is None:
             np.savetxt(f, points, fmt="%.10g")
         else:
             for p, c in zip(points, colors):
                 f.write(f"{p[0]:.10g} {p[1]:.10g} {p[2]:.10g} {c[0]} {c[1]} {c[2]}\n")
-    os.replace(tmp, path)
-    return path
+
+    return write_atomically(path, contents, overwrite, encoding="ascii")
 
 
 def write_cameras(path, centers, color=(255, 64, 0), overwrite: bool = False) -> Path:

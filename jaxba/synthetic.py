@@ -6,6 +6,7 @@ import numpy as np
 
 from ._camera import PinholeIntrinsicsReprojection
 from ._problem import BAParams, ParameterGroup, Problem
+from .bal import BALData, _add_noise
 
 
 def pinhole_scene(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fraction=0.8,
@@ -92,15 +93,14 @@ def pinhole_problem(scene, fixed=None, camera_pairs=True, loss=None, weights=Non
 def perturb(params, seed=1, sigma_pose=(0.01,) * 3 + (0.05,) * 3, sigma_point=0.05,
             sigma_intrinsics=(10.0, 10.0, 3.0, 3.0, 0.01, 0.001)):
     """Seeded Gaussian noise on poses (angle-axis, translation), points and intrinsics."""
-    rng = np.random.default_rng(seed)
-    groups = {}
-    for name, k in params.groups.items():
-        groups[name] = k + np.asarray(sigma_intrinsics[: k.shape[1]]) * rng.standard_normal(k.shape)
-    return BAParams(
-        params.cameras + np.asarray(sigma_pose) * rng.standard_normal(params.cameras.shape),
-        params.points + sigma_point * rng.standard_normal(params.points.shape),
-        groups,
+    names = list(params.groups)
+    *groups, cameras, points = _add_noise(
+        np.random.default_rng(seed),
+        *((params.groups[name], sigma_intrinsics[: params.groups[name].shape[1]]) for name in names),
+        (params.cameras, sigma_pose),
+        (params.points, sigma_point),
     )
+    return BAParams(cameras, points, dict(zip(names, groups)))
 
 
 def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, pixel_noise=0.5,
@@ -114,7 +114,6 @@ def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, 
     `translation_sigma`. Returns a `jaxba.bal.BALData` of the *initial* values and the true
     ``(cameras, points)`` as numpy arrays.
     """
-    from .bal import BALData
     from ._camera import snavely_project
 
     rng = np.random.default_rng(seed)
@@ -144,8 +143,7 @@ def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, 
     ])
     observations += pixel_noise * rng.standard_normal(observations.shape)
     start_cameras = cameras.copy()
-    start_cameras[:, :3] += rotation_sigma * rng.standard_normal((n_cameras, 3))
-    start_cameras[:, 3:6] += translation_sigma * rng.standard_normal((n_cameras, 3))
-    start_points = points + point_sigma * 3 * rng.standard_normal(points.shape)
+    start_cameras[:, :3], start_cameras[:, 3:6], start_points = _add_noise(
+        rng, (cameras[:, :3], rotation_sigma), (cameras[:, 3:6], translation_sigma), (points, point_sigma * 3))
     data = BALData(camera_index, point_index, observations, start_cameras, start_points)
     return data, (cameras, points)

@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 import jaxba
-from jaxba import colmap
+from jaxba import bal, colmap, ply
+from jaxba._files import write_all_atomically, write_atomically
 from conftest import ROOT
+from helpers import synthetic_bal
 
 DATA = ROOT.parent / "shared" / "data" / "colmap"
 COKE = DATA / "coke-scene2mesh"
@@ -412,13 +414,147 @@ def test_writing_onto_existing_files_refuses_without_touching_them(tmp_path):
 def test_a_failed_write_leaves_no_partial_file(tmp_path, monkeypatch):
     rec = synthetic()
 
-    def fail(*args):
+    def fail(*args, **kwargs):
         raise OSError("disk full")
 
+    # The step that names the files fails: os.link without overwrite, os.replace with it.
+    monkeypatch.setattr(os, "link", fail)
     monkeypatch.setattr(os, "replace", fail)
     with pytest.raises(OSError, match="disk full"):
         colmap.write_binary(tmp_path, rec)
     assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    colmap.write_binary(tmp_path, rec)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    monkeypatch.setattr(os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        colmap.write_binary(tmp_path, synthetic(seed=3), overwrite=True)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_a_write_failing_after_some_files_are_named_removes_them(tmp_path, monkeypatch):
+    link = os.link
+    calls = []
+
+    def link_twice(*args, **kwargs):
+        calls.append(args)
+        if len(calls) == 3:
+            raise OSError("disk full")
+        return link(*args, **kwargs)
+
+    monkeypatch.setattr(os, "link", link_twice)
+    with pytest.raises(OSError, match="disk full"):
+        colmap.write_text(tmp_path, synthetic())
+    assert len(calls) == 3 and list(tmp_path.iterdir()) == []  # cameras and images removed again
+
+
+# ---------------------------------------------------------------------------------------
+# The atomic writer that COLMAP, BAL and PLY share (jaxba._files)
+# ---------------------------------------------------------------------------------------
+
+
+def test_atomic_writer_refuses_an_existing_file_without_overwrite(tmp_path):
+    path = tmp_path / "out.bin"
+    assert write_atomically(path, b"first") == path
+    with pytest.raises(FileExistsError, match=r"out\.bin: already exists; pass overwrite=True"):
+        write_atomically(path, b"second")
+    assert path.read_bytes() == b"first"
+    write_atomically(path, "second", overwrite=True)
+    assert path.read_bytes() == b"second"
+    write_atomically(path, lambda f: f.write("third\n"), overwrite=True)
+    assert path.read_text() == "third\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.bin"]
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_atomic_writer_never_follows_a_symlink_at_the_target(tmp_path, overwrite):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    target = tmp_path / "out.txt"
+    target.symlink_to(victim)
+    dangling = tmp_path / "dangling.txt"
+    dangling.symlink_to(tmp_path / "nowhere.txt")
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=4, n_cam=3, n_pt=5)
+    writers = [
+        lambda path: write_atomically(path, b"new", overwrite=overwrite),
+        lambda path: bal.write(path, bal.BALData(cam_idx, pt_idx, obs, cameras, points), overwrite=overwrite),
+        lambda path: ply.write_points(path, points, overwrite=overwrite),
+    ]
+    for write in writers:
+        for link in (target, dangling):
+            with pytest.raises(FileExistsError, match="symbolic link"):
+                write(link)
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "images.txt").symlink_to(victim)
+    with pytest.raises(FileExistsError, match=r"images\.txt: is a symbolic link"):
+        colmap.write_text(model, synthetic(), overwrite=overwrite)
+    assert victim.read_text() == "keep me" and not (tmp_path / "nowhere.txt").exists()
+    assert target.is_symlink() and dangling.is_symlink() and (model / "images.txt").is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling.txt", "model", "out.txt", "victim.txt"]
+    assert [p.name for p in model.iterdir()] == ["images.txt"]
+
+
+def test_atomic_writer_is_race_free(tmp_path):
+    """What appears at the target while the file is being written is never replaced (without
+    overwrite) nor written through (a symbolic link, with overwrite)."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    target = tmp_path / "out.txt"
+
+    def theirs_appears(f):
+        target.write_text("theirs")
+        f.write("ours")
+
+    with pytest.raises(FileExistsError, match="already exists"):
+        write_atomically(target, theirs_appears)
+    assert target.read_text() == "theirs"
+    target.unlink()
+
+    def link_appears(f):
+        target.symlink_to(victim)
+        f.write("ours")
+
+    write_atomically(target, link_appears, overwrite=True)  # the link is replaced, not followed
+    assert not target.is_symlink() and target.read_text() == "ours" and victim.read_text() == "keep me"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt", "victim.txt"]
+
+
+def test_atomic_writer_never_follows_a_symlink_at_the_temporary_name(tmp_path, monkeypatch):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    monkeypatch.setattr(jaxba._files.secrets, "token_hex", lambda n: "0" * (2 * n))
+    (tmp_path / ".out.txt.0000000000000000.partial").symlink_to(victim)
+    with pytest.raises(FileExistsError):
+        write_atomically(tmp_path / "out.txt", b"new")
+    assert victim.read_text() == "keep me" and not (tmp_path / "out.txt").exists()
+
+
+@pytest.mark.parametrize("error", [KeyboardInterrupt, OSError])
+def test_atomic_writer_leaves_nothing_behind_when_interrupted(tmp_path, error):
+    def interrupted(f):
+        f.write("half a file")
+        raise error("stop")
+
+    with pytest.raises(error):
+        write_atomically(tmp_path / "out.txt", interrupted)
+    with pytest.raises(error):
+        write_all_atomically({tmp_path / "a.txt": b"a", tmp_path / "b.txt": interrupted})
+    (tmp_path / "old.txt").write_text("old")
+    with pytest.raises(error):
+        write_atomically(tmp_path / "old.txt", interrupted, overwrite=True)
+    assert [p.name for p in tmp_path.iterdir()] == ["old.txt"] and (tmp_path / "old.txt").read_text() == "old"
+
+
+def test_atomic_writer_refuses_a_directory_and_writes_nothing_unless_all_may_be_written(tmp_path):
+    (tmp_path / "dir").mkdir()
+    (tmp_path / "exists.txt").write_text("old")
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        write_atomically(tmp_path / "dir", b"x", overwrite=True)
+    with pytest.raises(FileExistsError, match=r"exists\.txt: already exists"):
+        write_all_atomically({tmp_path / "new.txt": b"new", tmp_path / "exists.txt": b"x"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dir", "exists.txt"]
+    assert (tmp_path / "exists.txt").read_text() == "old"
 
 
 def test_inconsistent_models_are_not_written(tmp_path):

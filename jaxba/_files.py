@@ -1,0 +1,163 @@
+"""Writing files all or nothing, never through a symbolic link: the one writer of BAL, PLY and
+COLMAP files.
+
+Each file is written to a temporary name in its target's directory, created exclusively
+(``O_CREAT | O_EXCL | O_NOFOLLOW``, a random name), flushed and fsynced, and only then given
+its real name. Without ``overwrite`` it is given the name with ``link(2)``, which fails when
+anything (a file, a directory, a dangling symbolic link) holds the name, so the check and the
+write are one atomic step; with ``overwrite`` it is renamed over the old file with
+``rename(2)``, which replaces the *name*: a symbolic link planted there is replaced, never
+written through. A target that is a symbolic link or a directory is refused before anything is
+written. On any failure, ``KeyboardInterrupt`` included, the temporaries are removed.
+"""
+
+import errno
+import os
+import secrets
+import stat
+from pathlib import Path
+
+# The temporary: created here or not at all, and never opened through a symbolic link.
+_CREATE = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_BINARY", 0)
+# link(2) errors of file systems without hard links (FAT, some network and FUSE mounts).
+_NO_HARD_LINKS = {errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS}
+
+
+def write_atomically(path, data, overwrite: bool = False, *, encoding: str = "utf-8") -> Path:
+    """Write `data` to `path`, all or nothing (see the module's docstring).
+
+    `data` is ``bytes``, a ``str`` (encoded with `encoding`), or a function that writes the
+    contents to the text file (in `encoding`) it is given, for contents too large to build in
+    memory first. Raises `FileExistsError` when `path` exists and not `overwrite`, or is a
+    symbolic link; `IsADirectoryError` when it is a directory."""
+    path = Path(path)
+    write_all_atomically({path: data}, overwrite, encoding=encoding)
+    return path
+
+
+def write_all_atomically(files: dict, overwrite: bool = False, *, encoding: str = "utf-8") -> None:
+    """Write ``{path: data}`` (`data` as for `write_atomically`) all or nothing: every target is
+    checked before anything is written, every temporary is written and fsynced before any is
+    renamed, and without `overwrite` a failure while naming them removes those already named.
+    (With `overwrite` the files already renamed stay: the old contents are gone.)"""
+    targets = {Path(path): data for path, data in files.items()}
+    for path in targets:
+        _check_target(path, overwrite)
+    staged = {}  # target -> its temporary
+    placed = {}  # target -> (st_dev, st_ino) of the file this call gave that name
+    try:
+        for path, data in targets.items():
+            tmp = path.with_name(f".{path.name[:100]}.{secrets.token_hex(8)}.partial")
+            fd = os.open(tmp, _CREATE, 0o666)
+            staged[path] = tmp
+            _write(fd, data, encoding)
+        for path, tmp in staged.items():
+            st = os.lstat(tmp)
+            _place(tmp, path, overwrite)
+            placed[path] = (st.st_dev, st.st_ino)
+        for directory in {path.parent for path in placed}:
+            _fsync_directory(directory)
+    except BaseException:
+        if not overwrite:
+            # Remove what this call named, and only that: the name must still hold our file.
+            for path, identity in placed.items():
+                try:
+                    st = os.lstat(path)
+                except OSError:
+                    continue
+                if (st.st_dev, st.st_ino) == identity:
+                    _remove(path)
+        raise
+    finally:
+        for tmp in staged.values():
+            _remove(tmp)
+
+
+def _check_target(path: Path, overwrite: bool) -> None:
+    """Refuse a target that cannot be written, before anything is: a symbolic link (even with
+    `overwrite`), a directory, or (without `overwrite`) an existing file. The write itself does
+    not rely on this check (see `_place`), which only gives clear errors, all at once."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if stat.S_ISLNK(st.st_mode):
+        raise FileExistsError(f"{path}: is a symbolic link; jaxba neither writes through nor replaces links.")
+    if stat.S_ISDIR(st.st_mode):
+        raise IsADirectoryError(f"{path}: is a directory; cannot write a file there.")
+    if not overwrite:
+        raise _exists(path)
+
+
+def _exists(path: Path) -> FileExistsError:
+    return FileExistsError(f"{path}: already exists; pass overwrite=True to replace it "
+                           f"(jaxba does not overwrite files by default).")
+
+
+def _write(fd: int, data, encoding: str) -> None:
+    """Write `data` to the new file `fd`, flush and fsync it, and close it."""
+    try:
+        if callable(data):
+            fh = os.fdopen(fd, "w", encoding=encoding)
+        else:
+            if isinstance(data, str):
+                data = data.encode(encoding)
+            fh = os.fdopen(fd, "wb")
+    except BaseException:
+        os.close(fd)
+        raise
+    with fh:
+        if callable(data):
+            data(fh)
+        else:
+            fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _place(tmp: Path, path: Path, overwrite: bool) -> None:
+    """Give the written temporary `tmp` the name `path`."""
+    if overwrite:
+        # rename(2) atomically replaces the name: a file there is replaced whole, and a symbolic
+        # link planted there after `_check_target` is replaced too, never followed.
+        os.replace(tmp, path)
+        return
+    try:
+        # link(2) creates the name or fails if anything holds it: exclusive, with no window
+        # between a check and the write (os.replace would silently replace a file created in
+        # that window). The temporary is removed afterwards by the caller.
+        if os.link in os.supports_follow_symlinks:
+            os.link(tmp, path, follow_symlinks=False)
+        else:
+            os.link(tmp, path)
+    except FileExistsError:
+        raise _exists(path) from None
+    except OSError as e:
+        if e.errno not in _NO_HARD_LINKS:
+            raise
+        # No hard links here: check, then rename. Only on such file systems is there a window
+        # in which a file created at `path` by someone else would be replaced.
+        if os.path.lexists(path):
+            raise _exists(path) from None
+        os.replace(tmp, path)
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make the new names durable. Best effort: some systems (Windows) cannot open directories."""
+    try:
+        fd = os.open(directory, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _remove(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass

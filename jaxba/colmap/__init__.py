@@ -1,0 +1,57 @@
+"""COLMAP sparse models (``cameras``, ``images``, ``points3D``, text or binary): read, write,
+check, and turn into a bundle-adjustment `Problem` and back.
+
+The pose convention is COLMAP's: ``X_cam = R(q)·X_world + t`` with ``q = (w, x, y, z)``, so a
+camera row ``(qw, qx, qy, qz, tx, ty, tz)`` is ``T_cam_world``. Pixel coordinates put the centre
+of the upper-left pixel at ``(0.5, 0.5)``; nothing here shifts them.
+
+Observations are keyed by ``(IMAGE_ID, POINT2D_IDX)``, one per track element, never by
+``(IMAGE_ID, POINT3D_ID)``: COLMAP's track merging can leave one point observed twice in one
+image through two different keypoints, and both observations are kept.
+
+Every malformed input raises `ValueError` saying what is wrong and where: ``file:line`` for
+text, ``file at byte N`` for binary. Writers refuse to replace existing files unless
+``overwrite=True`` and write the three files all or nothing, each under a temporary name first
+(`jaxba._files`), so a failure never leaves half a file. Everything here is numpy on the host
+except the residual, which is pure jnp.
+
+The modules: `_model` (the data classes and `differences`), `_checks` (`check`), `_text` and
+`_binary` (the two file formats), `_io` (reading and writing a model directory), `_convert`
+(`to_problem`, `from_params` and the reprojection errors). The camera models and their residual
+`ColmapReprojection` live with jaxba's other camera models, in `jaxba._camera`.
+"""
+
+from .._camera import COLMAP_CAMERA_MODELS as CAMERA_MODELS, ColmapReprojection
+from ._checks import check
+from ._convert import (
+    ProblemIndex,
+    camera_centers,
+    from_params,
+    mean_reprojection_errors,
+    reprojection_errors,
+    to_problem,
+)
+from ._io import read, read_binary, read_text, write_binary, write_text
+from ._model import Camera, Image, Point3D, Reconstruction, differences
+
+__all__ = [
+    "CAMERA_MODELS",
+    "Camera",
+    "Image",
+    "Point3D",
+    "Reconstruction",
+    "ProblemIndex",
+    "ColmapReprojection",
+    "read",
+    "read_text",
+    "read_binary",
+    "write_text",
+    "write_binary",
+    "check",
+    "differences",
+    "to_problem",
+    "from_params",
+    "reprojection_errors",
+    "mean_reprojection_errors",
+    "camera_centers",
+]

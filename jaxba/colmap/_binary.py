@@ -1,0 +1,194 @@
+"""The COLMAP binary format: parsing ``cameras.bin``, ``images.bin`` and ``points3D.bin``
+with errors at ``file at byte N``, and writing them byte for byte as COLMAP does."""
+
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from .._camera import COLMAP_CAMERA_MODELS, COLMAP_MODEL_BY_ID, COLMAP_UNSUPPORTED_MODELS
+from ._checks import INT64_MAX, Locator
+from ._model import Camera, Image, Point3D, Reconstruction
+
+_KEYPOINT = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
+_TRACK = np.dtype([("image_id", "<i4"), ("idx", "<i4")])
+
+
+class _BinaryFile:
+    def __init__(self, path: Path):
+        self.path = path
+        self.data = path.read_bytes()
+        self.pos = 0
+
+    def where(self, pos=None):
+        return f"{self.path} at byte {self.pos if pos is None else pos}"
+
+    def _need(self, size, what):
+        if self.pos + size > len(self.data):
+            raise ValueError(f"{self.where()}: the file is truncated: reading {what} needs {size} "
+                             f"bytes but only {len(self.data) - self.pos} remain (file size "
+                             f"{len(self.data)}).")
+
+    def unpack(self, fmt, what):
+        size = struct.calcsize(fmt)
+        self._need(size, what)
+        values = struct.unpack_from(fmt, self.data, self.pos)
+        self.pos += size
+        return values
+
+    def array(self, dtype, count, what):
+        size = dtype.itemsize * count
+        self._need(size, what)
+        out = np.frombuffer(self.data, dtype=dtype, count=count, offset=self.pos).copy()
+        self.pos += size
+        return out
+
+    def cstring(self, what):
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise ValueError(f"{self.where()}: the file is truncated: {what} has no terminating NUL.")
+        raw = self.data[self.pos:end]
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{self.where()}: {what} is not UTF-8 ({e}).") from None
+        self.pos = end + 1
+        return text
+
+    def finish(self, what):
+        if self.pos != len(self.data):
+            raise ValueError(f"{self.where()}: {len(self.data) - self.pos} trailing bytes after the "
+                             f"last {what} (the header count is wrong, or the file is not a COLMAP "
+                             f"{self.path.stem} file).")
+
+
+def _finite(values, f, pos, what):
+    values = np.asarray(values, dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise ValueError(f"{f.where(pos)}: {what} is not finite: {values.tolist()}.")
+    return values
+
+
+def _reader(kind: str, counted: str, last: str, parse):
+    """The reader of one binary file: a u64 count of records, then `parse(f, i, count)` of
+    each, whose position goes to the locator (where a duplicate id raises)."""
+
+    def read(path: Path, locate: Locator) -> dict:
+        f = _BinaryFile(path)
+        (count,) = f.unpack("<Q", f"the number of {counted}")
+        records = {}
+        for i in range(count):
+            start = f.pos
+            record = parse(f, i, count)
+            locate.add(kind, record.id, start, f.where(start), f.where)
+            records[record.id] = record
+        f.finish(last)
+        return records
+
+    return read
+
+
+def _camera(f: _BinaryFile, i: int, count: int) -> Camera:
+    start = f.pos
+    cid, model_id, width, height = f.unpack("<iiQQ", f"camera {i} of {count}")
+    if cid < 0:
+        raise ValueError(f"{f.where(start)}: camera {i} has a negative CAMERA_ID {cid}.")
+    if model_id not in COLMAP_MODEL_BY_ID:
+        name = COLMAP_UNSUPPORTED_MODELS.get(model_id)
+        what = f"camera model {name} (id {model_id})" if name else f"unknown camera model id {model_id}"
+        raise ValueError(f"{f.where(start + 4)}: camera {cid} has {what}; jaxba supports "
+                         f"{', '.join(f'{n} ({m})' for n, (m, _) in COLMAP_CAMERA_MODELS.items())}.")
+    model = COLMAP_MODEL_BY_ID[model_id]
+    if width == 0 or height == 0 or width > INT64_MAX or height > INT64_MAX:
+        raise ValueError(f"{f.where(start + 8)}: camera {cid} has an invalid size {width}x{height}.")
+    n = len(COLMAP_CAMERA_MODELS[model][1])
+    ppos = f.pos
+    params = _finite(f.unpack(f"<{n}d", f"the {n} parameters of camera {cid} ({model})"), f, ppos,
+                     f"a parameter of camera {cid}")
+    return Camera(cid, model, width, height, params)
+
+
+def _image(f: _BinaryFile, i: int, count: int) -> Image:
+    start = f.pos
+    values = f.unpack("<i7di", f"image {i} of {count}")
+    iid, pose, cid = values[0], values[1:8], values[8]
+    if iid < 0:
+        raise ValueError(f"{f.where(start)}: image {i} has a negative IMAGE_ID {iid}.")
+    if cid < 0:
+        raise ValueError(f"{f.where(start + 60)}: image {iid} has a negative CAMERA_ID {cid}.")
+    pose = _finite(pose, f, start + 4, f"the pose of image {iid}")
+    if not np.linalg.norm(pose[:4]) > 0:
+        raise ValueError(f"{f.where(start + 4)}: image {iid} has a zero quaternion.")
+    name = f.cstring(f"the name of image {iid}")
+    (n,) = f.unpack("<Q", f"the number of keypoints of image {iid}")
+    kpos = f.pos
+    keypoints = f.array(_KEYPOINT, n, f"the {n} keypoints of image {iid}")
+    xys = np.stack([keypoints["x"], keypoints["y"]], axis=1).astype(np.float64)
+    bad = ~np.isfinite(xys).all(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"{f.where(kpos + 24 * k)}: keypoint {k} of image {iid} is not finite.")
+    ids = keypoints["id"].astype(np.int64)
+    if (ids < -1).any():
+        k = int(np.flatnonzero(ids < -1)[0])
+        raise ValueError(f"{f.where(kpos + 24 * k + 16)}: keypoint {k} of image {iid} names "
+                         f"point3D {int(ids[k])}; ids are >= 0, or -1 for none.")
+    return Image(iid, pose[:4], pose[4:], cid, name, xys, ids)
+
+
+def _point(f: _BinaryFile, i: int, count: int) -> Point3D:
+    start = f.pos
+    values = f.unpack("<Q3d3BdQ", f"point3D {i} of {count}")
+    pid, xyz, rgb, error, length = values[0], values[1:4], values[4:7], values[7], values[8]
+    if pid > INT64_MAX:
+        raise ValueError(f"{f.where(start)}: point3D {i} has POINT3D_ID {pid}, which does not fit in int64.")
+    xyz = _finite(xyz, f, start + 8, f"the position of point3D {pid}")
+    _finite([error], f, start + 35, f"the ERROR of point3D {pid}")
+    tpos = f.pos
+    track = f.array(_TRACK, length, f"the {length} track elements of point3D {pid}")
+    for field, what in (("image_id", "IMAGE_ID"), ("idx", "POINT2D_IDX")):
+        bad = track[field] < 0
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f"{f.where(tpos + 8 * k)}: track element {k} of point3D {pid} has a "
+                             f"negative {what} {int(track[field][k])}.")
+    return Point3D(pid, xyz, np.array(rgb, dtype=np.uint8), error,
+                   track["image_id"].astype(np.int64), track["idx"].astype(np.int64))
+
+
+# The readers of the three files, in the order of KINDS.
+READERS = (
+    _reader("cameras", "cameras", "camera", _camera),
+    _reader("images", "images", "image", _image),
+    _reader("points3D", "points", "point3D", _point),
+)
+
+
+def contents(rec: Reconstruction) -> dict:
+    """The three files of `rec` as ``{kind: bytes}``."""
+    cams = [struct.pack("<Q", len(rec.cameras))]
+    for cid in rec.cameras:
+        c = rec.cameras[cid]
+        cams.append(struct.pack("<iiQQ", c.id, COLMAP_CAMERA_MODELS[c.model][0], c.width, c.height))
+        cams.append(c.params.astype("<f8").tobytes())
+    imgs = [struct.pack("<Q", len(rec.images))]
+    for iid in rec.images:
+        im = rec.images[iid]
+        name = im.name.encode("utf-8")
+        if b"\0" in name:
+            raise ValueError(f"image {iid}: its name holds a NUL character, which the COLMAP binary "
+                             f"format cannot store.")
+        imgs.append(struct.pack("<i7di", im.id, *im.qvec.tolist(), *im.tvec.tolist(), im.camera_id))
+        imgs.append(name + b"\0")
+        keypoints = np.empty(im.xys.shape[0], _KEYPOINT)
+        keypoints["x"], keypoints["y"], keypoints["id"] = im.xys[:, 0], im.xys[:, 1], im.point3D_ids
+        imgs.append(struct.pack("<Q", keypoints.shape[0]))
+        imgs.append(keypoints.tobytes())
+    pts = [struct.pack("<Q", len(rec.points3D))]
+    for pid in rec.points3D:
+        p = rec.points3D[pid]
+        pts.append(struct.pack("<Q3d3BdQ", p.id, *p.xyz.tolist(), *p.rgb.tolist(), p.error, p.track_length))
+        track = np.empty(p.track_length, _TRACK)
+        track["image_id"], track["idx"] = p.image_ids, p.point2D_idxs
+        pts.append(track.tobytes())
+    return {"cameras": b"".join(cams), "images": b"".join(imgs), "points3D": b"".join(pts)}

@@ -1,0 +1,227 @@
+"""A COLMAP model as a bundle-adjustment problem and back, and what is measured on a model
+with COLMAP's projection: reprojection errors and camera centres. The projection is the
+problem's residual, `ColmapReprojection`, and the poses go through `jaxba._geometry`, evaluated
+on the host in float64 whatever JAX's x64 mode."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._camera import ColmapReprojection, colmap_model_params
+from .._geometry import se3_inverse
+from .._problem import BAParams, ParameterGroup, Problem, float_dtype
+from ._checks import check
+from ._model import Reconstruction
+
+
+def _on_rows(f, *arrays) -> np.ndarray:
+    """``jax.vmap(f)`` over the rows of numpy `arrays`, in float64 (whatever JAX's x64 mode)."""
+    with jax.enable_x64(True):
+        return np.asarray(jax.vmap(f)(*(jnp.asarray(a, jnp.float64) for a in arrays)))
+
+
+def _poses(rec: Reconstruction, image_ids) -> np.ndarray:
+    """``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` of the images `image_ids`, the
+    quaternions normalised: the camera rows of `to_problem`."""
+    rows = [np.concatenate([rec.images[i].qvec / np.linalg.norm(rec.images[i].qvec), rec.images[i].tvec])
+            for i in image_ids]
+    return np.stack(rows) if rows else np.zeros((0, 7))
+
+
+def _pixels(rec: Reconstruction, image_ids, idxs) -> np.ndarray:
+    """The keypoints ``images[image_ids[k]].xys[idxs[k]]``, one row per k."""
+    return np.stack([rec.images[i].xys[k] for i, k in zip(image_ids.tolist(), idxs.tolist())])
+
+
+def camera_centers(rec: Reconstruction) -> np.ndarray:
+    """Camera centres ``c = -Rᵀ t`` in world coordinates, one per image in id order."""
+    poses = _poses(rec, sorted(rec.images))
+    return _on_rows(lambda pose: se3_inverse(pose)[4:], poses)
+
+
+def _observations(rec: Reconstruction, point_ids):
+    """Per track element of the points `point_ids` (in that order, track order within):
+    image id, keypoint index and the row of `point_ids`."""
+    lengths = np.array([rec.points3D[pid].track_length for pid in point_ids], dtype=np.int64)
+    if lengths.sum():
+        image_ids = np.concatenate([rec.points3D[pid].image_ids for pid in point_ids])
+        idxs = np.concatenate([rec.points3D[pid].point2D_idxs for pid in point_ids])
+    else:
+        image_ids = idxs = np.zeros(0, np.int64)
+    rows = np.repeat(np.arange(len(point_ids)), lengths)
+    return image_ids.astype(np.int64), idxs.astype(np.int64), rows
+
+
+def reprojection_errors(rec: Reconstruction):
+    """The reprojection error (pixels) of every observation, points in id order, tracks in
+    order. Returns ``(point_ids (n,), image_ids (n,), point2D_idxs (n,), errors (n,))``."""
+    check(rec)
+    point_ids = sorted(rec.points3D)
+    image_ids, idxs, rows = _observations(rec, point_ids)
+    pid = np.asarray(point_ids, dtype=np.int64)[rows] if len(point_ids) else np.zeros(0, np.int64)
+    errors = np.zeros(image_ids.shape[0])
+    if not image_ids.size:
+        return pid, image_ids, idxs, errors
+    order = sorted(rec.images)
+    image_row = {i: r for r, i in enumerate(order)}
+    poses = _poses(rec, order)[[image_row[i] for i in image_ids.tolist()]]
+    xyz = np.stack([rec.points3D[p].xyz for p in point_ids])[rows]
+    observed = _pixels(rec, image_ids, idxs)
+    camera_ids = np.array([rec.images[i].camera_id for i in image_ids.tolist()])
+    for model in sorted({rec.cameras[c].model for c in np.unique(camera_ids).tolist()}):
+        sel = np.array([rec.cameras[c].model == model for c in camera_ids.tolist()])
+        params = np.stack([rec.cameras[c].params for c in camera_ids[sel].tolist()])
+        r = _on_rows(ColmapReprojection(model), poses[sel], xyz[sel], observed[sel], params)
+        errors[sel] = np.hypot(r[:, 0], r[:, 1])
+    return pid, image_ids, idxs, errors
+
+
+def mean_reprojection_errors(rec: Reconstruction) -> dict:
+    """Each point's mean reprojection error in pixels (COLMAP's ERROR), ``{point3D_id: e}``.
+    Points with an empty track get ``-1.0`` (COLMAP's "not computed")."""
+    pid, _, _, errors = reprojection_errors(rec)
+    ids, start, counts = np.unique(pid, return_index=True, return_counts=True)
+    sums = np.add.reduceat(errors, start) if errors.size else np.zeros(0)
+    means = {int(i): float(s / c) for i, s, c in zip(ids, sums, counts)}
+    return {p: means.get(p, -1.0) for p in sorted(rec.points3D)}
+
+
+@dataclasses.dataclass(eq=False)
+class ProblemIndex:
+    """How the rows of a `to_problem` problem map to COLMAP ids.
+
+    - `image_ids[r]`: the COLMAP image of camera row ``r`` (sorted by id).
+    - `point_ids[r]`: the COLMAP point3D of point row ``r`` (sorted by id).
+    - `camera_ids[r]`: the COLMAP camera of row ``r`` of the group ``"intrinsics"``.
+    - `observations[k]`: ``(image_id, point2D_idx)`` of observation ``k``, in the order given
+      to `Problem.build` (points by id, each track in order).
+    - `model`: the camera model of all the cameras.
+    """
+
+    image_ids: np.ndarray
+    point_ids: np.ndarray
+    camera_ids: np.ndarray
+    observations: np.ndarray
+    model: str
+
+    def __getitem__(self, key):
+        return getattr(self, key)
+
+
+def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pairs="auto", dtype=None):
+    """A bundle-adjustment problem of a COLMAP model: ``(problem, params, index)``.
+
+    One camera row per image, ``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` on SE(3)
+    (quaternions normalised); one point row per point3D; one row of the group ``"intrinsics"``
+    per COLMAP camera that an image uses (its parameters in COLMAP order), shared by that
+    camera's images; one observation per track element ``(image_id, point2D_idx)``, whose pixel
+    is ``images[image_id].xys[point2D_idx]``. All cameras must have one model. With
+    ``refine_intrinsics=False`` the intrinsics are held fixed. `index` is a `ProblemIndex`.
+    `dtype` as for `jaxba.bal.to_problem` (float64 by default; float32 with a warning when
+    JAX's x64 mode is off).
+    """
+    check(rec)
+    image_ids = np.array(sorted(rec.images), dtype=np.int64)
+    point_ids = np.array(sorted(rec.points3D), dtype=np.int64)
+    if not image_ids.size or not point_ids.size:
+        raise ValueError(f"the reconstruction has {image_ids.size} images and {point_ids.size} points3D; "
+                         f"a problem needs at least one of each.")
+    camera_ids = np.array(sorted({rec.images[i].camera_id for i in image_ids.tolist()}), dtype=np.int64)
+    models = {}
+    for cid in camera_ids.tolist():
+        models.setdefault(rec.cameras[cid].model, []).append(cid)
+    if len(models) != 1:
+        found = "; ".join(f"{m} (cameras {ids[:5]}{'...' if len(ids) > 5 else ''})" for m, ids in sorted(models.items()))
+        raise ValueError(f"to_problem needs one camera model for the whole reconstruction, found "
+                         f"{len(models)}: {found}.")
+    (model,) = models
+    for pid in point_ids.tolist():
+        if rec.points3D[pid].track_length == 0:
+            raise ValueError(f"point3D {pid} has an empty track; an unobserved point cannot be adjusted.")
+    obs_image, obs_idx, point_index = _observations(rec, point_ids.tolist())
+    image_row = {int(i): r for r, i in enumerate(image_ids.tolist())}
+    camera_index = np.array([image_row[i] for i in obs_image.tolist()], dtype=np.int64)
+    used = np.bincount(camera_index, minlength=image_ids.size)
+    if (used == 0).any():
+        i = int(image_ids[np.flatnonzero(used == 0)[0]])
+        raise ValueError(f"image {i} ({rec.images[i].name}) observes no point3D; an image without "
+                         f"observations cannot be adjusted.")
+    pixels = _pixels(rec, obs_image, obs_idx)
+
+    camera_row = {int(c): r for r, c in enumerate(camera_ids.tolist())}
+    intrinsics_index = np.array([camera_row[rec.images[i].camera_id] for i in image_ids.tolist()], np.int64)
+    dtype = float_dtype(dtype, "jaxba.colmap")
+    poses = _poses(rec, image_ids.tolist())
+    points = np.stack([rec.points3D[p].xyz for p in point_ids.tolist()])
+    intrinsics = np.stack([rec.cameras[c].params for c in camera_ids.tolist()])
+
+    params = BAParams(
+        cameras=jnp.asarray(poses, dtype),
+        points=jnp.asarray(points, dtype),
+        groups={"intrinsics": jnp.asarray(intrinsics, dtype)},
+    )
+    problem = Problem.build(
+        ColmapReprojection(model),
+        camera_index,
+        point_index,
+        pixels.astype(dtype),
+        num_cameras=int(image_ids.size),
+        num_points=int(point_ids.size),
+        camera_pairs=camera_pairs,
+        params=params,
+        groups={"intrinsics": ParameterGroup(intrinsics_index, per="camera")},
+        fixed=None if refine_intrinsics else {"intrinsics": True},
+    )
+    index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1), model)
+    return problem, params, index
+
+
+def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> Reconstruction:
+    """A new reconstruction with the poses (quaternions normalised), intrinsics and point
+    positions of `params`, and each point's ERROR recomputed as its mean reprojection error;
+    names, colours, keypoints and tracks are those of `rec`."""
+    cameras = np.asarray(params.cameras, dtype=np.float64)
+    points = np.asarray(params.points, dtype=np.float64)
+    if "intrinsics" not in params.groups:
+        raise ValueError("params.groups has no 'intrinsics' (params of to_problem expected).")
+    intrinsics = np.asarray(params.groups["intrinsics"], dtype=np.float64)
+    n_par = len(colmap_model_params(index.model))
+    for what, array, shape in (("cameras", cameras, (index.image_ids.size, 7)),
+                               ("points", points, (index.point_ids.size, 3)),
+                               ("groups['intrinsics']", intrinsics, (index.camera_ids.size, n_par))):
+        if array.shape != shape:
+            raise ValueError(f"params.{what} has shape {array.shape}, but the index expects {shape}.")
+        if not np.isfinite(array).all():
+            raise ValueError(f"params.{what} holds non-finite values.")
+    for what, ids, table in (("image", index.image_ids, rec.images), ("point3D", index.point_ids, rec.points3D),
+                             ("camera", index.camera_ids, rec.cameras)):
+        missing = [int(i) for i in ids.tolist() if int(i) not in table]
+        if missing:
+            raise ValueError(f"the index names {what} {missing[0]}, which is not in the reconstruction.")
+
+    new_cameras = {cid: dataclasses.replace(c, params=c.params.copy()) for cid, c in rec.cameras.items()}
+    for row, cid in enumerate(index.camera_ids.tolist()):
+        if new_cameras[cid].model != index.model:
+            raise ValueError(f"camera {cid} has model {new_cameras[cid].model}, the index {index.model}.")
+        new_cameras[cid].params = intrinsics[row].copy()
+    new_images = {iid: dataclasses.replace(im, qvec=im.qvec.copy(), tvec=im.tvec.copy(), xys=im.xys.copy(),
+                                           point3D_ids=im.point3D_ids.copy())
+                  for iid, im in rec.images.items()}
+    for row, iid in enumerate(index.image_ids.tolist()):
+        q = cameras[row, :4]
+        norm = np.linalg.norm(q)
+        if not norm > 0:
+            raise ValueError(f"params.cameras[{row}] (image {iid}) has a zero quaternion.")
+        new_images[iid].qvec = q / norm
+        new_images[iid].tvec = cameras[row, 4:7].copy()
+    new_points = {pid: dataclasses.replace(p, xyz=p.xyz.copy(), rgb=p.rgb.copy(), image_ids=p.image_ids.copy(),
+                                           point2D_idxs=p.point2D_idxs.copy())
+                  for pid, p in rec.points3D.items()}
+    for row, pid in enumerate(index.point_ids.tolist()):
+        new_points[pid].xyz = points[row].copy()
+    out = Reconstruction(new_cameras, new_images, new_points)
+    for pid, error in mean_reprojection_errors(out).items():
+        out.points3D[pid].error = error
+    return out

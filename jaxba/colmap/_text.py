@@ -1,0 +1,227 @@
+"""The COLMAP text format: parsing ``cameras.txt``, ``images.txt`` and ``points3D.txt`` with
+errors at ``file:line``, and writing them with floats that read back exactly."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .._camera import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED, colmap_unsupported_hint
+from ._checks import INT32_MAX, Locator
+from ._model import Camera, Image, Point3D, Reconstruction
+
+
+class _TextFile:
+    """Lines of a text file, with helpers that name ``file:line`` in errors."""
+
+    _HEADER = re.compile(r"#\s*Number of (cameras|images|points)\s*:\s*(\d+)")
+
+    def __init__(self, path: Path, kind: str):
+        self.path = path
+        try:
+            self.lines = path.read_text(encoding="utf-8").splitlines()
+        except UnicodeDecodeError as e:
+            raise ValueError(f"{path}: is not UTF-8 text ({e}); is it a binary file?") from e
+        self.kind = kind
+        self.claimed = None  # (count, line) from a "# Number of ...: N" comment
+
+    def records(self):
+        """(line number, tokens) of each data line, skipping comments and blank lines; the line
+        after an image header is always yielded (it may be empty: an image with no keypoints)."""
+        i = 0
+        n = len(self.lines)
+        while i < n:
+            line = self.lines[i].strip()
+            i += 1
+            if not line:
+                continue
+            if line.startswith("#"):
+                m = self._HEADER.match(line)
+                if m and self.claimed is None and m.group(1) == self.kind:
+                    self.claimed = (int(m.group(2)), i)
+                continue
+            yield i, line.split()
+            if self.kind == "images":
+                if i >= n:
+                    raise ValueError(f"{self.path}:{i}: the file ends after this image line; expected "
+                                     f"a line of POINTS2D (X Y POINT3D_ID triples; empty for none).")
+                yield i + 1, self.lines[i].split()
+                i += 1
+
+    def check_count(self, count: int):
+        if self.claimed is not None and self.claimed[0] != count:
+            what = {"cameras": "cameras", "images": "images", "points": "points"}[self.kind]
+            raise ValueError(f"{self.path}:{self.claimed[1]}: the header says {self.claimed[0]} {what} "
+                             f"but the file holds {count} (truncated?).")
+
+    def where(self, line_no):
+        return f"{self.path}:{line_no}"
+
+
+def _parse_ints(tokens, where, what, low=None, high=None):
+    try:
+        values = np.array(tokens, dtype=np.int64)
+    except (ValueError, OverflowError):
+        for t in tokens:
+            try:
+                int(t)
+            except ValueError:
+                raise ValueError(f"{where}: {what} must be an integer, got {t!r}.") from None
+            raise ValueError(f"{where}: {what} {t} does not fit in 64 bits.") from None
+        raise
+    values = values.reshape(-1)
+    if low is not None and (values < low).any():
+        v = int(values[values < low][0])
+        raise ValueError(f"{where}: {what} must be >= {low}, got {v}.")
+    if high is not None and (values > high).any():
+        v = int(values[values > high][0])
+        raise ValueError(f"{where}: {what} must be <= {high}, got {v}.")
+    return values
+
+
+def _parse_floats(tokens, where, what):
+    try:
+        values = np.array(tokens, dtype=np.float64).reshape(-1)
+    except ValueError:
+        for t in tokens:
+            try:
+                float(t)
+            except ValueError:
+                raise ValueError(f"{where}: {what} must be a number, got {t!r}.") from None
+        raise
+    if not np.isfinite(values).all():
+        bad = [t for t, v in zip(tokens, values) if not np.isfinite(v)]
+        raise ValueError(f"{where}: {what} must be finite, got {bad[0]!r}.")
+    return values
+
+
+def _parse_int(token, where, what, low=None, high=None) -> int:
+    return int(_parse_ints([token], where, what, low, high)[0])
+
+
+def _read_cameras(path: Path, locate: Locator) -> dict:
+    f = _TextFile(path, "cameras")
+    cameras = {}
+    for line_no, tokens in f.records():
+        where = f.where(line_no)
+        if len(tokens) < 4:
+            raise ValueError(f"{where}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS..., found "
+                             f"{len(tokens)} values.")
+        cid = _parse_int(tokens[0], where, "CAMERA_ID", 0, INT32_MAX)
+        model = tokens[1]
+        if model not in COLMAP_CAMERA_MODELS:
+            raise ValueError(f"{where}: unknown camera model {model!r}{colmap_unsupported_hint(model)}; "
+                             f"jaxba supports {COLMAP_SUPPORTED}.")
+        names = COLMAP_CAMERA_MODELS[model][1]
+        width = _parse_int(tokens[2], where, "WIDTH", 1)
+        height = _parse_int(tokens[3], where, "HEIGHT", 1)
+        if len(tokens) - 4 != len(names):
+            raise ValueError(f"{where}: camera {cid} ({model}) needs {len(names)} parameters "
+                             f"({' '.join(names)}), found {len(tokens) - 4}.")
+        params = _parse_floats(tokens[4:], where, f"a parameter of camera {cid}")
+        locate.add("cameras", cid, line_no, where, f.where)
+        cameras[cid] = Camera(cid, model, width, height, params)
+    f.check_count(len(cameras))
+    return cameras
+
+
+def _read_images(path: Path, locate: Locator) -> dict:
+    f = _TextFile(path, "images")
+    images = {}
+    records = f.records()
+    for line_no, tokens in records:
+        where = f.where(line_no)
+        if len(tokens) != 10:
+            raise ValueError(f"{where}: expected 10 values (IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID "
+                             f"NAME; names cannot contain spaces), found {len(tokens)}.")
+        iid = _parse_int(tokens[0], where, "IMAGE_ID", 0, INT32_MAX)
+        pose = _parse_floats(tokens[1:8], where, f"the pose of image {iid}")
+        cid = _parse_int(tokens[8], where, "CAMERA_ID", 0, INT32_MAX)
+        name = tokens[9]
+        points_line, ptokens = next(records)
+        pwhere = f.where(points_line)
+        if len(ptokens) % 3:
+            raise ValueError(f"{pwhere}: expected the POINTS2D of image {iid} as X Y POINT3D_ID "
+                             f"triples, found {len(ptokens)} values (not a multiple of 3).")
+        xys = _parse_floats(ptokens[0::3] + ptokens[1::3], pwhere, f"a keypoint coordinate of image {iid}")
+        n = len(ptokens) // 3
+        xys = np.stack([xys[:n], xys[n:]], axis=1) if n else np.zeros((0, 2))
+        ids = _parse_ints(ptokens[2::3], pwhere, f"a POINT3D_ID of image {iid}", -1)
+        if not np.linalg.norm(pose[:4]) > 0:
+            raise ValueError(f"{where}: image {iid} has a zero quaternion.")
+        locate.add("images", iid, line_no, where, f.where)
+        images[iid] = Image(iid, pose[:4], pose[4:], cid, name, xys, ids)
+    f.check_count(len(images))
+    return images
+
+
+def _read_points(path: Path, locate: Locator) -> dict:
+    f = _TextFile(path, "points")
+    points = {}
+    for line_no, tokens in f.records():
+        where = f.where(line_no)
+        if len(tokens) < 8 or (len(tokens) - 8) % 2:
+            raise ValueError(f"{where}: expected POINT3D_ID X Y Z R G B ERROR then (IMAGE_ID "
+                             f"POINT2D_IDX) pairs, found {len(tokens)} values.")
+        pid = _parse_int(tokens[0], where, "POINT3D_ID", 0)
+        xyz = _parse_floats(tokens[1:4], where, f"a coordinate of point3D {pid}")
+        rgb = _parse_ints(tokens[4:7], where, f"a colour of point3D {pid}", 0, 255)
+        error = _parse_floats(tokens[7:8], where, f"the ERROR of point3D {pid}")[0]
+        image_ids = _parse_ints(tokens[8::2], where, f"a track IMAGE_ID of point3D {pid}", 0, INT32_MAX)
+        idxs = _parse_ints(tokens[9::2], where, f"a track POINT2D_IDX of point3D {pid}", 0, INT32_MAX)
+        locate.add("points3D", pid, line_no, where, f.where)
+        points[pid] = Point3D(pid, xyz, rgb.astype(np.uint8), error, image_ids, idxs)
+    f.check_count(len(points))
+    return points
+
+
+# The readers of the three files, in the order of KINDS.
+READERS = (_read_cameras, _read_images, _read_points)
+
+
+def _comments(*lines) -> list:
+    """The header lines of a file, as COLMAP writes them."""
+    return [f"# {line}\n" for line in lines]
+
+
+def contents(rec: Reconstruction) -> dict:
+    """The three files of `rec` as ``{kind: bytes}``."""
+    cams = _comments("Camera list with one line of data per camera:",
+                     "  CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+                     f"Number of cameras: {len(rec.cameras)}")
+    for cid in rec.cameras:
+        c = rec.cameras[cid]
+        cams.append(f"{c.id} {c.model} {c.width} {c.height} {' '.join(map(repr, c.params.tolist()))}\n")
+
+    n_img = len(rec.images)
+    n_obs = sum(int((im.point3D_ids >= 0).sum()) for im in rec.images.values())
+    mean_obs = n_obs / n_img if n_img else 0.0
+    imgs = _comments("Image list with two lines of data per image:",
+                     "  IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+                     "  POINTS2D[] as (X, Y, POINT3D_ID)",
+                     f"Number of images: {n_img}, mean observations per image: {mean_obs!r}")
+    for iid in rec.images:
+        im = rec.images[iid]
+        if not im.name or any(ch.isspace() for ch in im.name):
+            raise ValueError(f"image {iid}: its name {im.name!r} is empty or holds whitespace, which "
+                             f"the COLMAP text format cannot store.")
+        pose = " ".join(map(repr, im.qvec.tolist() + im.tvec.tolist()))
+        imgs.append(f"{im.id} {pose} {im.camera_id} {im.name}\n")
+        imgs.append(" ".join(f"{x!r} {y!r} {p}" for (x, y), p in zip(im.xys.tolist(), im.point3D_ids.tolist())))
+        imgs.append("\n")
+
+    n_pt = len(rec.points3D)
+    mean_track = rec.num_observations / n_pt if n_pt else 0.0
+    pts = _comments("3D point list with one line of data per point:",
+                    "  POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+                    f"Number of points: {n_pt}, mean track length: {mean_track!r}")
+    for pid in rec.points3D:
+        p = rec.points3D[pid]
+        head = f"{p.id} {' '.join(map(repr, p.xyz.tolist()))} {' '.join(map(str, p.rgb.tolist()))} {p.error!r}"
+        track = "".join(f" {i} {k}" for i, k in zip(p.image_ids.tolist(), p.point2D_idxs.tolist()))
+        pts.append(head + track + "\n")
+    return {
+        "cameras": "".join(cams).encode("utf-8"),
+        "images": "".join(imgs).encode("utf-8"),
+        "points3D": "".join(pts).encode("utf-8"),
+    }
