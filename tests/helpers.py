@@ -1,10 +1,16 @@
 """A seeded synthetic BAL-style scene, and dense oracles for the block-sparse operations."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jaxba
+
+# Jitted library calls shared by the tests: an eager linearize of a 4-camera problem took 6 s
+# against 1 s jitted (op-by-op dispatch), and eager calls dominated the suite.
+linearize = eqx.filter_jit(jaxba.linearize)
+cost_gradient = eqx.filter_jit(jax.grad(jaxba.cost, argnums=1))
 
 
 def synthetic_bal(seed=0, n_cam=5, n_pt=40, obs_fraction=1.0, pixel_noise=0.0):
@@ -58,6 +64,7 @@ def unflat(problem, params, x):
     return jaxba.BAParams(x[:nc].reshape(params.cameras.shape), x[nc:].reshape(params.points.shape))
 
 
+@eqx.filter_jit
 def dense_jacobian(problem, params):
     """The full Jacobian by jacfwd of the stacked residual (Euclidean parameters only)."""
     f = lambda x: jaxba.residuals(problem, unflat(problem, params, x)).reshape(-1)

@@ -15,7 +15,7 @@ import jaxba
 from jaxba import bal, colmap, ply
 from jaxba._files import write_all_atomically, write_atomically
 from conftest import ROOT
-from helpers import synthetic_bal
+from helpers import cost_gradient, synthetic_bal
 
 DATA = ROOT.parent / "shared" / "data" / "colmap"
 COKE = DATA / "coke-scene2mesh"
@@ -326,7 +326,7 @@ def test_every_model_projects_round_trips_and_differentiates(model, tmp_path):
         expected = project(model, rec.cameras[im.camera_id].params, im.qvec, im.tvec,
                            rec.points3D[pid].xyz) - im.xys[idx]
         np.testing.assert_allclose(r[k], expected, rtol=0, atol=1e-9)
-    grad = jax.grad(jaxba.cost, argnums=1)(problem, params)
+    grad = cost_gradient(problem, params)
     for leaf in jax.tree_util.tree_leaves(grad):
         assert np.isfinite(np.asarray(leaf)).all()
     assert np.abs(np.asarray(grad.groups["intrinsics"])).max() > 0

@@ -10,7 +10,7 @@ import jaxba
 from jaxba._structure import fixed_masks, structure_of
 from jaxba._schur import damped_step
 from jaxba._solve import _marquardt_diagonal
-from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
+from helpers import linearize, perturb_pinhole, pinhole_problem, synthetic_pinhole
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +47,9 @@ def dense_from_blocks(problem, lin, params):
 def test_group_jacobian_matches_dense_jacfwd(scene):
     problem, exact = pinhole_problem(scene)
     params = perturb_pinhole(exact)
-    lin = jaxba.linearize(problem, params)
+    lin = linearize(problem, params)
     f = lambda x: jaxba.residuals(problem, unflat_params(params, x)).ravel()
-    expected = np.asarray(jax.jacfwd(f)(flat_params(params)))
+    expected = np.asarray(jax.jit(jax.jacfwd(f))(flat_params(params)))
     np.testing.assert_allclose(dense_from_blocks(problem, lin, params), expected, rtol=1e-9, atol=1e-9)
     r = np.asarray(lin.residuals).ravel()
     g = np.concatenate([np.asarray(lin.g_cam).ravel(), np.asarray(lin.g_pt).ravel(), np.asarray(lin.g_grp)])
@@ -70,7 +70,7 @@ FIXED_CASES = {
 def test_step_with_groups_and_fixed_equals_dense_solve(scene, case, which):
     problem, exact = pinhole_problem(scene, fixed=FIXED_CASES[case])
     params = perturb_pinhole(exact)
-    lin = jaxba.linearize(problem, params)
+    lin = linearize(problem, params)
     layout = structure_of(problem, params).groups
     masks = fixed_masks(structure_of(problem, params), problem.fixed, params.points.dtype)
     D_cam, D_pt, D_grp = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())

@@ -5,14 +5,14 @@ import pytest
 
 import jaxba
 from jaxba._jacobian import jacobian_matvec, jacobian_rmatvec
-from helpers import dense_jacobian, perturbed, synthetic_problem
+from helpers import dense_jacobian, linearize, perturbed, synthetic_problem
 
 
 @pytest.fixture(scope="module")
 def setup():
     problem, exact = synthetic_problem(seed=0, n_cam=4, n_pt=12, obs_fraction=0.7)
     params = perturbed(exact)
-    lin = jaxba.linearize(problem, params)
+    lin = linearize(problem, params)
     J = np.asarray(dense_jacobian(problem, params))
     return problem, params, lin, J
 
@@ -62,10 +62,11 @@ def test_se3_blocks_are_tangent_derivatives():
     problem = jaxba.Problem.build(jaxba.SnavelySE3Reprojection(), problem_aa.camera_index,
                                   problem_aa.point_index, problem_aa.observations)
     params = jaxba.BAParams(cams, params_aa.points)
-    lin = jaxba.linearize(problem, params)
+    lin = linearize(problem, params)
     assert lin.J_cam.shape[-1] == 9
     k, h = 4, 1e-6
     c, p = int(problem.camera_index[k]), int(problem.point_index[k])
     f = lambda d: problem.residual(problem.camera_manifold.retract(cams[c], d), params.points[p], problem.observations[k])
-    fd = np.stack([(f(h * e) - f(-h * e)) / (2 * h) for e in jnp.eye(9)], axis=1)
+    central = jax.jit(jax.vmap(lambda e: (f(h * e) - f(-h * e)) / (2 * h)))  # one jitted call, not 18 eager ones
+    fd = np.asarray(central(jnp.eye(9))).T
     np.testing.assert_allclose(lin.J_cam[k], fd, rtol=1e-5, atol=1e-4)

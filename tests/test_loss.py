@@ -5,7 +5,7 @@ import pytest
 
 import jaxba
 from conftest import SHIPPED_BAL
-from helpers import perturbed, synthetic_bal
+from helpers import cost_gradient, linearize, perturbed, synthetic_bal
 
 LOSSES = [jaxba.TrivialLoss(), jaxba.HuberLoss(2.0), jaxba.SoftL1Loss(2.0), jaxba.CauchyLoss(2.0),
           jaxba.ArctanLoss(2.0), jaxba.TukeyLoss(2.0)]
@@ -28,8 +28,8 @@ def test_corrected_gradient_is_the_gradient_of_the_robust_cost(loss):
     weights = np.random.default_rng(0).uniform(0.2, 2.0, obs.shape[0])
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, loss=loss, weights=weights)
     params = perturbed(jaxba.BAParams(jnp.asarray(cameras), jnp.asarray(points)))
-    lin = jaxba.linearize(problem, params)
-    grad = jax.grad(jaxba.cost, argnums=1)(problem, params)
+    lin = linearize(problem, params)
+    grad = cost_gradient(problem, params)
     np.testing.assert_allclose(lin.g_cam, grad.cameras, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(lin.g_pt, grad.points, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(lin.cost, jaxba.cost(problem, params), rtol=1e-12)

@@ -6,14 +6,14 @@ import pytest
 import jaxba
 from jaxba._schur import damped_step, reduced_camera_matrix, _inverse_3x3, _add_to_diagonal
 from jaxba import _blocks as blocks
-from helpers import perturbed, synthetic_problem
+from helpers import linearize, perturbed, synthetic_problem
 
 
 @pytest.fixture(scope="module")
 def setup():
     problem, exact = synthetic_problem(seed=1, n_cam=5, n_pt=30, obs_fraction=0.6)
     params = perturbed(exact)  # away from the solution, so that the gradient is not zero
-    lin = jaxba.linearize(problem, params)
+    lin = linearize(problem, params)
     D_cam = jnp.clip(jnp.diagonal(lin.U, axis1=1, axis2=2), 1e-6, 1e32)
     D_pt = jnp.clip(jnp.diagonal(lin.V, axis1=1, axis2=2), 1e-6, 1e32)
     H = np.asarray(jaxba.normal_matrix_bcoo(problem, lin).todense())
@@ -47,9 +47,8 @@ def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
     Hd = H + lam * np.diag(D)
     n = problem.num_cameras * 9
     S_expected = Hd[:n, :n] - Hd[:n, n:] @ np.linalg.solve(Hd[n:, n:], Hd[n:, :n])
-    U_damped = _add_to_diagonal(lin.U, lam * D_cam)
-    V_inv = _inverse_3x3(_add_to_diagonal(lin.V, lam * D_pt))
-    S = reduced_camera_matrix(problem, lin, U_damped, V_inv)
+    S = jax.jit(lambda problem, lin: reduced_camera_matrix(
+        problem, lin, _add_to_diagonal(lin.U, lam * D_cam), _inverse_3x3(_add_to_diagonal(lin.V, lam * D_pt))))(problem, lin)
     np.testing.assert_allclose(S, S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
 
 
@@ -115,7 +114,7 @@ def test_schur_step_in_small_chunks_equals_dense_solve(setup, monkeypatch):
     expected = np.linalg.solve(H + lam * np.diag(D), -g)
     params = perturbed(synthetic_problem(seed=1, n_cam=5, n_pt=30, obs_fraction=0.6)[1])
     # A new function for jit, so that no trace made with the default chunk size is reused.
-    lin_chunked = jax.jit(lambda problem, params: jaxba.linearize(problem, params))(problem, params)
+    lin_chunked = jax.jit(lambda problem, params: linearize(problem, params))(problem, params)
     np.testing.assert_allclose(lin_chunked.U, lin.U, rtol=1e-12)
     np.testing.assert_allclose(lin_chunked.V, lin.V, rtol=1e-12)
     assert problem.camera_pairs.observation_a.shape[0] > 7 and problem.num_observations > 7
