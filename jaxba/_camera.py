@@ -44,6 +44,7 @@ class SnavelyReprojection(eqx.Module):
 
     camera_manifold: AbstractManifold = Euclidean()
     camera_dim: ClassVar[int] = 9
+    observation_shape: ClassVar[tuple] = (2,)
 
     def __call__(self, camera, point, observation):
         return snavely_project(camera, point) - observation
@@ -55,6 +56,7 @@ class SnavelySE3Reprojection(eqx.Module):
 
     camera_manifold: AbstractManifold = SE3Prefix()
     camera_dim: ClassVar[int] = 10
+    observation_shape: ClassVar[tuple] = (2,)
 
     def __call__(self, camera, point, observation):
         p_cam = se3_act(camera[:7], point)
@@ -74,6 +76,7 @@ class PinholeReprojection(eqx.Module):
     cy: Float[Array, ""]
     camera_manifold: AbstractManifold = Euclidean()
     camera_dim: ClassVar[int] = 6
+    observation_shape: ClassVar[tuple] = (2,)
 
     def __init__(self, fx, fy, cx, cy):
         self.fx, self.fy = jnp.asarray(fx), jnp.asarray(fy)
@@ -98,6 +101,7 @@ class PinholeIntrinsicsReprojection(eqx.Module):
 
     radial: bool = eqx.field(static=True, default=False)
     camera_manifold: AbstractManifold = Euclidean()
+    observation_shape: ClassVar[tuple] = (2,)
 
     def __call__(self, camera, point, observation, intrinsics):
         p_cam = angle_axis_rotate(camera[:3], point) + camera[3:6]
@@ -189,6 +193,7 @@ class ColmapReprojection(eqx.Module):
     model: str = eqx.field(static=True)
     camera_manifold: AbstractManifold = SE3Prefix()
     camera_dim: ClassVar[int] = 7
+    observation_shape: ClassVar[tuple] = (2,)
 
     def __check_init__(self):
         colmap_model_params(self.model)

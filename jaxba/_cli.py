@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -110,9 +111,19 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         return _solve(args)
-    except (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError) as e:
+    except (ValueError, TypeError, OSError) as e:
+        # Bad input, an unwritable --output, an unreadable file: one line, no traceback.
         print(f"jaxba: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("jaxba: interrupted.", file=sys.stderr)
+        return 130
+    except Exception as e:  # an internal error: one line, the traceback on request
+        if os.environ.get("JAXBA_DEBUG"):
+            raise
+        print(f"jaxba: internal error: {type(e).__name__}: {e} (set JAXBA_DEBUG=1 for the "
+              f"traceback)", file=sys.stderr)
+        return 1
 
 
 def _output_paths(args):
@@ -276,10 +287,17 @@ def _solve(args) -> int:
         summary.update(write(outputs, sol.params))
 
     if args.json:
-        print(json.dumps(summary))
+        # Strict JSON: a non-finite number (a diverged cost) is null, never NaN or Infinity.
+        print(json.dumps({k: _finite_or_none(v) for k, v in summary.items()}, allow_nan=False))
     else:
         _print_summary(summary)
     return 0
+
+
+def _finite_or_none(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def _print_history(monitor, history, iterations):

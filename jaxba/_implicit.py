@@ -35,6 +35,7 @@ from ._jacobian import (
 from ._linear_solvers import AbstractReducedSolver, SchurPCG
 from ._problem import BAParams, Problem, cost, gathered, is_plain_least_squares, retract
 from ._schur import schur_solve
+from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, fixed_masks, group_flat_index, split_groups
 
 
@@ -67,6 +68,7 @@ class ImplicitAdjoint(eqx.Module):
     linear_solver: Optional[AbstractReducedSolver] = eqx.field(static=True, default=None)
 
     def __check_init__(self):
+        require_python_numbers(self, {"refinement_steps": int}, ("damping",))
         if self.hessian not in ("exact", "gauss_newton"):
             raise ValueError(f"hessian must be 'exact' or 'gauss_newton', got {self.hessian!r}.")
 

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import lineax as lx
 
 from . import _blocks as blocks
+from ._static import require_python_numbers
 
 
 class AbstractReducedSolver(eqx.Module):
@@ -52,6 +53,9 @@ class SchurPCG(AbstractReducedSolver):
     eta: float = eqx.field(static=True, default=1e-1)
     max_iterations: int = eqx.field(static=True, default=500)
     min_iterations: int = eqx.field(static=True, default=1)
+
+    def __check_init__(self):
+        require_python_numbers(self, {"max_iterations": int, "min_iterations": int}, ("eta",))
 
     def solve(self, system) -> tuple:
         P_inv_cam = jnp.linalg.inv(system.camera_diagonal_blocks())

@@ -262,6 +262,8 @@ class Problem(eqx.Module):
         integers, negative or out of range, non-finite observations, mismatched lengths, and
         cameras or points that no observation uses.
         """
+        if not callable(residual):
+            raise TypeError(f"residual must be a function of one observation, got {type(residual).__name__}.")
         camera_index = np.asarray(camera_index)
         point_index = np.asarray(point_index)
         observations = jax.tree_util.tree_map(np.asarray, observations)
@@ -319,6 +321,7 @@ class Problem(eqx.Module):
         if camera_manifold is None:
             camera_manifold = getattr(residual, "camera_manifold", Euclidean())
         stored_dims = _stored_dims(residual, params, camera_dim, group_dims, tuple(group_rows))
+        _check_residual_shapes(residual, observations, stored_dims)
         auto_pairs = camera_pairs == "auto"
         if auto_pairs:
             if stored_dims is None:
@@ -396,6 +399,39 @@ def _stored_dims(residual, params, camera_dim, group_dims, group_rows):
     if sorted(group_dims) != sorted(names):
         raise ValueError(f"group_dims names {sorted(group_dims)}, but the parameter groups are {sorted(names)}.")
     return int(camera_dim), tuple((name, int(group_dims[name])) for name in names)
+
+
+def _check_residual_shapes(residual, observations, stored_dims):
+    """Evaluate the residual abstractly on one observation (`jax.eval_shape`, nothing runs), so
+    that wrong widths are refused here, naming the shapes, rather than solved silently (JAX
+    clamps out-of-range reads of a too-narrow camera row and broadcasts a too-narrow
+    observation) or failing deep inside XLA."""
+    expected = getattr(residual, "observation_shape", None)
+    if expected is not None and isinstance(observations, np.ndarray) and observations.shape[1:] != tuple(expected):
+        raise ValueError(
+            f"{type(residual).__name__} expects observations of shape (n, {', '.join(map(str, expected))}), "
+            f"got {observations.shape}."
+        )
+    if stored_dims is None:
+        return
+    camera_dim, group_dims = stored_dims
+    dtype = jax.dtypes.canonicalize_dtype(np.float64)
+    one = jax.tree_util.tree_map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape[1:], leaf.dtype), observations)
+    rows = {name: jax.ShapeDtypeStruct((dim,), dtype) for name, dim in group_dims}
+    try:
+        out = jax.eval_shape(lambda c, p, o, g: residual(c, p, o, **g), jax.ShapeDtypeStruct((camera_dim,), dtype),
+                             jax.ShapeDtypeStruct((3,), dtype), one, rows)
+    except Exception as e:
+        raise ValueError(
+            f"the residual fails on one observation with a camera row of width {camera_dim}, a point "
+            f"of width 3, an observation of shape {jax.tree_util.tree_map(lambda s: s.shape, one)} and "
+            f"group rows {dict(group_dims)}: {type(e).__name__}: {e}"
+        ) from e
+    if not hasattr(out, "shape") or len(out.shape) != 1:
+        raise ValueError(
+            f"the residual must return one vector per observation (shape (r,)), got "
+            f"{getattr(out, 'shape', type(out).__name__)}."
+        )
 
 
 def _group_index(name, group, camera_index, num_cameras):

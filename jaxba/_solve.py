@@ -23,6 +23,7 @@ from ._linear_solvers import AbstractReducedSolver, DenseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
 from ._problem import BAParams, Problem, _check_groups, cost, residuals, retract
 from ._schur import damped_step
+from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, fixed_masks, structure_of
 
 
@@ -121,6 +122,12 @@ class LevenbergMarquardt(eqx.Module):
     callback: Optional[Callable] = eqx.field(static=True, default=None)
 
     def __check_init__(self):
+        # Static settings must be plain Python numbers: a traced or array value would enter
+        # JAX's compilation caches as a static argument and break every later solve of the
+        # process ("static arguments should be comparable using __eq__").
+        require_python_numbers(self, {"max_iterations": int}, (
+            "function_tolerance", "gradient_tolerance", "parameter_tolerance", "initial_radius",
+            "max_radius", "min_radius", "min_diagonal", "max_diagonal", "min_relative_decrease"))
         if self.max_iterations < 0:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}.")
         if not 0 < self.initial_radius <= self.max_radius:

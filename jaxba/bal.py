@@ -54,17 +54,20 @@ def _read_text(path: Path) -> str:
         raise FileNotFoundError(f"{path}: no such BAL file.")
     if path.is_dir():
         raise ValueError(f"{path}: is a directory, not a BAL file.")
-    with open(path, "rb") as f:
-        magic = f.read(3)
+    # One read from one handle: a pipe or FIFO (`jaxba solve <(bzcat f)`) can be read only once,
+    # so the compression is sniffed from the bytes already read, not by opening the file again.
     try:
-        if magic[:3] == b"BZh":
-            with bz2.open(path, "rt", encoding="ascii") as f:
-                return f.read()
-        if magic[:2] == b"\x1f\x8b":
-            with gzip.open(path, "rt", encoding="ascii") as f:
-                return f.read()
-        return path.read_text(encoding="ascii")
-    except (OSError, EOFError, UnicodeDecodeError) as e:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read: {e.strerror or e}.") from e
+    try:
+        if raw[:3] == b"BZh":
+            raw = bz2.decompress(raw)
+        elif raw[:2] == b"\x1f\x8b":
+            raw = gzip.decompress(raw)
+        return raw.decode("ascii")
+    except (OSError, EOFError, ValueError) as e:
         raise ValueError(f"{path}: cannot be read as a (possibly compressed) text file: {e}") from e
 
 
