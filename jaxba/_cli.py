@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from ._files import transaction
 from ._memory import return_freed_host_memory
 from ._solve import Monitor, result_name
 
@@ -142,8 +143,15 @@ def _output_paths(args):
     for path in (refined, ply_path, cameras_path):
         if path.resolve() == source:
             raise ValueError(f"--output would overwrite the input {source}.")
-        if path.exists():
+        if os.path.lexists(path):
             raise FileExistsError(f"{path}: already exists; choose another --output directory.")
+    # Checked before the solve, so that a long solve is never lost to an unwritable destination.
+    existing = out_dir
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"--output {out_dir}: cannot be created or written ({existing} is not a "
+                         f"writable directory).")
     return out_dir, refined, ply_path, cameras_path
 
 
@@ -283,8 +291,10 @@ def _solve(args) -> int:
         "cost_convention": "0.5*sum(residual^2)",
     }
     if outputs is not None:
-        outputs[0].mkdir(parents=True, exist_ok=True)
-        summary.update(write(outputs, sol.params))
+        # All of --output or none of it: a failure of the last file removes the first ones.
+        with transaction():
+            outputs[0].mkdir(parents=True, exist_ok=True)
+            summary.update(write(outputs, sol.params))
 
     if args.json:
         # Strict JSON: a non-finite number (a diverged cost) is null, never NaN or Infinity.

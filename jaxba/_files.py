@@ -11,8 +11,10 @@ written through. A target that is a symbolic link or a directory is refused befo
 written. On any failure, ``KeyboardInterrupt`` included, the temporaries are removed.
 """
 
+import contextlib
 import errno
 import os
+import threading
 import secrets
 import stat
 from pathlib import Path
@@ -35,41 +37,81 @@ def write_atomically(path, data, overwrite: bool = False, *, encoding: str = "ut
     return path
 
 
+_transaction = threading.local()
+
+
+@contextlib.contextmanager
+def transaction():
+    """Group the writes made inside the block into one all-or-nothing write at its end.
+
+    Inside it, `write_atomically` and `write_all_atomically` check their targets at once (so a
+    bad destination is reported before anything is written) but only stage the files; when the
+    block ends normally every staged file is written in one go (as `write_all_atomically`
+    does), and when it raises (or is interrupted) none is. The command line writes ``--output``
+    this way, so that a failure of its last file does not leave the first ones behind. Nested
+    blocks join the outermost one."""
+    if getattr(_transaction, "staged", None) is not None:
+        yield
+        return
+    _transaction.staged = {}
+    try:
+        yield
+        staged = _transaction.staged
+    finally:
+        _transaction.staged = None
+    _write_all(staged)
+
+
 def write_all_atomically(files: dict, overwrite: bool = False, *, encoding: str = "utf-8") -> None:
     """Write ``{path: data}`` (`data` as for `write_atomically`) all or nothing: every target is
     checked before anything is written, every temporary is written and fsynced before any is
-    renamed, and without `overwrite` a failure while naming them removes those already named.
-    (With `overwrite` the files already renamed stay: the old contents are gone.)"""
-    targets = {Path(path): data for path, data in files.items()}
-    for path in targets:
+    renamed, and a failure while naming them removes those already named that did not replace
+    an old file. (With `overwrite` the files already renamed stay: the old contents are gone.)
+    Inside a `transaction` the files are only checked and staged."""
+    entries = {Path(path): (data, encoding, overwrite) for path, data in files.items()}
+    for path in entries:
         _check_target(path, overwrite)
-    staged = {}  # target -> its temporary
-    placed = {}  # target -> (st_dev, st_ino) of the file this call gave that name
+    staged = getattr(_transaction, "staged", None)
+    if staged is None:
+        _write_all(entries)
+        return
+    for path, entry in entries.items():
+        if path in staged:
+            raise FileExistsError(f"{path}: written twice in one transaction.")
+        staged[path] = entry
+
+
+def _write_all(entries: dict) -> None:
+    """Write ``{path: (data, encoding, overwrite)}``, all or nothing (targets already checked)."""
+    temporaries = {}  # target -> its temporary
+    placed = {}  # target -> (st_dev, st_ino) of the new file this call gave that name
     try:
-        for path, data in targets.items():
+        for path, (data, encoding, _) in entries.items():
             tmp = path.with_name(f".{path.name[:100]}.{secrets.token_hex(8)}.partial")
             fd = os.open(tmp, _CREATE, 0o666)
-            staged[path] = tmp
+            temporaries[path] = tmp
             _write(fd, data, encoding)
-        for path, tmp in staged.items():
+        for path, tmp in temporaries.items():
+            overwrite = entries[path][2]
             st = os.lstat(tmp)
             _place(tmp, path, overwrite)
-            placed[path] = (st.st_dev, st.st_ino)
-        for directory in {path.parent for path in placed}:
+            if not overwrite:
+                placed[path] = (st.st_dev, st.st_ino)
+        for directory in {path.parent for path in temporaries}:
             _fsync_directory(directory)
     except BaseException:
-        if not overwrite:
-            # Remove what this call named, and only that: the name must still hold our file.
-            for path, identity in placed.items():
-                try:
-                    st = os.lstat(path)
-                except OSError:
-                    continue
-                if (st.st_dev, st.st_ino) == identity:
-                    _remove(path)
+        # Remove the new names this call created, and only those: the name must still hold our
+        # file (a file replaced with overwrite=True cannot be given back).
+        for path, identity in placed.items():
+            try:
+                st = os.lstat(path)
+            except OSError:
+                continue
+            if (st.st_dev, st.st_ino) == identity:
+                _remove(path)
         raise
     finally:
-        for tmp in staged.values():
+        for tmp in temporaries.values():
             _remove(tmp)
 
 

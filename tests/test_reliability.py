@@ -90,3 +90,31 @@ def test_cli_errors_are_one_line_and_its_json_is_strict(tmp_path):
 
     assert json.dumps({k: _finite_or_none(v) for k, v in {"cost": float("nan"), "n": 3}.items()},
                       allow_nan=False) == '{"cost": null, "n": 3}'
+
+
+def test_output_is_all_or_nothing_and_checked_before_the_solve(tmp_path, monkeypatch, capsys):
+    from jaxba import _files
+    from jaxba._cli import main
+
+    small = write_bal_text(tmp_path / "small.txt", *synthetic_bal(seed=5, n_cam=3, n_pt=8))
+    # An unwritable destination is refused before the solve starts (as root, a plain file in
+    # the way is what makes a destination impossible).
+    (tmp_path / "blocker").write_text("x")
+    assert main(["solve", str(small), "--max-iterations", "1", "--output", str(tmp_path / "blocker" / "out")]) == 2
+    assert "cannot be created or written" in capsys.readouterr().err
+    # The last of the three outputs fails while being written: none of them is left behind.
+    real_write = _files._write
+    calls = []
+
+    def failing_write(fd, data, encoding):
+        calls.append(1)
+        if len(calls) == 3:
+            os.close(fd)
+            raise OSError(28, "No space left on device")
+        return real_write(fd, data, encoding)
+
+    monkeypatch.setattr(_files, "_write", failing_write)
+    out = tmp_path / "out"
+    assert main(["solve", str(small), "--max-iterations", "1", "--output", str(out)]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert len(calls) == 3 and sorted(p.name for p in out.iterdir()) == []
