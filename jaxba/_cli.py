@@ -226,14 +226,14 @@ def _solve(args) -> int:
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
                      "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
     structure = problem.structure  # the loaders record the dimensions
-    if linear_solver is None and not structure.dense_schur_fits:
+    if linear_solver is None and isinstance(structure.automatic_linear_solver(params.points.dtype), jaxba.SchurPCG):
         linear_solver = jaxba.SchurPCG(eta=args.eta)
     monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet)
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
                                       callback=None if args.compilation_cache else monitor)
-    chosen = type(structure.resolve_linear_solver(linear_solver)).__name__
+    chosen = type(structure.resolve_linear_solver(linear_solver, params.points.dtype)).__name__
     dtype = "float32" if args.float32 else "float64"
     print(f"jaxba {jaxba.__version__}: {args.file}: {counts['cameras']} cameras, {counts['points']} "
           f"points, {counts['observations']} observations; {chosen}, {dtype}. "

@@ -251,7 +251,7 @@ def implicit_solution(problem: Problem, structure: Structure, params0: BAParams,
             lin = exact_hessian_blocks(problem, structure, x_star, masks)
         else:
             lin = linearize(problem, x_star, structure, masks)
-        linear_solver = structure.resolve_linear_solver(adjoint.linear_solver)
+        linear_solver = structure.resolve_linear_solver(adjoint.linear_solver, dtype)
         if adjoint.linear_solver is None and isinstance(linear_solver, SchurPCG):
             # A derivative wants the solve itself, not an LM step's truncated one.
             linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)

@@ -392,7 +392,7 @@ def _norm(params_like) -> Float[Array, ""]:
 def _run(problem: Problem, structure: Structure, params: BAParams, solver: LevenbergMarquardt,
          unrolled: bool = False) -> "Solution":
     ctx = _Context(problem, structure, fixed_masks(structure, problem.fixed, params.points.dtype),
-                   structure.resolve_linear_solver(solver.linear_solver))
+                   structure.resolve_linear_solver(solver.linear_solver, params.points.dtype))
     initial = solver.init(ctx, params)
     running = lambda state: ~solver.terminate(state)
     step = lambda state: solver.step(ctx, state)
@@ -476,7 +476,7 @@ def _solve(problem, params, solver, adjoint, throw) -> Solution:
     if adjoint is None:
         adjoint = ImplicitAdjoint()
     if isinstance(adjoint, UnrolledAdjoint):
-        if not isinstance(structure.resolve_linear_solver(solver.linear_solver), DenseSchur):
+        if not isinstance(structure.resolve_linear_solver(solver.linear_solver, params.points.dtype), DenseSchur):
             raise ValueError(
                 "UnrolledAdjoint needs linear_solver=DenseSchur() (and a problem built with "
                 "camera_pairs=True): PCG's while_loop has no reverse-mode derivative."

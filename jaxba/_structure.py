@@ -67,13 +67,23 @@ class Structure(eqx.Module):
 
     @property
     def linear_solver(self) -> AbstractReducedSolver:
-        """The solver chosen automatically for this structure."""
-        return DenseSchur() if self.dense_schur_fits else SchurPCG()
+        """The solver chosen automatically for this structure in float64."""
+        return self.automatic_linear_solver(jnp.float64)
 
-    def resolve_linear_solver(self, requested: Optional[AbstractReducedSolver]) -> AbstractReducedSolver:
-        """`requested`, checked against the structure, or the automatic choice for ``None``."""
+    def automatic_linear_solver(self, dtype) -> AbstractReducedSolver:
+        """`DenseSchur` where it fits (`dense_schur_fits`) and the problem is float64, else
+        `SchurPCG`. In float32 the explicit reduced matrix loses definiteness: dense steps were
+        NaN on 6 of the 8 shared BAL problems (docs/solvers.md, float32), where PCG converges."""
+        if self.dense_schur_fits and jnp.dtype(dtype) != jnp.float32:
+            return DenseSchur()
+        return SchurPCG()
+
+    def resolve_linear_solver(self, requested: Optional[AbstractReducedSolver],
+                              dtype=jnp.float64) -> AbstractReducedSolver:
+        """`requested`, checked against the structure, or the automatic choice for ``None``
+        (for parameters of `dtype`)."""
         if requested is None:
-            return self.linear_solver
+            return self.automatic_linear_solver(dtype)
         if not isinstance(requested, AbstractReducedSolver):
             raise TypeError(
                 f"linear_solver must be jaxba.SchurPCG(), jaxba.DenseSchur() or another "

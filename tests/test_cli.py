@@ -76,6 +76,7 @@ def test_module_entry_point_in_float32(small_file):
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
     assert summary["dtype"] == "float32"
+    assert summary["linear_solver"] == "SchurPCG"  # the float32 Cholesky of S loses definiteness
     # A fresh process with nothing exported: every BLAS, the OpenBLAS behind jax's LAPACK among
     # them, runs on the one thread jaxba chose (setting OPENBLAS_NUM_THREADS after numpy had
     # loaded it did nothing).
