@@ -82,18 +82,30 @@ def _parser():
     p.add_argument("--fix-intrinsics", action="store_true",
                    help="COLMAP: hold the intrinsics fixed (they are refined by default)")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
-    p.add_argument("--compilation-cache", metavar="DIR",
-                   default=os.environ.get("JAXBA_COMPILATION_CACHE") or None,
-                   help="keep compiled solvers in DIR (JAX's persistent compilation cache), so "
-                        "that a later run on a problem of the same sizes loads its solver instead "
-                        "of compiling it; default $JAXBA_COMPILATION_CACHE, else none. The solve "
-                        "then runs without host callbacks (JAX does not keep executables that have "
-                        "them): the iteration lines are printed after it, without times")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--compilation-cache", metavar="DIR", default=_default_cache_dir(),
+                       help="keep compiled solvers in DIR (JAX's persistent compilation cache), so "
+                            "that a later run on a problem of the same sizes loads its solver "
+                            "instead of compiling it; default $JAXBA_COMPILATION_CACHE, else "
+                            "$XDG_CACHE_HOME/jaxba/xla (~/.cache/jaxba/xla). The solve then runs "
+                            "without host callbacks (JAX does not keep executables that have "
+                            "them): the iteration lines are printed after it, without times")
+    cache.add_argument("--no-compilation-cache", dest="compilation_cache", action="store_const",
+                       const=None, help="compile afresh and keep nothing; the iteration lines are "
+                                        "then printed live, with times and phase timings")
     p.add_argument("--blas-threads", type=_positive_int, default=_default_blas_threads(),
                    help="threads of the BLAS behind jax's CPU LAPACK (the DenseSchur "
                         "factorisation) during the solve; default $OPENBLAS_NUM_THREADS if set, "
                         "else 1 (OpenBLAS threads busy-wait and slow the solve on shared cores)")
     return parser
+
+
+def _default_cache_dir():
+    explicit = os.environ.get("JAXBA_COMPILATION_CACHE")
+    if explicit:
+        return explicit
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxba", "xla")
 
 
 def _positive_int(text):
@@ -241,12 +253,15 @@ def _solve(args) -> int:
 
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     return_freed_host_memory()  # the parser's and Problem.build's temporaries
+    print("compiling the solver" + (f" (cache {args.compilation_cache})" if args.compilation_cache else "")
+          + " ...", end="", file=log, flush=True)
     t0 = time.perf_counter()
     # throw=False: a failed solve is explained below; eqx.error_if's host callback would also
     # keep the executable out of the persistent compilation cache.
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
         problem, params, solver=solver, throw=False).compile()
     compile_seconds = time.perf_counter() - t0
+    print(f" {compile_seconds:.2f} s", file=log, flush=True)
     if not args.quiet:
         print(_Monitor.header, file=log, flush=True)
     # The compiled function runs outside jaxba.solve's own BLAS limit (see jaxba/_blas.py).

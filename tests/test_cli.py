@@ -23,7 +23,7 @@ def small_file(tmp_path_factory):
 def test_json_summary_and_output_files(small_file, tmp_path, capsys):
     before = small_file.read_bytes()
     out_dir = tmp_path / "out"
-    assert main(["solve", str(small_file), "--json", "--output", str(out_dir)]) == 0
+    assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--output", str(out_dir)]) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     for key in ("cameras", "points", "observations", "initial_cost", "final_cost", "iterations",
@@ -37,12 +37,12 @@ def test_json_summary_and_output_files(small_file, tmp_path, capsys):
     assert small_file.read_bytes() == before
     assert set(summary["blas_threads"].values()) == {1}
     # A second run into the same directory refuses to overwrite the earlier results.
-    assert main(["solve", str(small_file), "--json", "--output", str(out_dir)]) == 2
+    assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--output", str(out_dir)]) == 2
     assert "already exists" in capsys.readouterr().err
 
 
 def test_progress_lines_and_summary(small_file, capsys):
-    assert main(["solve", str(small_file), "--linear-solver", "dense", "--max-iterations", "5"]) == 0
+    assert main(["solve", "--no-compilation-cache", str(small_file), "--linear-solver", "dense", "--max-iterations", "5"]) == 0
     out = capsys.readouterr().out
     lines = [l for l in out.splitlines() if l.strip()[:1].isdigit()]
     assert len(lines) >= 1
@@ -54,29 +54,35 @@ def test_progress_lines_and_summary(small_file, capsys):
 def test_output_never_overwrites_the_input(small_file, tmp_path, capsys):
     target = tmp_path / "small-refined.txt"
     target.write_text("mine")
-    assert main(["solve", str(small_file), "--output", str(tmp_path)]) == 2
+    assert main(["solve", "--no-compilation-cache", str(small_file), "--output", str(tmp_path)]) == 2
     assert target.read_text() == "mine"
 
 
 def test_bad_file_gives_a_clear_error_and_exit_code(tmp_path, capsys):
     bad = tmp_path / "bad.txt"
     bad.write_text("1 1 1\n0 0 1.0\n")
-    assert main(["solve", str(bad)]) == 2
+    assert main(["solve", "--no-compilation-cache", str(bad)]) == 2
     err = capsys.readouterr().err
     assert f"{bad}:2: expected 4 values" in err and "Traceback" not in err
-    assert main(["solve", str(tmp_path / "missing.txt")]) == 2
+    assert main(["solve", "--no-compilation-cache", str(tmp_path / "missing.txt")]) == 2
     assert "no such BAL file" in capsys.readouterr().err
 
 
-def test_module_entry_point_in_float32(small_file):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def test_module_entry_point_in_float32(small_file, tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), XDG_CACHE_HOME=str(tmp_path / "xdg"))
     env.pop("OPENBLAS_NUM_THREADS", None)
+    env.pop("JAXBA_COMPILATION_CACHE", None)
     run = subprocess.run([sys.executable, "-m", "jaxba", "solve", str(small_file), "--float32", "--json",
                           "--quiet"], capture_output=True, text=True, env=env, timeout=600)
     assert run.returncode == 0, run.stderr
     summary = json.loads(run.stdout)
     assert summary["dtype"] == "float32"
     assert summary["linear_solver"] == "SchurPCG"  # the float32 Cholesky of S loses definiteness
+    # The persistent compilation cache is on by default, in the user's cache directory.
+    cache = tmp_path / "xdg" / "jaxba" / "xla"
+    assert summary["compilation_cache"] == str(cache)
+    assert any(p.name.startswith("jit_solve") for p in cache.iterdir()), sorted(cache.iterdir())
+    assert "compiling the solver (cache" in run.stderr and " s\n" in run.stderr
     # A fresh process with nothing exported: every BLAS, the OpenBLAS behind jax's LAPACK among
     # them, runs on the one thread jaxba chose (setting OPENBLAS_NUM_THREADS after numpy had
     # loaded it did nothing).
@@ -112,7 +118,7 @@ def test_compilation_cache_is_written_and_reused(small_file, tmp_path):
 
 @pytest.mark.slow
 def test_cli_on_the_shipped_problem(tmp_path, capsys):
-    assert main(["solve", str(SHIPPED_BAL), "--json", "--quiet", "--output", str(tmp_path)]) == 0
+    assert main(["solve", "--no-compilation-cache", str(SHIPPED_BAL), "--json", "--quiet", "--output", str(tmp_path)]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["final_cost"] <= 13357.0
     assert summary["observations"] == 31843
@@ -127,7 +133,7 @@ def test_cli_solves_a_colmap_model_and_writes_model_points_and_cameras(tmp_path,
     from jaxba import colmap
 
     out_dir = tmp_path / "out"
-    assert main(["solve", str(COLMAP_MOUSE), "--max-iterations", "2", "--json", "--output", str(out_dir)]) == 0
+    assert main(["solve", "--no-compilation-cache", str(COLMAP_MOUSE), "--max-iterations", "2", "--json", "--output", str(out_dir)]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["observations"] == 25656 and summary["final_cost"] < summary["initial_cost"]
     refined = colmap.read(summary["output_model"])
@@ -138,7 +144,7 @@ def test_cli_solves_a_colmap_model_and_writes_model_points_and_cameras(tmp_path,
     centres = ply.read_points(summary["output_cameras_ply"])
     np.testing.assert_allclose(centres, colmap.camera_centers(refined), atol=1e-9)
     # A second run into the same directory refuses rather than overwrite.
-    assert main(["solve", str(COLMAP_MOUSE), "--max-iterations", "1", "--output", str(out_dir)]) == 2
+    assert main(["solve", "--no-compilation-cache", str(COLMAP_MOUSE), "--max-iterations", "1", "--output", str(out_dir)]) == 2
     assert "already exists" in capsys.readouterr().err
 
 

@@ -100,7 +100,7 @@ def test_output_is_all_or_nothing_and_checked_before_the_solve(tmp_path, monkeyp
     # An unwritable destination is refused before the solve starts (as root, a plain file in
     # the way is what makes a destination impossible).
     (tmp_path / "blocker").write_text("x")
-    assert main(["solve", str(small), "--max-iterations", "1", "--output", str(tmp_path / "blocker" / "out")]) == 2
+    assert main(["solve", "--no-compilation-cache", str(small), "--max-iterations", "1", "--output", str(tmp_path / "blocker" / "out")]) == 2
     assert "cannot be created or written" in capsys.readouterr().err
     # The last of the three outputs fails while being written: none of them is left behind.
     real_write = _files._write
@@ -115,6 +115,6 @@ def test_output_is_all_or_nothing_and_checked_before_the_solve(tmp_path, monkeyp
 
     monkeypatch.setattr(_files, "_write", failing_write)
     out = tmp_path / "out"
-    assert main(["solve", str(small), "--max-iterations", "1", "--output", str(out)]) == 2
+    assert main(["solve", "--no-compilation-cache", str(small), "--max-iterations", "1", "--output", str(out)]) == 2
     assert "No space left on device" in capsys.readouterr().err
     assert len(calls) == 3 and sorted(p.name for p in out.iterdir()) == []
