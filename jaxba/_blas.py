@@ -40,10 +40,13 @@ def limit_blas_threads(num_threads: Optional[int] = 1) -> Iterator[None]:
         yield
         return
     if not isinstance(num_threads, int) or isinstance(num_threads, bool) or num_threads < 1:
-        raise ValueError(f"blas_threads must be a positive integer or None, got {num_threads!r}.")
+        raise ValueError(f"the number of BLAS threads must be a positive integer or None, got {num_threads!r}.")
     import threadpoolctl
 
     _load_jax_lapack()
+    # One thread controls OpenBLAS's process-wide count: threadpoolctl ignores limits set from
+    # any other thread while that one lives, so solves run from several Python threads get the
+    # controlling thread's limit (nesting within one thread restores correctly).
     with threadpoolctl.threadpool_limits(limits=num_threads, user_api="blas"):
         yield
 

@@ -1,6 +1,7 @@
 """The command line: ``jaxba solve FILE`` (also ``python -m jaxba solve FILE``)."""
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -100,6 +101,21 @@ def _parser():
     return parser
 
 
+@contextlib.contextmanager
+def _jax_config_restored():
+    """JAX's global settings as the caller had them, after `main` (which sets x64 and the
+    compilation cache for its solve): called in-process, it must not leave them changed."""
+    import jax
+
+    names = ("jax_enable_x64", "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    saved = {name: getattr(jax.config, name) for name in names}
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            jax.config.update(name, value)
+
+
 def _default_cache_dir():
     explicit = os.environ.get("JAXBA_COMPILATION_CACHE")
     if explicit:
@@ -123,7 +139,8 @@ def _default_blas_threads():
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return _solve(args)
+        with _jax_config_restored():
+            return _solve(args)
     except (ValueError, TypeError, OSError) as e:
         # Bad input, an unwritable --output, an unreadable file: one line, no traceback.
         print(f"jaxba: error: {e}", file=sys.stderr)
@@ -306,10 +323,18 @@ def _solve(args) -> int:
         "cost_convention": "0.5*sum(residual^2)",
     }
     if outputs is not None:
-        # All of --output or none of it: a failure of the last file removes the first ones.
-        with transaction():
-            outputs[0].mkdir(parents=True, exist_ok=True)
-            summary.update(write(outputs, sol.params))
+        # All of --output or none of it: a failure of the last file removes the first ones, and
+        # the folders this run made, so that the same --output can be given again.
+        made = [d for d in (outputs[0], outputs[1]) if not os.path.lexists(d)]
+        try:
+            with transaction():
+                outputs[0].mkdir(parents=True, exist_ok=True)
+                summary.update(write(outputs, sol.params))
+        except BaseException:
+            for directory in reversed(made):
+                with contextlib.suppress(OSError):
+                    directory.rmdir()  # only if empty
+            raise
 
     if args.json:
         # Strict JSON: a non-finite number (a diverged cost) is null, never NaN or Infinity.

@@ -52,8 +52,8 @@ class ImplicitAdjoint(eqx.Module):
       Derivatives of gauge-invariant quantities (reprojections, relative poses, the cost) are
       unaffected; derivatives of gauge-dependent ones (absolute positions) are only meaningful
       with the gauge fixed (fix a camera and a scale). ``None``: 1e-8 in float64, 1e-4 in float32.
-    - `linear_solver`: as for the forward solve; ``None`` picks `DenseSchur` when the problem has
-      pair lists and is small, else a tight `SchurPCG`.
+    - `linear_solver`: as for the forward solve; ``None`` picks `DenseSchur` where the forward
+      solve's automatic choice would (pair lists, small, float64), else a tight `SchurPCG`.
 
     The theorem holds at a minimum: differentiate a converged solve. Stopped short of one (few
     iterations, an ill-posed problem), the exact Hessian can be indefinite; `DenseSchur`'s

@@ -1,5 +1,7 @@
 """Host memory: handing the heap that numpy temporaries freed back to the operating system."""
 
+import sys
+
 # Problems from this many observations on are worth it (see below); smaller ones free little.
 TRIM_AFTER_OBSERVATIONS = 100_000
 
@@ -13,9 +15,11 @@ def return_freed_host_memory() -> None:
     they would stay in the resident set during the solve; the figures are in
     docs/performance.md. A no-op where the C library has no ``malloc_trim``.
     """
+    if not sys.platform.startswith("linux"):
+        return
     try:
         import ctypes
 
         ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):  # musl and others have no malloc_trim
         pass

@@ -339,7 +339,10 @@ class Problem(eqx.Module):
                     group_manifolds=group_manifolds, has_camera_pairs=True,
                     camera_dim=stored_dims[0], group_dims=dict(stored_dims[1]),
                 )
-                camera_pairs = sizing.dense_schur_fits
+                # In float32 the automatic choice is PCG (Structure.automatic_linear_solver), so
+                # the pair lists would never be used.
+                float32 = any(leaf.dtype == np.float32 for leaf in obs_leaves) or not jax.config.jax_enable_x64
+                camera_pairs = sizing.dense_schur_fits and not float32
         pairs = None
         if camera_pairs:
             try:

@@ -92,8 +92,9 @@ class LevenbergMarquardt(eqx.Module):
     **Arguments:** (all static: changing one recompiles)
 
     - `linear_solver`: an `AbstractReducedSolver` (`SchurPCG()`, `DenseSchur()`); ``None``
-      takes the problem's `Structure.linear_solver`: dense Cholesky when the problem has
-      camera-pair lists and at most ``DENSE_SCHUR_MAX_SIZE`` (5000) reduced unknowns, else PCG.
+      takes the structure's automatic choice (`Structure.automatic_linear_solver`): dense
+      Cholesky when the problem has camera-pair lists, at most ``DENSE_SCHUR_MAX_SIZE`` (5000)
+      reduced unknowns and float64 parameters, else PCG (always PCG in float32).
     - `max_iterations`: iterations, accepted and rejected together (Ceres counts both).
     - `function_tolerance`: stop when ``|Δcost| ≤ function_tolerance · cost`` on a step.
     - `gradient_tolerance`: stop when ``max|Jᵀr| ≤ gradient_tolerance``.
@@ -456,6 +457,10 @@ def solve(
         # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
         # otherwise run after the limit is lifted.
         solution = jax.block_until_ready(_solve(problem, params, solver, adjoint, False))
+    if isinstance(solution.result._value, jax.core.Tracer):
+        # Concrete inputs closed over by an outer jax.jit: the solve was staged into that trace,
+        # so its failure can only be reported at run time.
+        return RESULTS.non_finite_initial_cost.error_if(solution, solution.failed) if throw else solution
     if throw and bool(jnp.any(solution.failed)):
         check(problem, params, residuals_too=True)
         raise ValueError(f"jaxba.solve: {solution.message}.")

@@ -23,7 +23,12 @@ def small_file(tmp_path_factory):
 def test_json_summary_and_output_files(small_file, tmp_path, capsys):
     before = small_file.read_bytes()
     out_dir = tmp_path / "out"
-    assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--output", str(out_dir)]) == 0
+    import jax
+
+    cache_before = jax.config.jax_compilation_cache_dir
+    assert main(["solve", "--compilation-cache", str(tmp_path / "cache"), str(small_file), "--json",
+                 "--output", str(out_dir)]) == 0
+    assert jax.config.jax_compilation_cache_dir == cache_before  # main leaves JAX's settings as it found them
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     for key in ("cameras", "points", "observations", "initial_cost", "final_cost", "iterations",

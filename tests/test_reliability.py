@@ -117,4 +117,4 @@ def test_output_is_all_or_nothing_and_checked_before_the_solve(tmp_path, monkeyp
     out = tmp_path / "out"
     assert main(["solve", "--no-compilation-cache", str(small), "--max-iterations", "1", "--output", str(out)]) == 2
     assert "No space left on device" in capsys.readouterr().err
-    assert len(calls) == 3 and sorted(p.name for p in out.iterdir()) == []
+    assert len(calls) == 3 and not out.exists()  # no file, and not the folder this run made

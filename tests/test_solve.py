@@ -78,6 +78,13 @@ def test_plain_function_residual_passes_through_jax_jit_and_vmap(scene):
     np.testing.assert_allclose(batched.params.points[1], jitted.params.points, rtol=1e-9, atol=1e-12)
 
 
+def test_solve_inside_jit_on_closed_over_arrays(scene):
+    problem, truth, start = scene
+    solver = dataclasses.replace(PCG, max_iterations=3)
+    closed = jax.jit(lambda: jaxba.solve(problem, start, solver).final_cost)()
+    assert float(closed) == pytest.approx(float(jaxba.solve(problem, start, solver).final_cost), rel=1e-12)
+
+
 def test_vmap_over_problems_equals_a_loop(scene):
     problem, truth, start = scene
     starts = [perturbed(truth, seed=s) for s in (11, 12)]
