@@ -54,6 +54,7 @@ from ._problem import (
     Fix as Fix,
     ParameterGroup as ParameterGroup,
     Problem as Problem,
+    check as check,
     cost as cost,
     residuals as residuals,
 )
@@ -70,7 +71,6 @@ from ._solve import (
     Monitor as Monitor,
     RESULTS as RESULTS,
     Stats as Stats,
-    check as check,
     solve as solve,
 )
 

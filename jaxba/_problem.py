@@ -287,20 +287,16 @@ class Problem(eqx.Module):
         _check_all_used(camera_index, num_cameras, "camera")
         _check_all_used(point_index, num_points, "point")
         for leaf in obs_leaves:
-            if not np.issubdtype(leaf.dtype, np.inexact):
-                continue
-            bad = ~np.isfinite(leaf.reshape(n_obs, -1)).all(axis=1)
-            if bad.any():
-                k = int(np.flatnonzero(bad)[0])
+            k = _first_non_finite(leaf) if np.issubdtype(leaf.dtype, np.inexact) else None
+            if k is not None:
                 raise ValueError(f"observation {k} is not finite: {leaf[k]}.")
 
         if weights is not None:
             weights = np.asarray(weights)
             if weights.shape != (n_obs,):
                 raise ValueError(f"weights must have shape ({n_obs},), got {weights.shape}.")
-            bad = ~np.isfinite(weights) | (weights < 0)
-            if bad.any():
-                k = int(np.flatnonzero(bad)[0])
+            k = _first_bad_weight(weights)
+            if k is not None:
                 raise ValueError(f"weight {k} must be finite and >= 0, got {weights[k]}.")
 
         group_index, group_manifolds, group_rows = {}, {}, []
@@ -339,10 +335,11 @@ class Problem(eqx.Module):
                     group_manifolds=group_manifolds, has_camera_pairs=True,
                     camera_dim=stored_dims[0], group_dims=dict(stored_dims[1]),
                 )
-                # In float32 the automatic choice is PCG (Structure.automatic_linear_solver), so
-                # the pair lists would never be used.
+                # Only for the solver the automatic choice would take for this dtype (PCG in
+                # float32), so that no pair list is built that nothing uses.
                 float32 = any(leaf.dtype == np.float32 for leaf in obs_leaves) or not jax.config.jax_enable_x64
-                camera_pairs = sizing.dense_schur_fits and not float32
+                chosen = sizing.automatic_linear_solver(np.float32 if float32 else np.float64)
+                camera_pairs = chosen.needs_camera_pairs
         pairs = None
         if camera_pairs:
             try:
@@ -514,10 +511,24 @@ def _check_indices(camera_index, point_index, observations):
         )
 
 
+def _first(bad) -> Optional[int]:
+    """The first index where the boolean array `bad` holds, or ``None``."""
+    return int(np.flatnonzero(bad)[0]) if bad.any() else None
+
+
+def _first_non_finite(rows) -> Optional[int]:
+    """The first row (leading axis) of `rows` with a non-finite entry, or ``None``."""
+    rows = np.asarray(rows)
+    return _first(~np.isfinite(rows.reshape(rows.shape[0], -1)).all(axis=1))
+
+
+def _first_bad_weight(weights) -> Optional[int]:
+    return _first(~np.isfinite(weights) | (weights < 0))
+
+
 def _check_range(index, size, what):
-    bad = (index < 0) | (index >= size)
-    if bad.any():
-        k = int(np.flatnonzero(bad)[0])
+    k = _first((index < 0) | (index >= size))
+    if k is not None:
         raise ValueError(
             f"observation {k} names {what} {int(index[k])}, outside 0..{size - 1}."
         )
@@ -584,6 +595,57 @@ def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
     return jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))(
         cameras, points, problem.observations, rows
     )
+
+
+def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> None:
+    """Check a problem and its parameters on the host, raising `ValueError` that names the
+    first offending observation or row: indices in range and sorted by point (as
+    `Problem.build` leaves them), finite observations, weights and parameters, and (with
+    `residuals_too`) finite residuals at `params`. `solve` runs it on concrete inputs; call it
+    yourself on a problem edited with `eqx.tree_at` before solving it under `jax.jit`."""
+    camera_index = np.asarray(problem.camera_index)
+    point_index = np.asarray(problem.point_index)
+    for name, index, size in (("camera_index", camera_index, problem.num_cameras),
+                              ("point_index", point_index, problem.num_points)):
+        k = _first((index < 0) | (index >= size))
+        if k is not None:
+            raise ValueError(f"problem.{name}[{k}] is {int(index[k])}, outside 0..{size - 1} "
+                             f"(observation {int(problem.observation_order[k])} of the input).")
+    k = _first(np.diff(point_index) < 0)
+    if k is not None:
+        k += 1
+        raise ValueError(f"problem.point_index is not sorted at {k} ({int(point_index[k - 1])} then "
+                         f"{int(point_index[k])}); rebuild the problem with Problem.build, which sorts it.")
+    for leaf in jax.tree_util.tree_leaves(problem.observations):
+        leaf = np.asarray(leaf)
+        k = _first_non_finite(leaf) if np.issubdtype(leaf.dtype, np.inexact) else None
+        if k is not None:
+            raise ValueError(f"observation {int(problem.observation_order[k])} (of the input) is "
+                             f"not finite: {leaf[k]}.")
+    if problem.weights is not None:
+        weights = np.asarray(problem.weights)
+        k = _first_bad_weight(weights)
+        if k is not None:
+            raise ValueError(f"the weight of observation {int(problem.observation_order[k])} (of the "
+                             f"input) must be finite and >= 0, got {weights[k]}.")
+    named = [("cameras", params.cameras), ("points", params.points)]
+    named += [(f"groups[{name!r}]", x) for name, x in sorted(params.groups.items())]
+    for name, x in named:
+        k = _first_non_finite(np.asarray(x))
+        if k is not None:
+            raise ValueError(f"params.{name}[{k}] is not finite: {np.asarray(x)[k]}.")
+    if residuals_too:
+        r = np.asarray(_residuals_jit(problem, params)).reshape(problem.num_observations, -1)
+        k = _first_non_finite(r)
+        if k is not None:
+            raise ValueError(
+                f"the residual of observation {int(problem.observation_order[k])} (of the input; "
+                f"camera {int(camera_index[k])}, point {int(point_index[k])}) is not finite at the "
+                f"initial parameters: {r[k]}."
+            )
+
+
+_residuals_jit = eqx.filter_jit(residuals)
 
 
 def _check_groups(problem: Problem, params: BAParams):

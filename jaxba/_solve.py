@@ -13,7 +13,6 @@ from typing import Callable, Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._blas import limit_blas_threads
@@ -21,7 +20,7 @@ from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
-from ._problem import BAParams, Problem, _check_groups, cost, residuals, retract
+from ._problem import BAParams, Problem, _check_groups, check, cost, retract
 from ._schur import damped_step
 from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, fixed_masks, structure_of
@@ -516,61 +515,6 @@ def _error_if_out_of_range(problem: Problem) -> Problem:
     return problem
 
 
-def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> None:
-    """Check a problem and its parameters on the host, raising `ValueError` that names the
-    first offending observation or row: indices in range and sorted by point (as
-    `Problem.build` leaves them), finite observations, weights and parameters, and (with
-    `residuals_too`) finite residuals at `params`. `solve` runs it on concrete inputs; call it
-    yourself on a problem edited with `eqx.tree_at` before solving it under `jax.jit`."""
-    camera_index = np.asarray(problem.camera_index)
-    point_index = np.asarray(problem.point_index)
-    for name, index, size in (("camera_index", camera_index, problem.num_cameras),
-                              ("point_index", point_index, problem.num_points)):
-        bad = (index < 0) | (index >= size)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"problem.{name}[{k}] is {int(index[k])}, outside 0..{size - 1} "
-                             f"(observation {int(problem.observation_order[k])} of the input).")
-    unsorted = np.flatnonzero(np.diff(point_index) < 0)
-    if unsorted.size:
-        k = int(unsorted[0]) + 1
-        raise ValueError(f"problem.point_index is not sorted at {k} ({int(point_index[k - 1])} then "
-                         f"{int(point_index[k])}); rebuild the problem with Problem.build, which sorts it.")
-    for leaf in jax.tree_util.tree_leaves(problem.observations):
-        leaf = np.asarray(leaf)
-        if np.issubdtype(leaf.dtype, np.inexact):
-            bad = ~np.isfinite(leaf.reshape(leaf.shape[0], -1)).all(axis=1)
-            if bad.any():
-                k = int(np.flatnonzero(bad)[0])
-                raise ValueError(f"observation {int(problem.observation_order[k])} (of the input) is "
-                                 f"not finite: {leaf[k]}.")
-    if problem.weights is not None:
-        weights = np.asarray(problem.weights)
-        bad = ~np.isfinite(weights) | (weights < 0)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"the weight of observation {int(problem.observation_order[k])} (of the "
-                             f"input) must be finite and >= 0, got {weights[k]}.")
-    named = [("cameras", params.cameras), ("points", params.points)]
-    named += [(f"groups[{name!r}]", x) for name, x in sorted(params.groups.items())]
-    for name, x in named:
-        bad = ~np.isfinite(np.asarray(x)).reshape(np.shape(x)[0], -1).all(axis=1)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ValueError(f"params.{name}[{k}] is not finite: {np.asarray(x)[k]}.")
-    if residuals_too:
-        r = np.asarray(_residuals_jit(problem, params)).reshape(problem.num_observations, -1)
-        bad = ~np.isfinite(r).all(axis=1)
-        if bad.any():
-            k = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"the residual of observation {int(problem.observation_order[k])} (of the input; "
-                f"camera {int(camera_index[k])}, point {int(point_index[k])}) is not finite at the "
-                f"initial parameters: {r[k]}."
-            )
-
-
-_residuals_jit = eqx.filter_jit(residuals)
 
 
 def _check_shapes(problem: Problem, params: BAParams):
