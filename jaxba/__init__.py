@@ -33,7 +33,9 @@ from ._geometry import (
 from ._implicit import ImplicitAdjoint as ImplicitAdjoint, UnrolledAdjoint as UnrolledAdjoint
 from ._layer import BundleAdjustment as BundleAdjustment
 from ._jacobian import (
+    BlockJacobian as BlockJacobian,
     Linearization as Linearization,
+    NormalBlocks as NormalBlocks,
     jacobian_bcoo as jacobian_bcoo,
     linearize as linearize,
     normal_matrix_bcoo as normal_matrix_bcoo,
@@ -63,7 +65,12 @@ from ._linear_solvers import (
     DenseSchur as DenseSchur,
     SchurPCG as SchurPCG,
 )
-from ._structure import Structure as Structure, structure_of as structure_of
+from ._structure import (
+    ReducedBlock as ReducedBlock,
+    Structure as Structure,
+    Tangent as Tangent,
+    structure_of as structure_of,
+)
 from ._solve import (
     IterationInfo as IterationInfo,
     LevenbergMarquardt as LevenbergMarquardt,

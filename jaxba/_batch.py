@@ -87,8 +87,7 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     weights = jnp.concatenate([weights, jnp.zeros((extra,), weights.dtype)])
     order = jnp.concatenate([problem.observation_order, jnp.arange(n_obs, num_observations, dtype=jnp.int32)])
     structure = structure_of(problem, params)
-    dims = {"cameras": structure.camera_tangent_dim, "points": structure.point_dim}
-    dims |= dict(zip(structure.groups.names, structure.groups.dims))
+    dims = {block.name: block.dim for block in structure.blocks} | {"points": structure.point_dim}
     sizes = {"cameras": (problem.num_cameras, num_cameras), "points": (problem.num_points, num_points)}
     sizes |= {name: (rows, group_rows[name]) for name, rows in problem.group_rows}
     fixed = {name: _fix_from(problem.fixed.get(name), old, new, dims[name]) for name, (old, new) in sizes.items()}

@@ -1,10 +1,19 @@
-"""The block-sparse Jacobian and the normal equations built from it (tier 2 of the design).
+"""Tier 2 of the design: the block-sparse Jacobian and the normal-equation blocks, as operators.
 
-One ``r×dc`` camera block and one ``r×3`` point block per observation, from
-``vmap(jacrev(residual))`` over gathered camera/point pairs, in tangent coordinates. The normal
-equations ``JᵀJ`` are kept as blocks: ``U`` (camera-camera, one per camera) and ``V``
-(point-point, one per point), accumulated with ``segment_sum``; the camera-point blocks
-``W = J_camᵀ J_pt`` (one per observation) are applied through the Jacobian blocks, not stored.
+Each observation touches one row of every reduced block (the cameras and each parameter group,
+`_structure.ReducedBlock`) and one point. Its Jacobian is one ``r×d_b`` block per reduced block
+and one ``r×3`` point block, from ``vmap(jacrev(residual))`` over the gathered rows, in tangent
+coordinates (`BlockJacobian`). A symmetric matrix of the same structure (`NormalBlocks`) is
+
+    H = [H_rr  H_rp]     H_rr: the diagonal blocks U_b (one d_b×d_b per row of block b) and the
+        [H_pr  V   ]           per-observation cross blocks between reduced blocks,
+                         H_rp: the per-observation blocks W_b (d_b×3), V: one 3×3 per point,
+
+built either as Gauss-Newton's ``JᵀJ`` (`NormalBlocks.gauss_newton`: the off-diagonal blocks stay
+implicit, applied through the Jacobian, which is cheaper for residuals of dimension 2 and saves
+216 MB per copy at 1M observations) or as an exact Hessian (`NormalBlocks.exact`: the
+per-observation blocks stored). The Schur complement (`_schur.py`) sees only the methods of
+`NormalBlocks`, whichever way it was built.
 
 Products of the small blocks go through `_blocks.py` (see there why).
 """
@@ -16,198 +25,274 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import sparse
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float
 
 from . import _blocks as blocks
 from ._loss import robustify
-from ._problem import BAParams, Problem, _check_groups, gathered, is_plain_least_squares
-from ._structure import FixedMasks, Structure, fixed_masks, group_flat_index, structure_of
+from ._problem import BAParams, Problem, _check_groups, is_plain_least_squares
+from ._structure import (
+    FixedMasks,
+    Structure,
+    Tangent,
+    block_indices,
+    block_manifolds,
+    block_values,
+    fixed_masks,
+    structure_of,
+)
+
+
+class Incidence(eqx.Module):
+    """Which rows each observation touches: one ``(n_obs,)`` index per reduced block and the
+    point index (sorted, as `Problem.build` leaves it), with the row counts for sums per row."""
+
+    reduced_index: tuple
+    point_index: Array
+    rows: tuple = eqx.field(static=True)
+    num_points: int = eqx.field(static=True)
+
+    @staticmethod
+    def of(problem: Problem, structure: Structure) -> "Incidence":
+        return Incidence(block_indices(problem, structure), problem.point_index,
+                         tuple(b.rows for b in structure.blocks), structure.num_points)
+
+    @property
+    def num_observations(self) -> int:
+        return self.point_index.shape[0]
+
+    def gather(self, x_reduced: tuple) -> tuple:
+        """Each reduced block's row of every observation: ``(n_obs, d_b)`` arrays."""
+        return tuple(x[index] for x, index in zip(x_reduced, self.reduced_index))
+
+    def sum_reduced(self, values: tuple) -> tuple:
+        """Per-observation values of each reduced block summed into its rows."""
+        return tuple(jax.ops.segment_sum(v, index, num_segments=n)
+                     for v, index, n in zip(values, self.reduced_index, self.rows))
+
+    def sum_points(self, values):
+        return jax.ops.segment_sum(values, self.point_index, num_segments=self.num_points,
+                                   indices_are_sorted=True)
+
+    def sum_block_products(self, b: int, block_of):
+        """``Σ_k block_of(k)`` into block `b`'s rows, a chunk of observations at a time: the
+        per-observation ``9×9`` products of a 1M-observation problem alone would be 650 MB
+        (see `_blocks.chunked_segment_sum`)."""
+        return blocks.chunked_segment_sum(block_of, self.reduced_index[b], self.rows[b])
+
+    def sum_point_products(self, block_of):
+        return blocks.chunked_segment_sum(block_of, self.point_index, self.num_points,
+                                          indices_are_sorted=True)
+
+
+class BlockJacobian(eqx.Module):
+    """The Jacobian of the residuals in tangent coordinates, one block per observation and kind:
+    `reduced[b]` is ``(n_obs, r, d_b)``, `points` is ``(n_obs, r, 3)``. Fixed coordinates have
+    zero columns."""
+
+    reduced: tuple
+    points: Float[Array, "n_obs r 3"]
+    incidence: Incidence
+
+    def mv(self, x: Tangent) -> Float[Array, "n_obs r"]:
+        """``J x`` as one ``r``-vector per observation."""
+        out = blocks.matvec(self.points, x.points[self.incidence.point_index])
+        for J, y in zip(self.reduced, self.incidence.gather(x.reduced)):
+            out = out + blocks.matvec(J, y)
+        return out
+
+    def rmv(self, y: Float[Array, "n_obs r"]) -> Tangent:
+        """``Jᵀ y`` for one ``r``-vector per observation."""
+        per_observation = tuple(blocks.rmatvec(J, y) for J in self.reduced)
+        return Tangent(self.incidence.sum_reduced(per_observation),
+                       self.incidence.sum_points(blocks.rmatvec(self.points, y)))
+
+
+class NormalBlocks(eqx.Module):
+    """A symmetric matrix with the structure of ``JᵀJ`` (see the module docstring).
+
+    `U[b]` are the summed diagonal blocks of reduced block b, ``(rows_b, d_b, d_b)``; `V` those
+    of the points. The off-diagonal blocks come from `jacobian` (Gauss-Newton: ``W_b = J_bᵀ
+    J_pt``, cross blocks ``J_bᵀ J_c``, never stored) or are stored per observation (`W[b]`,
+    ``(n_obs, d_b, 3)``, and `cross[(b, c)]` for ``b < c``, ``(n_obs, d_b, d_c)``)."""
+
+    U: tuple
+    V: Float[Array, "n_pt 3 3"]
+    incidence: Incidence
+    jacobian: Optional[BlockJacobian] = None
+    W: Optional[tuple] = None
+    cross: Optional[dict] = None
+
+    @staticmethod
+    def gauss_newton(jacobian: BlockJacobian) -> "NormalBlocks":
+        """``JᵀJ``: the diagonal blocks summed, the rest applied through `jacobian`."""
+        incidence = jacobian.incidence
+        U = tuple(
+            incidence.sum_block_products(b, lambda k, J=J: blocks.matmul_at(J[k], J[k]))
+            for b, J in enumerate(jacobian.reduced)
+        )
+        J_pt = jacobian.points
+        V = incidence.sum_point_products(lambda k: blocks.matmul_at(J_pt[k], J_pt[k]))
+        return NormalBlocks(U, V, incidence, jacobian=jacobian)
+
+    @staticmethod
+    def exact(H: Float[Array, "n_obs n n"], incidence: Incidence, dims: tuple) -> "NormalBlocks":
+        """From per-observation matrices `H` over ``(reduced blocks in order, point)``, each
+        block `dims[b]` wide: the diagonal blocks summed, the off-diagonal ones stored."""
+        starts = np.concatenate([[0], np.cumsum(dims)]).astype(int)
+        part = [slice(int(s), int(e)) for s, e in zip(starts[:-1], starts[1:])]
+        p = slice(int(starts[-1]), int(starts[-1]) + 3)
+        U = incidence.sum_reduced(tuple(H[:, s, s] for s in part))
+        cross = {(b, c): H[:, part[b], part[c]]
+                 for b in range(len(dims)) for c in range(b + 1, len(dims))}
+        return NormalBlocks(U, incidence.sum_points(H[:, p, p]), incidence,
+                            W=tuple(H[:, s, p] for s in part), cross=cross)
+
+    def _reduced_jacobian_times(self, y: tuple):
+        """``Σ_b J_b y_b`` per observation (Gauss-Newton)."""
+        J = self.jacobian.reduced
+        out = blocks.matvec(J[0], y[0])
+        for J_b, y_b in zip(J[1:], y[1:]):
+            out = out + blocks.matvec(J_b, y_b)
+        return out
+
+    def point_coupling(self, y: tuple) -> Float[Array, "n_obs 3"]:
+        """``Σ_b W_bᵀ y_b`` per observation, for per-observation reduced values `y`."""
+        if self.jacobian is not None:
+            return blocks.rmatvec(self.jacobian.points, self._reduced_jacobian_times(y))
+        return sum(blocks.rmatvec(W_b, y_b) for W_b, y_b in zip(self.W, y))
+
+    def reduced_times(self, x_reduced: tuple, z: Float[Array, "n_obs 3"]) -> tuple:
+        """``H_rr x_r + H_rp z`` summed into the reduced rows, for a point vector given per
+        observation (`z`, ``(n_obs, 3)``): one scatter per block."""
+        incidence = self.incidence
+        y = incidence.gather(x_reduced)
+        if self.jacobian is not None:
+            u = self._reduced_jacobian_times(y) + blocks.matvec(self.jacobian.points, z)
+            return incidence.sum_reduced(tuple(blocks.rmatvec(J_b, u) for J_b in self.jacobian.reduced))
+        per_observation = []
+        for b, W_b in enumerate(self.W):
+            out = blocks.matvec(W_b, z)
+            for c in range(len(y)):
+                if c != b:
+                    out = out + blocks.matvec(self.cross_block(b, c), y[c])
+            per_observation.append(out)
+        summed = incidence.sum_reduced(tuple(per_observation))
+        return tuple(s + blocks.matvec(U_b, x_b) for s, U_b, x_b in zip(summed, self.U, x_reduced))
+
+    def reduced_from_points(self, z: Float[Array, "n_obs 3"]) -> tuple:
+        """``H_rp z`` summed into the reduced rows, for a point vector given per observation."""
+        if self.jacobian is not None:
+            u = blocks.matvec(self.jacobian.points, z)
+            per_observation = tuple(blocks.rmatvec(J_b, u) for J_b in self.jacobian.reduced)
+        else:
+            per_observation = tuple(blocks.matvec(W_b, z) for W_b in self.W)
+        return self.incidence.sum_reduced(per_observation)
+
+    def cross_block(self, b: int, c: int, k=None):
+        """The per-observation block ``H_bc`` (``d_b×d_c``) of observations `k` (all: ``None``)
+        between two different reduced blocks."""
+        if self.jacobian is not None:
+            J = self.jacobian.reduced
+            if k is None:
+                return blocks.matmul_at(J[b], J[c])
+            return blocks.matmul_at(J[b][k], J[c][k])
+        H = self.cross[(b, c)] if b < c else jnp.swapaxes(self.cross[(c, b)], 1, 2)
+        return H if k is None else H[k]
+
+    def coupling_products(self, b: int, c: int, V_inv, a, d):
+        """``W_b,a M W_c,dᵀ`` (``d_b×d_c``) for observations `a`, `d` of the same points, with
+        `M` the per-pair ``3×3`` matrices `V_inv` (``V*⁻¹`` of their point).
+
+        Gauss-Newton: ``J_b,aᵀ (J_pt,a M J_pt,dᵀ) J_c,d``, whose middle factor is ``r×r`` (2×2
+        for reprojections), and nothing per observation is stored."""
+        if self.jacobian is not None:
+            J, J_pt = self.jacobian.reduced, self.jacobian.points
+            middle = blocks.matmul_bt(blocks.matmul(J_pt[a], V_inv), J_pt[d])
+            return blocks.matmul(blocks.matmul_at(J[b][a], middle), J[c][d])
+        return blocks.matmul_bt(blocks.matmul(self.W[b][a], V_inv), self.W[c][d])
+
+    def camera_point_blocks(self, b: int = 0):
+        """The per-observation blocks ``W_b`` (``d_b×3``), formed if not stored (for export)."""
+        if self.jacobian is not None:
+            return blocks.matmul_at(self.jacobian.reduced[b], self.jacobian.points)
+        return self.W[b]
+
+    def mv(self, x: Tangent) -> Tangent:
+        """``H x``."""
+        z = x.points[self.incidence.point_index]
+        reduced = self.reduced_times(x.reduced, z)
+        coupling = self.point_coupling(self.incidence.gather(x.reduced))
+        return Tangent(reduced, blocks.matvec(self.V, x.points) + self.incidence.sum_points(coupling))
+
+    def diagonal(self) -> Tangent:
+        """The diagonal of ``H``, in the shapes of a tangent vector."""
+        diag = lambda A: jnp.diagonal(A, axis1=1, axis2=2)
+        return Tangent(tuple(diag(U_b) for U_b in self.U), diag(self.V))
 
 
 class Linearization(eqx.Module):
-    """Residuals, Jacobian blocks and normal-equation blocks at one parameter value.
+    """Residuals, Jacobian blocks, the Gauss-Newton normal-equation blocks and the gradient
+    ``Jᵀr`` at one parameter value.
 
     With a robust loss or weights, `residuals` and the Jacobian blocks are the corrected ones
-    (see `_loss.robustify`) and `cost` is the robust cost. Fixed coordinates have zero Jacobian
-    columns. The ``*_grp`` fields are ``None`` unless the problem has further parameter groups;
-    their ``K`` columns are an observation's group rows (see `_problem.group_flat_index`), and
-    their blocks join the cameras' in the reduced system.
-
-    The camera-point blocks ``W`` of ``JᵀJ`` are not stored (``W is None``): products with them
-    go through ``J_cam`` and ``J_pt`` (`camera_point_matvec`), which is cheaper for residuals of
-    dimension 2 and saves 216 MB per copy at 1M observations. An exact Hessian stores them.
-    """
+    (see `_loss.robustify`) and `cost` is the robust cost."""
 
     cost: Float[Array, ""]
-    residuals: Optional[Float[Array, "n_obs r"]]
-    J_cam: Optional[Float[Array, "n_obs r dc"]]
-    J_pt: Optional[Float[Array, "n_obs r 3"]]
-    U: Float[Array, "n_cam dc dc"]
-    V: Float[Array, "n_pt 3 3"]
-    W: Optional[Float[Array, "n_obs dc 3"]]  # None: W_k = J_cam_kᵀ J_pt_k, never stored
-    g_cam: Float[Array, "n_cam dc"]
-    g_pt: Float[Array, "n_pt 3"]
-    J_grp: Optional[Float[Array, "n_obs r K"]] = None
-    W_grp: Optional[Float[Array, "n_obs K 3"]] = None
-    U_cg: Optional[Float[Array, "n_obs dc K"]] = None
-    U_gg: Optional[Float[Array, "n_obs K K"]] = None
-    g_grp: Optional[Float[Array, " n_grp"]] = None
-    group_index: Optional[Int[Array, "n_obs K"]] = None
-    num_group_unknowns: int = eqx.field(static=True, default=0)
+    residuals: Float[Array, "n_obs r"]
+    jacobian: BlockJacobian
+    normal: NormalBlocks
+    gradient: Tangent
 
 
-def _transpose_times(A, B):
-    """``Aᵀ B`` per observation: ``(n, r, a), (n, r, b) -> (n, a, b)``."""
-    return blocks.matmul_at(A, B)
+def observation_function(problem: Problem, structure: Structure, value_of_residual):
+    """``f(deltas, delta_point, row_values, point, observation)`` applying `value_of_residual` to
+    the residual at the retracted rows (`deltas`, `row_values`: one per reduced block); the
+    common core of Jacobians and Hessians."""
+    manifolds = block_manifolds(problem, structure)
+    names = tuple(b.name for b in structure.group_blocks)
 
-
-def _transpose_times_vector(A, v):
-    """``Aᵀ v`` per observation: ``(n, r, a), (n, r) -> (n, a)``."""
-    return blocks.rmatvec(A, v)
-
-
-def _times_vector(A, x):
-    """``A x`` per observation: ``(n, r, a), (n, a) -> (n, r)``."""
-    return blocks.matvec(A, x)
-
-
-def sum_per_camera(problem: Problem, values):
-    return jax.ops.segment_sum(values, problem.camera_index, num_segments=problem.num_cameras)
-
-
-def sum_per_point(problem: Problem, values):
-    return jax.ops.segment_sum(
-        values, problem.point_index, num_segments=problem.num_points, indices_are_sorted=True
-    )
-
-
-def camera_point_blocks(lin: Linearization, k):
-    """The camera-point blocks ``W_k`` (``dc×3``) of observations `k`: stored, or
-    ``J_cam_kᵀ J_pt_k``."""
-    if lin.W is not None:
-        return lin.W[k]
-    return blocks.matmul_at(lin.J_cam[k], lin.J_pt[k])
-
-
-def camera_point_matvec(lin: Linearization, x):
-    """``W_k x_k`` per observation: ``(n, 3) -> (n, dc)``."""
-    if lin.W is not None:
-        return blocks.matvec(lin.W, x)
-    return blocks.rmatvec(lin.J_cam, blocks.matvec(lin.J_pt, x))
-
-
-def camera_point_rmatvec(lin: Linearization, y):
-    """``W_kᵀ y_k`` per observation: ``(n, dc) -> (n, 3)``."""
-    if lin.W is not None:
-        return blocks.rmatvec(lin.W, y)
-    return blocks.rmatvec(lin.J_pt, blocks.matvec(lin.J_cam, y))
-
-
-def sum_of_products_per_camera(problem: Problem, A, B):
-    """``Σ_k A_kᵀ B_k`` over each camera's observations, a chunk of observations at a time: the
-    per-observation ``dc×dc`` products of a 1M-observation problem alone would be 650 MB (see
-    `_blocks.chunked_segment_sum`)."""
-    return blocks.chunked_segment_sum(
-        lambda k: blocks.matmul_at(A[k], B[k]), problem.camera_index, problem.num_cameras
-    )
-
-
-def sum_of_products_per_point(problem: Problem, A, B):
-    """``Σ_k A_kᵀ B_k`` over each point's observations, a chunk at a time."""
-    return blocks.chunked_segment_sum(
-        lambda k: blocks.matmul_at(A[k], B[k]), problem.point_index, problem.num_points,
-        indices_are_sorted=True,
-    )
-
-
-def sum_per_group_unknown(lin: Linearization, values):
-    """Scatter ``(n, K)`` per-observation group values into the flat group vector."""
-    return jax.ops.segment_sum(
-        values.reshape(-1), lin.group_index.reshape(-1), num_segments=lin.num_group_unknowns
-    )
-
-
-def observation_function(problem: Problem, params: BAParams, value_of_residual):
-    """``f(δ_cam, δ_pt, δ_groups, cam, pt, obs, group_rows)`` applying `value_of_residual` to the
-    residual at the retracted parameters; the common core of Jacobians and Hessians."""
-    retract_cam = problem.camera_manifold.retract
-    manifolds = problem.group_manifolds
-
-    def f(delta_camera, delta_point, delta_groups, camera, point, observation, rows):
-        moved = {name: manifolds[name].retract(rows[name], delta_groups[name]) for name in rows}
-        r = problem.residual(retract_cam(camera, delta_camera), point + delta_point, observation, **moved)
+    def f(deltas, delta_point, row_values, point, observation):
+        moved = [m.retract(x, d) for m, x, d in zip(manifolds, row_values, deltas)]
+        r = problem.residual(moved[0], point + delta_point, observation, **dict(zip(names, moved[1:])))
         return value_of_residual(r)
 
     return f
 
 
-def _tangent_zeros(structure: Structure, dtype):
-    layout = structure.groups
-    zero_groups = {name: jnp.zeros((dim,), dtype) for name, dim in zip(layout.names, layout.dims)}
-    return jnp.zeros((structure.camera_tangent_dim,), dtype), jnp.zeros((3,), dtype), zero_groups
+def gathered_rows(problem: Problem, structure: Structure, params: BAParams):
+    """Per observation: its row of every reduced block (a tuple) and its point."""
+    row_values = tuple(x[index] for x, index in zip(block_values(params, structure),
+                                                    block_indices(problem, structure)))
+    return row_values, params.points[problem.point_index]
 
 
 def _mask_columns(J, fixed, index):
-    """Zero the Jacobian columns of fixed coordinates: ``fixed`` is ``(rows, d)`` (or the flat
-    group mask, with ``index`` an observation's flat group indices), or ``None``."""
-    if fixed is None or J is None:
+    """Zero the Jacobian columns of fixed coordinates (`fixed`: ``(rows, d)`` or ``None``)."""
+    if fixed is None:
         return J
     return J * (1 - fixed[index])[:, None, :]
 
 
 def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, masks: FixedMasks):
-    """Residuals ``(n, r)`` and tangent-space blocks ``J_cam (n, r, dc)``, ``J_pt (n, r, 3)`` and,
-    with further groups, ``J_grp (n, r, K)`` (else ``None``); fixed columns are zero."""
-    layout = structure.groups
-    f = observation_function(problem, params, lambda r: (r, r))
-    jac = jax.jacrev(f, argnums=(0, 1, 2), has_aux=True)
-    zero_cam, zero_pt, zero_groups = _tangent_zeros(structure, params.points.dtype)
-    cameras, points, rows = gathered(problem, params)
-    (J_cam, J_pt, J_groups), r = jax.vmap(jac, in_axes=(None, None, None, 0, 0, 0, 0))(
-        zero_cam, zero_pt, zero_groups, cameras, points, problem.observations, rows
+    """Residuals ``(n, r)`` and the `BlockJacobian`; fixed columns are zero."""
+    f = observation_function(problem, structure, lambda r: (r, r))
+    jac = jax.jacrev(f, argnums=(0, 1), has_aux=True)
+    dtype = params.points.dtype
+    zeros = tuple(jnp.zeros((b.dim,), dtype) for b in structure.blocks)
+    row_values, points = gathered_rows(problem, structure, params)
+    (J_reduced, J_pt), r = jax.vmap(jac, in_axes=(None, None, 0, 0, 0))(
+        zeros, jnp.zeros((3,), dtype), row_values, points, problem.observations
     )
-    J_cam = _mask_columns(J_cam, masks.cameras, problem.camera_index)
+    incidence = Incidence.of(problem, structure)
+    J_reduced = tuple(_mask_columns(J, fixed, index) for J, fixed, index
+                      in zip(J_reduced, masks.reduced, incidence.reduced_index))
     J_pt = _mask_columns(J_pt, masks.points, problem.point_index)
-    J_grp = None
-    if layout.names:
-        J_grp = jnp.concatenate([J_groups[name] for name in layout.names], axis=-1)
-        J_grp = _mask_columns(J_grp, masks.groups, group_flat_index(problem, layout))
-    return r, J_cam, J_pt, J_grp
-
-
-def assemble(problem: Problem, structure: Structure, *, cost, residuals, J_cam, J_pt, J_grp,
-             U, V, W, g_cam, g_pt, U_cg=None, U_gg=None, W_grp=None, g_grp=None) -> Linearization:
-    """A `Linearization` from the camera and point blocks ``U`` and ``V`` (already summed), the
-    per-observation blocks of the rest of the normal matrix (``JᵀJ`` or an exact Hessian; the
-    names are `Linearization`'s) and the per-observation gradients, which are summed here per
-    camera, point and group unknown (``None``: a zero gradient, for a Hessian whose right-hand
-    sides come from elsewhere)."""
-    layout = structure.groups
-    groups = {}
-    if layout.names:
-        index = group_flat_index(problem, layout)
-        g = (jnp.zeros((layout.size,), U.dtype) if g_grp is None else
-             jax.ops.segment_sum(g_grp.reshape(-1), index.reshape(-1), num_segments=layout.size))
-        groups = dict(J_grp=J_grp, W_grp=W_grp, U_cg=U_cg, U_gg=U_gg, g_grp=g,
-                      group_index=index, num_group_unknowns=layout.size)
-    zeros = lambda n, d: jnp.zeros((n, d), U.dtype)
-    return Linearization(
-        cost=cost,
-        residuals=residuals,
-        J_cam=J_cam,
-        J_pt=J_pt,
-        U=U,
-        V=V,
-        W=W,
-        g_cam=zeros(*U.shape[:2]) if g_cam is None else sum_per_camera(problem, g_cam),
-        g_pt=zeros(*V.shape[:2]) if g_pt is None else sum_per_point(problem, g_pt),
-        **groups,
-    )
+    return r, BlockJacobian(J_reduced, J_pt, incidence)
 
 
 def linearize(problem: Problem, params: BAParams, structure: Optional[Structure] = None,
               masks: Optional[FixedMasks] = None) -> Linearization:
-    """Residuals, Jacobian blocks, and the blocks of ``JᵀJ`` and ``Jᵀr``.
+    """Residuals, the `BlockJacobian`, the blocks of ``JᵀJ`` and the gradient ``Jᵀr``.
 
     `structure` and `masks` are those of ``(problem, params)``; the solver passes the ones it
     built once, a direct call derives them."""
@@ -216,112 +301,89 @@ def linearize(problem: Problem, params: BAParams, structure: Optional[Structure]
         structure = structure_of(problem, params)
     if masks is None:
         masks = fixed_masks(structure, problem.fixed, params.points.dtype)
-    r, J_cam, J_pt, J_grp = jacobian_blocks(problem, structure, params, masks)
+    r, J = jacobian_blocks(problem, structure, params, masks)
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)
     else:
-        r, J_cam, J_pt, J_grp, per_observation = robustify(
-            problem.loss, problem.weights, r, J_cam, J_pt, J_grp
-        )
+        r, J_pt, *J_reduced, per_observation = robustify(problem.loss, problem.weights, r,
+                                                         J.points, *J.reduced)
+        J = BlockJacobian(tuple(J_reduced), J_pt, J.incidence)
         total = jnp.sum(per_observation)
-    grp = {}
-    if J_grp is not None:
-        grp = dict(
-            U_cg=_transpose_times(J_cam, J_grp),
-            U_gg=_transpose_times(J_grp, J_grp),
-            W_grp=_transpose_times(J_grp, J_pt),
-            g_grp=_transpose_times_vector(J_grp, r),
-        )
-    return assemble(
-        problem, structure, cost=total, residuals=r, J_cam=J_cam, J_pt=J_pt, J_grp=J_grp,
-        U=sum_of_products_per_camera(problem, J_cam, J_cam),
-        V=sum_of_products_per_point(problem, J_pt, J_pt),
-        W=None,  # W_k = J_cam_kᵀ J_pt_k, applied through the Jacobian blocks
-        g_cam=_transpose_times_vector(J_cam, r),
-        g_pt=_transpose_times_vector(J_pt, r),
-        **grp,
-    )
-
-
-def jacobian_matvec(problem: Problem, lin: Linearization, delta_cameras, delta_points, delta_groups=None):
-    """``J δ`` as one ``r``-vector per observation."""
-    out = _times_vector(lin.J_cam, delta_cameras[problem.camera_index]) + _times_vector(
-        lin.J_pt, delta_points[problem.point_index]
-    )
-    if lin.J_grp is not None:
-        out = out + _times_vector(lin.J_grp, delta_groups[lin.group_index])
-    return out
-
-
-def jacobian_rmatvec(problem: Problem, lin: Linearization, y):
-    """``Jᵀ y`` for one ``r``-vector per observation: ``(δ_cameras, δ_points[, δ_groups])``."""
-    out = (
-        sum_per_camera(problem, _transpose_times_vector(lin.J_cam, y)),
-        sum_per_point(problem, _transpose_times_vector(lin.J_pt, y)),
-    )
-    if lin.J_grp is not None:
-        out = out + (sum_per_group_unknown(lin, _transpose_times_vector(lin.J_grp, y)),)
-    return out
+    return Linearization(cost=total, residuals=r, jacobian=J, normal=NormalBlocks.gauss_newton(J),
+                         gradient=J.rmv(r))
 
 
 # ---------------------------------------------------------------------------------------
 # Export as jax.experimental.sparse matrices (interchange; not on the hot path)
 # ---------------------------------------------------------------------------------------
-# Columns are ordered cameras first (camera i owns columns i·dc .. i·dc+dc-1), then points.
-# Parameter groups are not exported (their columns would follow the points); fixed coordinates
-# appear as zero columns.
+# Columns are ordered cameras first (camera i owns columns i·dc .. i·dc+dc-1), then points,
+# then the rows of each parameter group in `Structure.blocks` order; fixed coordinates appear as
+# zero columns.
 
 
-def _block_coordinates(block_row, block_col, rows, cols, row_offset=0, col_offset=0):
-    """Row and column indices of every entry of a stack of ``rows×cols`` blocks."""
-    i = np.arange(rows)[:, None]
-    j = np.arange(cols)[None, :]
-    r = row_offset + np.asarray(block_row)[:, None, None] * rows + i
-    c = col_offset + np.asarray(block_col)[:, None, None] * cols + j
+def _block_coordinates(block_row, block_col, height, width, row_offset=0, col_offset=0):
+    """Row and column indices of every entry of a stack of ``height×width`` blocks."""
+    i = np.arange(height)[:, None]
+    j = np.arange(width)[None, :]
+    r = row_offset + np.asarray(block_row)[:, None, None] * height + i
+    c = col_offset + np.asarray(block_col)[:, None, None] * width + j
     return np.stack(np.broadcast_arrays(r, c), axis=-1).reshape(-1, 2)
 
 
+def _column_offsets(incidence: Incidence, dims: tuple):
+    """Column offsets of the cameras, the points and the further reduced blocks, and the
+    number of columns."""
+    cameras = incidence.rows[0] * dims[0]
+    offsets = [0]
+    position = cameras + incidence.num_points * 3
+    for rows, dim in zip(incidence.rows[1:], dims[1:]):
+        offsets.append(position)
+        position += rows * dim
+    return offsets, cameras, position
+
+
 def jacobian_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
-    """The Jacobian ``J`` (rows: observations × r; columns: cameras × dc, then points × 3)."""
-    n_obs, r_dim, dc = lin.J_cam.shape
-    n_cols = problem.num_cameras * dc + problem.num_points * 3
+    """The Jacobian ``J`` (rows: observations × r; columns: cameras, points, groups)."""
+    J = lin.jacobian
+    incidence = J.incidence
+    n_obs, r_dim, _ = J.points.shape
+    dims = tuple(block.shape[-1] for block in J.reduced)
+    offsets, point_offset, n_cols = _column_offsets(incidence, dims)
     obs = np.arange(n_obs)
-    cam_idx = _block_coordinates(obs, np.asarray(problem.camera_index), r_dim, dc)
-    pt_idx = _block_coordinates(
-        obs, np.asarray(problem.point_index), r_dim, 3, col_offset=problem.num_cameras * dc
-    )
-    data = jnp.concatenate([lin.J_cam.reshape(-1), lin.J_pt.reshape(-1)])
-    indices = jnp.asarray(np.concatenate([cam_idx, pt_idx]).astype(np.int32))
+    index = [_block_coordinates(obs, np.asarray(incidence.point_index), r_dim, 3, col_offset=point_offset)]
+    index += [_block_coordinates(obs, np.asarray(idx), r_dim, d, col_offset=off)
+              for idx, d, off in zip(incidence.reduced_index, dims, offsets)]
+    data = jnp.concatenate([J.points.reshape(-1)] + [block.reshape(-1) for block in J.reduced])
+    indices = jnp.asarray(np.concatenate(index).astype(np.int32))
     return sparse.BCOO((data, indices), shape=(n_obs * r_dim, n_cols))
 
 
 def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
-    """``JᵀJ`` from its blocks ``U``, ``V``, ``W`` and ``Wᵀ``; duplicates are summed."""
-    dc = lin.U.shape[-1]
-    off = problem.num_cameras * dc
-    n = off + problem.num_points * 3
-    cams = np.arange(problem.num_cameras)
-    pts = np.arange(problem.num_points)
-    cam_of_obs = np.asarray(problem.camera_index)
-    pt_of_obs = np.asarray(problem.point_index)
-    index = np.concatenate(
-        [
-            _block_coordinates(cams, cams, dc, dc),
-            _block_coordinates(pts, pts, 3, 3, off, off),
-            _block_coordinates(cam_of_obs, pt_of_obs, dc, 3, 0, off),
-            _block_coordinates(pt_of_obs, cam_of_obs, 3, dc, off, 0),
-        ]
-    )
-    W = camera_point_blocks(lin, jnp.arange(problem.num_observations))
-    data = jnp.concatenate(
-        [
-            lin.U.reshape(-1),
-            lin.V.reshape(-1),
-            W.reshape(-1),
-            jnp.swapaxes(W, 1, 2).reshape(-1),
-        ]
-    )
-    matrix = sparse.BCOO((data, jnp.asarray(index.astype(np.int32))), shape=(n, n))
+    """``JᵀJ`` from its blocks (columns as `jacobian_bcoo`'s); duplicates are summed."""
+    normal = lin.normal
+    incidence = normal.incidence
+    dims = tuple(U_b.shape[-1] for U_b in normal.U)
+    offsets, point_offset, n = _column_offsets(incidence, dims)
+    points = np.arange(incidence.num_points)
+    point_of_obs = np.asarray(incidence.point_index)
+    index = [_block_coordinates(points, points, 3, 3, point_offset, point_offset)]
+    data = [normal.V.reshape(-1)]
+    for b, (rows, d, off) in enumerate(zip(incidence.rows, dims, offsets)):
+        own = np.asarray(incidence.reduced_index[b])
+        index.append(_block_coordinates(np.arange(rows), np.arange(rows), d, d, off, off))
+        data.append(normal.U[b].reshape(-1))
+        W = normal.camera_point_blocks(b)
+        index += [_block_coordinates(own, point_of_obs, d, 3, off, point_offset),
+                  _block_coordinates(point_of_obs, own, 3, d, point_offset, off)]
+        data += [W.reshape(-1), jnp.swapaxes(W, 1, 2).reshape(-1)]
+        for c in range(b + 1, len(dims)):
+            other = np.asarray(incidence.reduced_index[c])
+            H = normal.cross_block(b, c)
+            index += [_block_coordinates(own, other, d, dims[c], off, offsets[c]),
+                      _block_coordinates(other, own, dims[c], d, offsets[c], off)]
+            data += [H.reshape(-1), jnp.swapaxes(H, 1, 2).reshape(-1)]
+    index = np.concatenate(index)
+    matrix = sparse.BCOO((jnp.concatenate(data), jnp.asarray(index.astype(np.int32))), shape=(n, n))
     return matrix.sum_duplicates(nse=int(index.shape[0]))
 
 

@@ -1,8 +1,9 @@
 """Solvers of the reduced system ``S x = b`` (the points eliminated), as objects with behaviour.
 
-A solver sees the reduced system only through its interface (`_schur.ReducedSystem`): ``b``,
-``S_times(x)``, the Schur-Jacobi diagonal blocks of the cameras, the diagonal of the group
-unknowns, and ``matrix()`` (the explicit ``S``). A new solver (a sparse factorisation, a
+A solver sees the reduced system only through its interface (`_schur.ReducedSystem`): ``b``
+and ``x`` are tuples with one ``(rows, d)`` array per reduced block (cameras, then parameter
+groups), ``S_times(x)``, ``diagonal_blocks()`` (one ``d×d`` block per row of every reduced block)
+and ``matrix()`` (the explicit ``S``, in `ReducedBlock.offset` order). A new solver (a sparse factorisation, a
 multi-device PCG) is one more final subclass of `AbstractReducedSolver`; nothing else changes.
 """
 
@@ -29,7 +30,7 @@ class AbstractReducedSolver(eqx.Module):
 
     @abc.abstractmethod
     def solve(self, system) -> tuple:
-        """``(x, linear_iterations)`` with ``x = (x_cameras, x_groups or None)``."""
+        """``(x, linear_iterations)``, `x` shaped like ``system.b``."""
 
 
 def _tree_dot(a, b):
@@ -43,7 +44,8 @@ def _axpy(alpha, x, y):
 class SchurPCG(AbstractReducedSolver):
     """Preconditioned conjugate gradients on the reduced camera system, never forming ``S``.
 
-    The preconditioner is Schur-Jacobi: the inverses of the diagonal ``dc×dc`` blocks of ``S``.
+    The preconditioner is block Jacobi: the inverses of the diagonal ``d×d`` blocks of ``S``, one
+    per camera and per parameter-group row (`ReducedSystem.diagonal_blocks`).
     The iteration stops, as Ceres' does inside Levenberg-Marquardt, when the quadratic model
     ``Q(x) = ½xᵀSx - bᵀx`` stalls: ``i·(Q_i - Q_{i-1})/Q_i < eta`` (Nash and Sofer's forcing
     test), or after `max_iterations`. ``eta = 0.1`` is Ceres' default; Ceres' BAL example uses
@@ -58,13 +60,11 @@ class SchurPCG(AbstractReducedSolver):
         require_python_numbers(self, {"max_iterations": int, "min_iterations": int}, ("eta",))
 
     def solve(self, system) -> tuple:
-        P_inv_cam = jnp.linalg.inv(system.camera_diagonal_blocks())
-        P_inv_grp = None if system.D_grp_damped is None else 1.0 / system.group_diagonal()
+        P_inv = tuple(jnp.linalg.inv(D) for D in system.diagonal_blocks())
         b = system.b
 
         def precondition(r):
-            r_cam, r_grp = r
-            return blocks.matvec(P_inv_cam, r_cam), (None if r_grp is None else P_inv_grp * r_grp)
+            return tuple(blocks.matvec(P, r_b) for P, r_b in zip(P_inv, r))
 
         dot = _tree_dot
         x0 = jax.tree_util.tree_map(jnp.zeros_like, b)
@@ -110,13 +110,14 @@ class DenseSchur(AbstractReducedSolver):
 
     def solve(self, system) -> tuple:
         S = system.matrix()
-        b_cam, b_grp = system.b
-        b = b_cam.reshape(-1) if b_grp is None else jnp.concatenate([b_cam.reshape(-1), b_grp])
+        b = jnp.concatenate([b_block.reshape(-1) for b_block in system.b])
         operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
         solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
         # A failed factorisation (S not positive definite) leaves non-finite values, which the
         # trust-region loop treats as a failed step.
         x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
-        n_c = b_cam.size
-        x_grp = None if b_grp is None else x[n_c:]
-        return (x[:n_c].reshape(b_cam.shape), x_grp), jnp.asarray(1, jnp.int32)
+        parts, start = [], 0
+        for b_block in system.b:
+            parts.append(x[start:start + b_block.size].reshape(b_block.shape))
+            start += b_block.size
+        return tuple(parts), jnp.asarray(1, jnp.int32)

@@ -17,7 +17,16 @@ from jaxtyping import Array, Float, Int
 
 from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
-from ._structure import FixedMasks, Structure, make_structure, problem_structure, split_groups
+from ._structure import (
+    FixedMasks,
+    Structure,
+    Tangent,
+    block_manifolds,
+    block_values,
+    make_structure,
+    no_fixed,
+    problem_structure,
+)
 
 # The dense Schur solver sums one d×d block per pair of observations of the same point (a chunk
 # of pairs at a time); its pair lists hold 12 bytes per pair on the device and ~40 while
@@ -685,20 +694,19 @@ def _retract_rows(manifold, rows, delta, fixed_rows):
     return jnp.where(whole[:, None], rows, new)
 
 
-def retract(problem: Problem, structure: Structure, params: BAParams, delta_cameras, delta_points,
-            delta_groups=None, masks: Optional[FixedMasks] = None) -> BAParams:
-    masks = masks if masks is not None else FixedMasks(None, None, None)
-    cameras = _retract_rows(problem.camera_manifold, params.cameras, delta_cameras, masks.cameras)
-    points = params.points + delta_points
+def retract(problem: Problem, structure: Structure, params: BAParams, delta: Tangent,
+            masks: Optional[FixedMasks] = None) -> BAParams:
+    """`params` moved by the tangent step `delta`, each reduced block on its manifold; fixed
+    rows are kept exactly."""
+    masks = no_fixed(structure) if masks is None else masks
+    moved = tuple(
+        _retract_rows(manifold, rows, step, fixed)
+        for manifold, rows, step, fixed in zip(block_manifolds(problem, structure),
+                                               block_values(params, structure), delta.reduced,
+                                               masks.reduced)
+    )
+    points = params.points + delta.points
     if masks.points is not None:
         points = jnp.where(masks.points > 0, params.points, points)
-    groups = {}
-    if problem.group_names:
-        layout = structure.groups
-        deltas = split_groups(layout, delta_groups)
-        fixed = split_groups(layout, masks.groups) if masks.groups is not None else {}
-        for name in layout.names:
-            groups[name] = _retract_rows(
-                problem.group_manifolds[name], params.groups[name], deltas[name], fixed.get(name)
-            )
-    return BAParams(cameras=cameras, points=points, groups=groups)
+    groups = {b.name: rows for b, rows in zip(structure.group_blocks, moved[1:])}
+    return BAParams(cameras=moved[0], points=points, groups=groups)

@@ -16,14 +16,14 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._blas import limit_blas_threads
-from ._jacobian import Linearization, jacobian_matvec, linearize, sum_per_group_unknown
+from ._jacobian import Linearization, linearize
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
 from ._problem import BAParams, Problem, _check_groups, check, cost, retract
-from ._schur import damped_step
+from ._schur import schur_solve
 from ._static import require_python_numbers
-from ._structure import FixedMasks, Structure, fixed_masks, structure_of
+from ._structure import FixedMasks, Structure, Tangent, fixed_masks, structure_of
 
 
 class RESULTS(eqx.Enumeration):
@@ -179,15 +179,14 @@ class LevenbergMarquardt(eqx.Module):
         monitor = self.callback if isinstance(self.callback, Monitor) else None
         if monitor is not None:
             jax.debug.callback(lambda _: monitor.iteration_started(), state.cost, ordered=True)
-        D_cam, D_pt, D_grp = state.diagonal
-        step = damped_step(ctx.problem, lin, D_cam, D_pt, 1.0 / state.radius, ctx.linear_solver,
-                           D_grp, ctx.masks)
-        dc, dp, dg = step.delta_cameras, step.delta_points, step.delta_groups
-        step_norm = _norm((dc, dp, dg))
+        step = schur_solve(ctx.structure, ctx.problem.camera_pairs, lin.normal, lin.gradient,
+                           state.diagonal, 1.0 / state.radius, ctx.linear_solver, ctx.masks)
+        delta = step.delta
+        step_norm = _norm(delta)
         if monitor is not None:
             jax.debug.callback(lambda _: monitor.linear_solve_finished(), step_norm, ordered=True)
         # Predicted decrease of ½‖r + Jδ‖² from ½‖r‖².
-        Jd = jacobian_matvec(ctx.problem, lin, dc, dp, dg)
+        Jd = lin.jacobian.mv(delta)
         model_decrease = -jnp.sum(lin.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
         step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
 
@@ -196,7 +195,7 @@ class LevenbergMarquardt(eqx.Module):
             step_norm <= self.parameter_tolerance * (x_norm + self.parameter_tolerance)
         )
 
-        trial = retract(ctx.problem, ctx.structure, state.params, dc, dp, dg, ctx.masks)
+        trial = retract(ctx.problem, ctx.structure, state.params, delta, ctx.masks)
         trial_cost = cost(ctx.problem, trial)
         cost_change = state.cost - trial_cost
         relative_decrease = cost_change / jnp.where(step_valid, model_decrease, 1.0)
@@ -345,7 +344,7 @@ class _State(eqx.Module):
     params: BAParams
     lin: Linearization
     cost: Float[Array, ""]
-    diagonal: tuple  # Marquardt's clamped diag(JᵀJ): cameras, points, groups (or None)
+    diagonal: Tangent  # Marquardt's clamped diag(JᵀJ)
     gradient_max_norm: Float[Array, ""]
     radius: Float[Array, ""]
     decrease_factor: Float[Array, ""]
@@ -368,20 +367,12 @@ class _Context(eqx.Module):
 
 
 def _gradient_max_norm(lin: Linearization):
-    norm = jnp.maximum(jnp.max(jnp.abs(lin.g_cam)), jnp.max(jnp.abs(lin.g_pt)))
-    if lin.g_grp is not None:
-        norm = jnp.maximum(norm, jnp.max(jnp.abs(lin.g_grp)))
-    return norm
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in jax.tree_util.tree_leaves(lin.gradient)]))
 
 
-def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt):
-    D_cam = jnp.diagonal(lin.U, axis1=1, axis2=2)
-    D_pt = jnp.diagonal(lin.V, axis1=1, axis2=2)
+def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt) -> Tangent:
     clamp = lambda d: jnp.clip(d, solver.min_diagonal, solver.max_diagonal)
-    D_grp = None
-    if lin.U_gg is not None:
-        D_grp = clamp(sum_per_group_unknown(lin, jnp.diagonal(lin.U_gg, axis1=1, axis2=2)))
-    return clamp(D_cam), clamp(D_pt), D_grp
+    return jax.tree_util.tree_map(clamp, lin.normal.diagonal())
 
 
 def _norm(params_like) -> Float[Array, ""]:

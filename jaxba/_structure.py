@@ -1,8 +1,8 @@
 """The static structure of a problem: every size the engine needs, derived in one place.
 
 A `Structure` is tier 1's record of a problem's shape: the number of cameras, points and
-observations, the stored and tangent dimension of a camera, the layout of the further parameter
-groups in the reduced system, the reduced-system size, whether camera-pair lists exist, and the
+observations, the reduced-side blocks (the cameras and each further parameter group, with their
+rows, stored and tangent dimensions and place in the reduced system), the reduced-system size, whether camera-pair lists exist, and the
 linear solver chosen for it. It is built once per call of a public entry point (`solve`,
 `linearize`, ...) by `structure_of(problem, params)` and handed down; nothing below re-derives a
 size from ``(problem, params)``. All of it is static (plain Python), so it costs nothing under
@@ -18,7 +18,7 @@ from typing import Optional
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Int
+from jaxtyping import Array
 
 from ._linear_solvers import AbstractReducedSolver, DenseSchur, SchurPCG
 
@@ -29,35 +29,56 @@ from ._linear_solvers import AbstractReducedSolver, DenseSchur, SchurPCG
 DENSE_SCHUR_MAX_SIZE = 5000
 
 
-class GroupLayout(eqx.Module):
-    """Where the tangent coordinates of the further groups sit in one flat vector: group
-    ``name`` owns ``offset + row·dim + (0..dim-1)``, in the order of `Problem.group_names`."""
+class ReducedBlock(eqx.Module):
+    """One kind of unknown kept in the reduced system: the cameras, or one parameter group.
 
-    names: tuple = eqx.field(static=True)
-    rows: tuple = eqx.field(static=True)
-    dims: tuple = eqx.field(static=True)  # tangent dimensions
-    stored_dims: tuple = eqx.field(static=True)
-    offsets: tuple = eqx.field(static=True)
-    size: int = eqx.field(static=True)
+    Each observation touches one row of each block (`block_indices` says which), so cameras and
+    groups are handled alike everywhere below: Jacobian blocks, normal-equation blocks,
+    block-Jacobi preconditioning, damping and fixed masks. A new kind (a rig, a time offset) is
+    one more `ReducedBlock`. `offset` is where the block starts in the flat reduced vector
+    (`Structure.reduced_size` long), the order of `DenseSchur`'s matrix."""
+
+    name: str = eqx.field(static=True)
+    rows: int = eqx.field(static=True)
+    dim: int = eqx.field(static=True)  # tangent dimension of a row
+    stored_dim: int = eqx.field(static=True)
+    offset: int = eqx.field(static=True)
+
+    @property
+    def size(self) -> int:
+        return self.rows * self.dim
 
 
 class Structure(eqx.Module):
-    """The static sizes of a problem (see the module docstring)."""
+    """The static sizes of a problem (see the module docstring).
+
+    `blocks` are the reduced-side unknowns, the cameras first and then the parameter groups in
+    the order of `Problem.group_names`; the points are the one eliminated block."""
 
     num_cameras: int = eqx.field(static=True)
     num_points: int = eqx.field(static=True)
     num_observations: int = eqx.field(static=True)
-    camera_dim: int = eqx.field(static=True)
-    camera_tangent_dim: int = eqx.field(static=True)
-    groups: GroupLayout
+    blocks: tuple = eqx.field(static=True)
     has_camera_pairs: bool = eqx.field(static=True)
 
     point_dim = 3
 
     @property
+    def camera_dim(self) -> int:
+        return self.blocks[0].stored_dim
+
+    @property
+    def camera_tangent_dim(self) -> int:
+        return self.blocks[0].dim
+
+    @property
+    def group_blocks(self) -> tuple:
+        return self.blocks[1:]
+
+    @property
     def reduced_size(self) -> int:
         """Unknowns of the reduced system: camera and group tangent coordinates."""
-        return self.num_cameras * self.camera_tangent_dim + self.groups.size
+        return sum(block.size for block in self.blocks)
 
     @property
     def dense_schur_fits(self) -> bool:
@@ -102,24 +123,18 @@ def make_structure(*, num_cameras: int, num_points: int, num_observations: int, 
                    camera_dim: int, group_dims: dict) -> Structure:
     """A `Structure` from sizes, manifolds and stored dimensions (`group_rows`: ``((name,
     rows), ...)``; `group_dims`: ``{name: stored dimension}``)."""
-    names, rows, dims, stored, offsets, size = [], [], [], [], [], 0
-    for name, n in group_rows:
-        stored_dim = int(group_dims[name])
-        dim = group_manifolds[name].tangent_dim(stored_dim)
-        names.append(name)
-        rows.append(n)
-        dims.append(dim)
-        stored.append(stored_dim)
-        offsets.append(size)
-        size += n * dim
-    layout = GroupLayout(tuple(names), tuple(rows), tuple(dims), tuple(stored), tuple(offsets), size)
+    kinds = [("cameras", int(num_cameras), camera_manifold, int(camera_dim))]
+    kinds += [(name, int(n), group_manifolds[name], int(group_dims[name])) for name, n in group_rows]
+    blocks, offset = [], 0
+    for name, rows, manifold, stored_dim in kinds:
+        block = ReducedBlock(name, rows, manifold.tangent_dim(stored_dim), stored_dim, offset)
+        blocks.append(block)
+        offset += block.size
     return Structure(
         num_cameras=int(num_cameras),
         num_points=int(num_points),
         num_observations=int(num_observations),
-        camera_dim=int(camera_dim),
-        camera_tangent_dim=camera_manifold.tangent_dim(int(camera_dim)),
-        groups=layout,
+        blocks=tuple(blocks),
         has_camera_pairs=bool(has_camera_pairs),
     )
 
@@ -156,45 +171,59 @@ def structure_of(problem, params) -> Structure:
     return problem_structure(problem, camera_dim, group_dims)
 
 
-def group_flat_index(problem, layout: GroupLayout) -> Int[Array, "n_obs K"]:
-    """For each observation, the flat tangent indices of all its group rows, concatenated."""
-    parts = [
-        offset + problem.group_index[name][:, None] * dim + jnp.arange(dim)[None, :]
-        for name, dim, offset in zip(layout.names, layout.dims, layout.offsets)
-    ]
-    return jnp.concatenate(parts, axis=1).astype(jnp.int32)
+def block_indices(problem, structure: Structure) -> tuple:
+    """For each reduced block, the row each observation touches: ``(n_obs,)`` arrays."""
+    return (problem.camera_index,) + tuple(problem.group_index[b.name] for b in structure.group_blocks)
 
 
-def split_groups(layout: GroupLayout, flat) -> dict:
-    """A flat group tangent vector as ``{name: (rows, dim)}``."""
-    return {
-        name: flat[offset : offset + n * dim].reshape(n, dim)
-        for name, n, dim, offset in zip(layout.names, layout.rows, layout.dims, layout.offsets)
-    }
+def block_manifolds(problem, structure: Structure) -> tuple:
+    """For each reduced block, the manifold its rows live on."""
+    return (problem.camera_manifold,) + tuple(problem.group_manifolds[b.name] for b in structure.group_blocks)
+
+
+def block_values(params, structure: Structure) -> tuple:
+    """The stored rows of each reduced block of `params` (a `BAParams`)."""
+    return (params.cameras,) + tuple(params.groups[b.name] for b in structure.group_blocks)
 
 
 class FixedMasks(eqx.Module):
-    """``1.0`` where a tangent coordinate is fixed; ``None`` where a whole kind is free."""
+    """``1.0`` where a tangent coordinate is fixed: one ``(rows, dim)`` mask per reduced block
+    (`reduced`) and one for the points; ``None`` where a whole kind is free."""
 
-    cameras: Optional[Array]
+    reduced: tuple
     points: Optional[Array]
-    groups: Optional[Array]  # flat, in `GroupLayout` order
+
+    @property
+    def cameras(self) -> Optional[Array]:
+        return self.reduced[0]
+
+
+def no_fixed(structure: Structure) -> FixedMasks:
+    return FixedMasks((None,) * len(structure.blocks), None)
 
 
 def fixed_masks(structure: Structure, fixed: dict, dtype) -> FixedMasks:
     """The fixed specifications of a problem (``problem.fixed``, `Fix` objects) resolved into
     tangent masks of the structure's shapes."""
-    layout = structure.groups
 
     def resolve(name, rows, dim):
         return fixed[name].resolve(rows, dim, dtype) if name in fixed else None
 
-    cameras = resolve("cameras", structure.num_cameras, structure.camera_tangent_dim)
-    points = resolve("points", structure.num_points, Structure.point_dim)
-    groups = None
-    if any(name in fixed for name in layout.names):
-        groups = jnp.concatenate([
-            (resolve(name, n, dim) if name in fixed else jnp.zeros((n, dim), dtype)).reshape(-1)
-            for name, n, dim in zip(layout.names, layout.rows, layout.dims)
-        ])
-    return FixedMasks(cameras, points, groups)
+    reduced = tuple(resolve(b.name, b.rows, b.dim) for b in structure.blocks)
+    return FixedMasks(reduced, resolve("points", structure.num_points, Structure.point_dim))
+
+
+class Tangent(eqx.Module):
+    """A vector of the parameters' tangent space (a step, a gradient, a diagonal): one
+    ``(rows, dim)`` array per reduced block, in `Structure.blocks` order, and ``(num_points, 3)``
+    for the points. A pytree, so ``jax.tree_util`` maps over it."""
+
+    reduced: tuple
+    points: Array
+
+    @staticmethod
+    def zeros(structure: Structure, dtype) -> "Tangent":
+        return Tangent(
+            tuple(jnp.zeros((b.rows, b.dim), dtype) for b in structure.blocks),
+            jnp.zeros((structure.num_points, Structure.point_dim), dtype),
+        )

@@ -9,20 +9,20 @@ from ._problem import BAParams, ParameterGroup, Problem
 from .bal import BALData, _add_noise
 
 
-def pinhole_scene(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fraction=0.8,
-                      pixel_noise=0.0, outlier_fraction=0.0):
+def pinhole_scene(seed=0, num_cameras=6, num_points=30, num_intrinsics=2, radial=False, obs_fraction=0.8,
+                  pixel_noise=0.0, outlier_fraction=0.0):
     """Pinhole cameras (+z forward) around points near the origin, intrinsics shared by
-    physical camera (camera i uses row ``i % n_intrinsics``).
+    physical camera (camera i uses row ``i % num_intrinsics``).
 
     Returns a dict with ``camera_index``, ``point_index``, ``observations``, ``cameras``
     (aa, t), ``points``, ``intrinsics``, ``camera_intrinsics`` (the per-camera row) and
     ``outlier`` (per-observation flags).
     """
     rng = np.random.default_rng(seed)
-    points = rng.uniform(-1.0, 1.0, (n_pt, 3))
-    cameras = np.zeros((n_cam, 6))
-    for i in range(n_cam):
-        angle = 2 * np.pi * i / n_cam * 0.25 - 0.4
+    points = rng.uniform(-1.0, 1.0, (num_points, 3))
+    cameras = np.zeros((num_cameras, 6))
+    for i in range(num_cameras):
+        angle = 2 * np.pi * i / num_cameras * 0.25 - 0.4
         center = np.array([6.0 * np.sin(angle), rng.normal(0, 0.3), -6.0 * np.cos(angle)])
         # Look at the origin: the camera z axis points from the centre to the origin.
         z = -center / np.linalg.norm(center)
@@ -34,14 +34,14 @@ def pinhole_scene(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fr
         cameras[i, :3] = aa
         cameras[i, 3:6] = -R @ center
     dim = 6 if radial else 4
-    intrinsics = np.zeros((n_intrinsics, dim))
-    for j in range(n_intrinsics):
+    intrinsics = np.zeros((num_intrinsics, dim))
+    for j in range(num_intrinsics):
         f = 500.0 + 40.0 * j
         intrinsics[j, :4] = [f, f * 1.02, 320.0 + 5 * j, 240.0 - 3 * j]
         if radial:
             intrinsics[j, 4:] = [-0.05 + 0.01 * j, 0.01]
-    camera_intrinsics = np.arange(n_cam) % n_intrinsics
-    cam_idx, pt_idx = random_views(rng, n_cam, n_pt, obs_fraction)
+    camera_intrinsics = np.arange(num_cameras) % num_intrinsics
+    cam_idx, pt_idx = random_views(rng, num_cameras, num_points, obs_fraction)
     residual = PinholeIntrinsicsReprojection(radial=radial)
     zeros = jnp.zeros((len(cam_idx), 2))
     obs = np.asarray(jax.vmap(lambda c, p, o, k: residual(c, p, o, intrinsics=k))(
@@ -55,14 +55,14 @@ def pinhole_scene(seed=0, n_cam=6, n_pt=30, n_intrinsics=2, radial=False, obs_fr
                 outlier=outlier)
 
 
-def random_views(rng, n_cameras, n_points, fraction):
+def random_views(rng, num_cameras, num_points, fraction):
     """Each camera sees each point with probability `fraction`, and every point is seen by at
     least two cameras. Returns ``(camera_index, point_index)`` sorted by point."""
     cam_idx, pt_idx = [], []
-    for p in range(n_points):
-        seen = rng.random(n_cameras) < fraction
+    for p in range(num_points):
+        seen = rng.random(num_cameras) < fraction
         if seen.sum() < 2:
-            seen[rng.choice(n_cameras, 2, replace=False)] = True
+            seen[rng.choice(num_cameras, 2, replace=False)] = True
         for i in np.flatnonzero(seen):
             cam_idx.append(i)
             pt_idx.append(p)
@@ -90,20 +90,20 @@ def pinhole_problem(scene, fixed=None, camera_pairs=True, loss=None, weights=Non
     return problem, truth
 
 
-def perturb(params, seed=1, sigma_pose=(0.01,) * 3 + (0.05,) * 3, sigma_point=0.05,
-            sigma_intrinsics=(10.0, 10.0, 3.0, 3.0, 0.01, 0.001)):
+def perturb(params, seed=1, pose_sigma=(0.01,) * 3 + (0.05,) * 3, point_sigma=0.05,
+            intrinsics_sigma=(10.0, 10.0, 3.0, 3.0, 0.01, 0.001)):
     """Seeded Gaussian noise on poses (angle-axis, translation), points and intrinsics."""
     names = list(params.groups)
     *groups, cameras, points = _add_noise(
         np.random.default_rng(seed),
-        *((params.groups[name], sigma_intrinsics[: params.groups[name].shape[1]]) for name in names),
-        (params.cameras, sigma_pose),
-        (params.points, sigma_point),
+        *((params.groups[name], intrinsics_sigma[: params.groups[name].shape[1]]) for name in names),
+        (params.cameras, pose_sigma),
+        (params.points, point_sigma),
     )
     return BAParams(cameras, points, dict(zip(names, groups)))
 
 
-def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, pixel_noise=0.5,
+def bal_scene(seed=0, num_cameras=50, num_points=10_000, min_views=4, max_views=10, pixel_noise=0.5,
               point_sigma=0.03, rotation_sigma=1e-2, translation_sigma=0.1, chunk=1_000_000):
     """A BAL-like problem (Snavely cameras) with known truth, generated in vectorised numpy.
 
@@ -117,8 +117,8 @@ def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, 
     from ._camera import snavely_project
 
     rng = np.random.default_rng(seed)
-    angle = 2 * np.pi * np.arange(n_cameras) / n_cameras
-    centers = np.stack([10 * np.cos(angle), rng.normal(0, 0.5, n_cameras), 10 * np.sin(angle)], axis=1)
+    angle = 2 * np.pi * np.arange(num_cameras) / num_cameras
+    centers = np.stack([10 * np.cos(angle), rng.normal(0, 0.5, num_cameras), 10 * np.sin(angle)], axis=1)
     # Snavely cameras look down -z: the camera z axis points from the scene centre to the camera.
     z = centers / np.linalg.norm(centers, axis=1, keepdims=True)
     x = np.cross(np.array([0.0, 1.0, 0.0]), z)
@@ -128,14 +128,14 @@ def bal_scene(seed=0, n_cameras=50, n_points=10_000, min_views=4, max_views=10, 
     angle_axis = np.stack([_matrix_to_angle_axis(r) for r in R])
     t = -np.einsum("nij,nj->ni", R, centers)
     cameras = np.concatenate(
-        [angle_axis, t, rng.uniform(500, 1000, (n_cameras, 1)),
-         rng.normal(0, 1e-2, (n_cameras, 1)), rng.normal(0, 1e-3, (n_cameras, 1))], axis=1)
-    points = rng.uniform(-3, 3, (n_points, 3))
-    views = rng.integers(min_views, max_views + 1, n_points)
-    anchor = rng.integers(0, n_cameras, n_points)
-    point_index = np.repeat(np.arange(n_points), views)
+        [angle_axis, t, rng.uniform(500, 1000, (num_cameras, 1)),
+         rng.normal(0, 1e-2, (num_cameras, 1)), rng.normal(0, 1e-3, (num_cameras, 1))], axis=1)
+    points = rng.uniform(-3, 3, (num_points, 3))
+    views = rng.integers(min_views, max_views + 1, num_points)
+    anchor = rng.integers(0, num_cameras, num_points)
+    point_index = np.repeat(np.arange(num_points), views)
     offset = np.arange(point_index.size) - np.repeat(np.cumsum(views) - views, views)
-    camera_index = (np.repeat(anchor - views // 2, views) + offset) % n_cameras
+    camera_index = (np.repeat(anchor - views // 2, views) + offset) % num_cameras
     project = jax.jit(jax.vmap(snavely_project))
     observations = np.concatenate([
         np.asarray(project(jnp.asarray(cameras[camera_index[s:s + chunk]]), jnp.asarray(points[point_index[s:s + chunk]])))

@@ -13,25 +13,46 @@ linearize = eqx.filter_jit(jaxba.linearize)
 cost_gradient = eqx.filter_jit(jax.grad(jaxba.cost, argnums=1))
 
 
-def synthetic_bal(seed=0, n_cam=5, n_pt=40, obs_fraction=1.0, pixel_noise=0.0):
+def flat_tangent(tangent):
+    """A `Tangent` as one vector, in the column order of `jaxba.jacobian_bcoo`: cameras,
+    points, then the parameter groups."""
+    parts = [tangent.reduced[0], tangent.points, *tangent.reduced[1:]]
+    return np.concatenate([np.asarray(part).ravel() for part in parts])
+
+
+def tangent_from_flat(structure, x):
+    """The inverse of `flat_tangent` for the shapes of `structure`."""
+    from jaxba._structure import Tangent
+
+    x = jnp.asarray(x)
+    cameras, *groups = structure.blocks
+    num_points = structure.num_points * 3
+    reduced, start = [x[:cameras.size].reshape(cameras.rows, cameras.dim)], cameras.size + num_points
+    for block in groups:
+        reduced.append(x[start:start + block.size].reshape(block.rows, block.dim))
+        start += block.size
+    return Tangent(tuple(reduced), x[cameras.size:cameras.size + num_points].reshape(-1, 3))
+
+
+def synthetic_bal(seed=0, num_cameras=5, num_points=40, obs_fraction=1.0, pixel_noise=0.0):
     """Cameras on an arc looking down -z at points near the origin (Snavely model).
 
     Returns ``(camera_index, point_index, observations, cameras, points)`` as numpy arrays with
     observations sorted by point; every point is seen by at least two cameras.
     """
     rng = np.random.default_rng(seed)
-    points = rng.uniform(-1.0, 1.0, (n_pt, 3))
-    cameras = np.zeros((n_cam, 9))
-    for i in range(n_cam):
+    points = rng.uniform(-1.0, 1.0, (num_points, 3))
+    cameras = np.zeros((num_cameras, 9))
+    for i in range(num_cameras):
         angle_axis = rng.normal(0.0, 0.05, 3)
-        center = np.array([0.5 * (i - n_cam / 2), rng.normal(0, 0.2), 6.0])
+        center = np.array([0.5 * (i - num_cameras / 2), rng.normal(0, 0.2), 6.0])
         R = np.asarray(jaxba.angle_axis_to_matrix(jnp.asarray(angle_axis)))
         cameras[i, :3] = angle_axis
         cameras[i, 3:6] = -R @ center
         cameras[i, 6] = 400.0 + 20.0 * rng.standard_normal()
         cameras[i, 7] = 1e-2 * rng.standard_normal()
         cameras[i, 8] = 1e-3 * rng.standard_normal()
-    cam_idx, pt_idx = jaxba.synthetic.random_views(rng, n_cam, n_pt, obs_fraction)
+    cam_idx, pt_idx = jaxba.synthetic.random_views(rng, num_cameras, num_points, obs_fraction)
     obs = np.asarray(
         jax.vmap(jaxba.snavely_project)(jnp.asarray(cameras[cam_idx]), jnp.asarray(points[pt_idx]))
     )

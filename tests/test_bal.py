@@ -101,7 +101,7 @@ def test_corrupt_compressed_file(tmp_path):
 
 
 def test_write_read_roundtrip_and_no_overwrite(tmp_path):
-    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=4, n_cam=3, n_pt=5)
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=4, num_cameras=3, num_points=5)
     source = write_bal_text(tmp_path / "in.txt", cam_idx, pt_idx, obs, cameras, points)
     problem, params = bal.load(source)
     out = bal.save(tmp_path / "out.txt", problem, params)
@@ -117,7 +117,7 @@ def test_write_read_roundtrip_and_no_overwrite(tmp_path):
 
 
 def test_normalize_keeps_the_cost_and_scales_the_points(tmp_path):
-    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=5, n_cam=3, n_pt=20, pixel_noise=0.5)
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=5, num_cameras=3, num_points=20, pixel_noise=0.5)
     data = bal.BALData(cam_idx, pt_idx, obs, cameras, points)
     normalized = bal.normalize(data)
     np.testing.assert_allclose(np.median(normalized.points, axis=0), 0, atol=1e-9)
@@ -128,7 +128,7 @@ def test_normalize_keeps_the_cost_and_scales_the_points(tmp_path):
 
 
 def test_perturb_is_seeded_and_moves_what_it_is_asked_to():
-    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=6, n_cam=3, n_pt=10)
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=6, num_cameras=3, num_points=10)
     data = bal.BALData(cam_idx, pt_idx, obs, cameras, points)
     a = bal.perturb(data, seed=3, rotation_sigma=0.01, translation_sigma=0.1, point_sigma=0.2)
     b = bal.perturb(data, seed=3, rotation_sigma=0.01, translation_sigma=0.1, point_sigma=0.2)

@@ -12,8 +12,8 @@ from helpers import perturbed, synthetic_bal
 SOLVER = jaxba.LevenbergMarquardt(max_iterations=15, linear_solver=jaxba.DenseSchur())
 
 
-def small_problem(seed, n_cam, n_pt, fixed_cameras=(0,)):
-    ci, pi, obs, cams, pts = synthetic_bal(seed, n_cam=n_cam, n_pt=n_pt, obs_fraction=0.7, pixel_noise=0.3)
+def small_problem(seed, num_cameras, num_points, fixed_cameras=(0,)):
+    ci, pi, obs, cams, pts = synthetic_bal(seed, num_cameras=num_cameras, num_points=num_points, obs_fraction=0.7, pixel_noise=0.3)
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=True,
                                   fixed={"cameras": list(fixed_cameras)})
     truth = jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts))
@@ -42,7 +42,7 @@ def test_padded_solve_equals_unpadded():
 
 def test_vmap_over_problems_of_different_sizes_equals_a_loop():
     # Different sizes, and different numbers of fixed cameras: padding turns them into masks.
-    items = [small_problem(seed, n_cam, n_pt, fixed) for seed, n_cam, n_pt, fixed in
+    items = [small_problem(seed, num_cameras, num_points, fixed) for seed, num_cameras, num_points, fixed in
              [(1, 3, 20, (0,)), (2, 4, 26, (0, 1)), (3, 4, 18, (0,))]]
     problems, inits = jaxba.stack([p for p, _ in items], [x for _, x in items])
     batched = solve_batch(problems, inits)

@@ -16,7 +16,7 @@ def _scipy_openblas(counts):
 
 
 def test_solve_runs_with_one_blas_thread_and_restores_the_counts():
-    problem, truth = synthetic_problem(seed=3, n_cam=3, n_pt=12)
+    problem, truth = synthetic_problem(seed=3, num_cameras=3, num_points=12)
     seen = []
     solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.DenseSchur(), max_iterations=2,
                                       callback=lambda info: seen.append(blas_thread_counts()))

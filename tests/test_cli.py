@@ -14,7 +14,7 @@ from helpers import synthetic_bal, write_bal_text
 
 @pytest.fixture(scope="module")
 def small_file(tmp_path_factory):
-    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=9, n_cam=4, n_pt=25, pixel_noise=0.3)
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=9, num_cameras=4, num_points=25, pixel_noise=0.3)
     rng = np.random.default_rng(0)
     points = points + 0.05 * rng.standard_normal(points.shape)
     return write_bal_text(tmp_path_factory.mktemp("cli") / "small.txt", cam_idx, pt_idx, obs, cameras, points)

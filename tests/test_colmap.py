@@ -106,18 +106,18 @@ BASE_PARAMS = {
 }
 
 
-def synthetic(model="PINHOLE", n_images=4, n_points=12, n_cameras=1, seed=0, noise=0.5):
+def synthetic(model="PINHOLE", n_images=4, num_points=12, num_cameras=1, seed=0, noise=0.5):
     """A consistent model with id gaps, untriangulated keypoints and one point seen twice
     in one image (through two keypoints), as COLMAP's track merging leaves them."""
     rng = np.random.default_rng(seed)
-    camera_ids = [5 + 3 * c for c in range(n_cameras)]
+    camera_ids = [5 + 3 * c for c in range(num_cameras)]
     cameras = {}
     for c, cid in enumerate(camera_ids):
         params = np.array(BASE_PARAMS[model]) * (1 + 0.01 * c)
         cameras[cid] = colmap.Camera(cid, model, 640, 480, params)
     image_ids = [2 * i + 3 for i in range(n_images)]
-    point_ids = [10 * j + 7 for j in range(n_points)]
-    xyz = rng.uniform(-1, 1, (n_points, 3))
+    point_ids = [10 * j + 7 for j in range(num_points)]
+    xyz = rng.uniform(-1, 1, (num_points, 3))
     poses = []
     for i in range(n_images):
         q = np.concatenate([[1.0], 0.1 * rng.standard_normal(3)])
@@ -126,7 +126,7 @@ def synthetic(model="PINHOLE", n_images=4, n_points=12, n_cameras=1, seed=0, noi
     tracks = {pid: [] for pid in point_ids}
     images = {}
     for i, iid in enumerate(image_ids):
-        cam = cameras[camera_ids[i % n_cameras]]
+        cam = cameras[camera_ids[i % num_cameras]]
         q, t = poses[i]
         xys, ids = [], []
         for j, pid in enumerate(point_ids):
@@ -309,7 +309,7 @@ def test_from_params_round_trip(solved, tmp_path):
 
 @pytest.mark.parametrize("model", list(colmap.CAMERA_MODELS))
 def test_every_model_projects_round_trips_and_differentiates(model, tmp_path):
-    rec = synthetic(model, n_cameras=2)
+    rec = synthetic(model, num_cameras=2)
     for writer in (colmap.write_text, colmap.write_binary):
         writer(tmp_path, rec)
     assert colmap.read_text(tmp_path) == rec
@@ -343,7 +343,7 @@ def test_colmap_reprojection_is_a_module_with_se3_cameras():
 
 
 def test_fixed_intrinsics_stay_put():
-    rec = synthetic("SIMPLE_RADIAL", n_images=4, n_points=12, noise=1.0)
+    rec = synthetic("SIMPLE_RADIAL", n_images=4, num_points=12, noise=1.0)
     problem, params, index = colmap.to_problem(rec, refine_intrinsics=False)
     assert "intrinsics" in problem.fixed and problem.camera_pairs is not None
     rng = np.random.default_rng(1)
@@ -359,7 +359,7 @@ def test_fixed_intrinsics_stay_put():
 
 
 def test_mixed_camera_models_are_refused():
-    rec = synthetic("PINHOLE", n_cameras=2)
+    rec = synthetic("PINHOLE", num_cameras=2)
     rec.cameras[8] = colmap.Camera(8, "SIMPLE_PINHOLE", 640, 480, [500.0, 320.0, 240.0])
     with pytest.raises(ValueError, match=r"one camera model .* found 2: PINHOLE \(cameras \[5\]\); "
                                          r"SIMPLE_PINHOLE \(cameras \[8\]\)"):
@@ -474,7 +474,7 @@ def test_atomic_writer_never_follows_a_symlink_at_the_target(tmp_path, overwrite
     target.symlink_to(victim)
     dangling = tmp_path / "dangling.txt"
     dangling.symlink_to(tmp_path / "nowhere.txt")
-    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=4, n_cam=3, n_pt=5)
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=4, num_cameras=3, num_points=5)
     writers = [
         lambda path: write_atomically(path, b"new", overwrite=overwrite),
         lambda path: bal.write(path, bal.BALData(cam_idx, pt_idx, obs, cameras, points), overwrite=overwrite),
@@ -584,7 +584,7 @@ def test_inconsistent_models_are_not_written(tmp_path):
 def small():
     # cameras.txt: camera 5 on line 4. images.txt: image 3 on line 5, its keypoints on line 6.
     # points3D.txt: point 7 on line 4, its track starts (image 3, keypoint 0).
-    return synthetic(n_images=3, n_points=5)
+    return synthetic(n_images=3, num_points=5)
 
 
 def _edit(path, line_no, edit):
@@ -677,7 +677,7 @@ def test_images_text_ending_after_an_image_line(small, tmp_path):
 
 
 def test_image_without_keypoints_reads_back(tmp_path):
-    rec = synthetic(n_images=3, n_points=5)
+    rec = synthetic(n_images=3, num_points=5)
     rec.images[99] = colmap.Image(99, [1, 0, 0, 0], [0, 0, 1], 5, "empty.jpg", np.zeros((0, 2)), [])
     colmap.write_text(tmp_path, rec)
     again = colmap.read(tmp_path)

@@ -7,15 +7,15 @@ import numpy as np
 import pytest
 
 import jaxba
-from jaxba._structure import fixed_masks, structure_of
-from jaxba._schur import damped_step
+from jaxba._structure import Tangent, fixed_masks, structure_of
+from jaxba._schur import schur_solve
 from jaxba._solve import _marquardt_diagonal
-from helpers import linearize, perturb_pinhole, pinhole_problem, synthetic_pinhole
+from helpers import flat_tangent, linearize, perturb_pinhole, pinhole_problem, synthetic_pinhole
 
 
 @pytest.fixture(scope="module")
 def scene():
-    return synthetic_pinhole(seed=3, n_cam=5, n_pt=24, n_intrinsics=2, radial=True)
+    return synthetic_pinhole(seed=3, num_cameras=5, num_points=24, num_intrinsics=2, radial=True)
 
 
 def flat_params(params):
@@ -32,15 +32,18 @@ def unflat_params(params, x):
 
 def dense_from_blocks(problem, lin, params):
     """The Jacobian assembled from jaxba's blocks, columns ordered cameras, points, groups."""
-    n_obs, m, dc = lin.J_cam.shape
+    J_cam, J_grp = lin.jacobian.reduced
+    J_pt = lin.jacobian.points
+    n_obs, m, dc = J_cam.shape
+    dg = J_grp.shape[-1]
     nc, npt = params.cameras.size, params.points.size
-    J = np.zeros((n_obs * m, nc + npt + lin.num_group_unknowns))
-    ci, pi, gi = map(np.asarray, (problem.camera_index, problem.point_index, lin.group_index))
+    J = np.zeros((n_obs * m, nc + npt + params.groups["intrinsics"].size))
+    ci, pi, gi = map(np.asarray, (problem.camera_index, problem.point_index, problem.group_index["intrinsics"]))
     for k in range(n_obs):
         rows = slice(k * m, (k + 1) * m)
-        J[rows, ci[k] * dc:(ci[k] + 1) * dc] += np.asarray(lin.J_cam[k])
-        J[rows, nc + pi[k] * 3:nc + pi[k] * 3 + 3] += np.asarray(lin.J_pt[k])
-        J[rows, nc + npt + gi[k]] += np.asarray(lin.J_grp[k])
+        J[rows, ci[k] * dc:(ci[k] + 1) * dc] += np.asarray(J_cam[k])
+        J[rows, nc + pi[k] * 3:nc + pi[k] * 3 + 3] += np.asarray(J_pt[k])
+        J[rows, nc + npt + gi[k] * dg:nc + npt + (gi[k] + 1) * dg] += np.asarray(J_grp[k])
     return J
 
 
@@ -52,8 +55,13 @@ def test_group_jacobian_matches_dense_jacfwd(scene):
     expected = np.asarray(jax.jit(jax.jacfwd(f))(flat_params(params)))
     np.testing.assert_allclose(dense_from_blocks(problem, lin, params), expected, rtol=1e-9, atol=1e-9)
     r = np.asarray(lin.residuals).ravel()
-    g = np.concatenate([np.asarray(lin.g_cam).ravel(), np.asarray(lin.g_pt).ravel(), np.asarray(lin.g_grp)])
-    np.testing.assert_allclose(g, expected.T @ r, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(flat_tangent(lin.gradient), expected.T @ r, rtol=1e-9, atol=1e-6)
+    # The sparse exports hold the group columns too, after the points.
+    np.testing.assert_allclose(np.asarray(jaxba.jacobian_bcoo(problem, lin).todense()), expected,
+                               rtol=1e-9, atol=1e-9)
+    H = expected.T @ expected
+    np.testing.assert_allclose(np.asarray(jaxba.normal_matrix_bcoo(problem, lin).todense()), H,
+                               rtol=1e-9, atol=1e-9 * np.abs(H).max())
 
 
 FIXED_CASES = {
@@ -71,28 +79,27 @@ def test_step_with_groups_and_fixed_equals_dense_solve(scene, case, which):
     problem, exact = pinhole_problem(scene, fixed=FIXED_CASES[case])
     params = perturb_pinhole(exact)
     lin = linearize(problem, params)
-    layout = structure_of(problem, params).groups
-    masks = fixed_masks(structure_of(problem, params), problem.fixed, params.points.dtype)
-    D_cam, D_pt, D_grp = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
+    structure = structure_of(problem, params)
+    masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+    diagonal = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
     J = dense_from_blocks(problem, lin, params)
     r = np.asarray(lin.residuals).ravel()
-    fixed = np.concatenate([
-        np.zeros(params.cameras.size) if masks.cameras is None else np.asarray(masks.cameras).ravel(),
-        np.zeros(params.points.size) if masks.points is None else np.asarray(masks.points).ravel(),
-        np.zeros(layout.size) if masks.groups is None else np.asarray(masks.groups),
-    ]) > 0
+    as_tangent = lambda mask, like: jnp.zeros_like(like) if mask is None else mask
+    fixed = flat_tangent(Tangent(
+        tuple(as_tangent(m, d) for m, d in zip(masks.reduced, diagonal.reduced)),
+        as_tangent(masks.points, diagonal.points))) > 0
     if case != "free":
         assert fixed.any() and np.all(J[:, fixed] == 0)  # fixed columns are removed
     free = ~fixed
     H, g = J.T @ J, J.T @ r
-    D = np.concatenate([np.asarray(D_cam).ravel(), np.asarray(D_pt).ravel(), np.asarray(D_grp)])
+    D = flat_tangent(diagonal)
     lam = 1e-2
     expected = np.zeros_like(g)
     expected[free] = np.linalg.solve((H + lam * np.diag(D))[np.ix_(free, free)], -g[free])
     solver = jaxba.DenseSchur() if which == "dense" else jaxba.SchurPCG(eta=1e-14, max_iterations=500)
-    step = jax.jit(lambda lin: damped_step(problem, lin, D_cam, D_pt, lam, solver, D_grp, masks))(lin)
-    got = np.concatenate([np.asarray(step.delta_cameras).ravel(), np.asarray(step.delta_points).ravel(),
-                          np.asarray(step.delta_groups)])
+    step = jax.jit(lambda lin: schur_solve(structure, problem.camera_pairs, lin.normal, lin.gradient,
+                                           diagonal, lam, solver, masks))(lin)
+    got = flat_tangent(step.delta)
     assert np.all(got[fixed] == 0)
     # PCG stops ~1e-6 short of Cholesky in the nearly-free gauge directions (see test_schur).
     tolerance = 1e-9 if which == "dense" else 1e-5
@@ -114,7 +121,7 @@ def test_solve_with_shared_intrinsics_reaches_zero_cost(scene, which):
 
 def test_motion_only_and_structure_only_leave_fixed_groups_untouched(scene):
     problem, exact = pinhole_problem(scene, fixed={"points": True})
-    init = perturb_pinhole(exact, sigma_point=0.0)
+    init = perturb_pinhole(exact, point_sigma=0.0)
     sol = jaxba.solve(problem, init, jaxba.LevenbergMarquardt(max_iterations=30))
     np.testing.assert_array_equal(sol.params.points, init.points)
     assert float(sol.final_cost) < 1e-10 * float(sol.initial_cost)

@@ -24,7 +24,7 @@ TIGHT = tight()
 @pytest.fixture(scope="module")
 def robust_setup():
     """A noisy Snavely scene with a Huber loss and weights; cameras 0 and 1 fixed (the gauge)."""
-    ci, pi, obs, cams, pts = synthetic_bal(0, n_cam=4, n_pt=16, pixel_noise=0.5)
+    ci, pi, obs, cams, pts = synthetic_bal(0, num_cameras=4, num_points=16, pixel_noise=0.5)
     rng = np.random.default_rng(1)
     weights = rng.uniform(0.5, 1.5, len(ci))
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=True,
@@ -96,10 +96,10 @@ def test_jvp_equals_vjp_and_unrolled_solve(robust_setup):
 def test_gradient_through_fixed_shared_intrinsics():
     """Intrinsics held fixed are inputs: the derivative of the solved points with respect to
     the fixed focal lengths, against central differences."""
-    scene = synthetic_pinhole(seed=5, n_cam=4, n_pt=14, n_intrinsics=2, pixel_noise=0.3)
+    scene = synthetic_pinhole(seed=5, num_cameras=4, num_points=14, num_intrinsics=2, pixel_noise=0.3)
     # Cameras 0 and 1 fix the gauge (rotation, translation and scale of the scene).
     problem, exact = pinhole_problem(scene, fixed={"intrinsics": True, "cameras": [0, 1]})
-    init = perturb_pinhole(exact, sigma_intrinsics=(0.0,) * 4)
+    init = perturb_pinhole(exact, intrinsics_sigma=(0.0,) * 4)
     solver = tight(80)
 
     def outer(intrinsics):
@@ -129,7 +129,7 @@ def test_optimal_cost_gradient_is_the_envelope(robust_setup):
 
 
 def test_unrolled_adjoint_refuses_pcg():
-    ci, pi, obs, cams, pts = synthetic_bal(0, n_cam=3, n_pt=8)
+    ci, pi, obs, cams, pts = synthetic_bal(0, num_cameras=3, num_points=8)
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=False)
     with pytest.raises(ValueError, match="UnrolledAdjoint needs linear_solver=DenseSchur"):
         jaxba.solve(problem, jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts)), adjoint=jaxba.UnrolledAdjoint())

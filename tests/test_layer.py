@@ -13,12 +13,12 @@ from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
 
 @pytest.fixture(scope="module")
 def scene_with_outliers():
-    scene = synthetic_pinhole(seed=11, n_cam=5, n_pt=30, n_intrinsics=1, pixel_noise=0.5,
+    scene = synthetic_pinhole(seed=11, num_cameras=5, num_points=30, num_intrinsics=1, pixel_noise=0.5,
                               outlier_fraction=0.15)
     n = len(scene["camera_index"])
     problem, truth = pinhole_problem(scene, fixed={"cameras": [0, 1], "intrinsics": True},
                                      weights=np.ones(n))
-    init = perturb_pinhole(truth, seed=2, sigma_intrinsics=(0.0,) * 4)
+    init = perturb_pinhole(truth, seed=2, intrinsics_sigma=(0.0,) * 4)
     init = jaxba.BAParams(init.cameras.at[:2].set(truth.cameras[:2]), init.points, init.groups)
     # A per-observation cue of being an outlier (a descriptor distance, say): informative, noisy.
     rng = np.random.default_rng(0)

@@ -24,14 +24,14 @@ def test_loss_derivatives_match_autodiff(loss):
 
 @pytest.mark.parametrize("loss", LOSSES[1:4], ids=lambda l: type(l).__name__)
 def test_corrected_gradient_is_the_gradient_of_the_robust_cost(loss):
-    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=3, n_cam=3, n_pt=8, pixel_noise=3.0)
+    cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=3, num_cameras=3, num_points=8, pixel_noise=3.0)
     weights = np.random.default_rng(0).uniform(0.2, 2.0, obs.shape[0])
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, loss=loss, weights=weights)
     params = perturbed(jaxba.BAParams(jnp.asarray(cameras), jnp.asarray(points)))
     lin = linearize(problem, params)
     grad = cost_gradient(problem, params)
-    np.testing.assert_allclose(lin.g_cam, grad.cameras, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(lin.g_pt, grad.points, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lin.gradient.reduced[0], grad.cameras, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lin.gradient.points, grad.points, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(lin.cost, jaxba.cost(problem, params), rtol=1e-12)
 
 

@@ -13,19 +13,18 @@ import pytest
 
 import jaxba
 from jaxba._implicit import exact_hessian_blocks, normal_matvec
-from jaxba._jacobian import jacobian_matvec, jacobian_rmatvec
 from jaxba._loss import AbstractLoss
 from jaxba._schur import ReducedSystem
-from jaxba._structure import FixedMasks, structure_of
-from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
+from jaxba._structure import FixedMasks, Tangent, structure_of
+from helpers import flat_tangent, perturb_pinhole, pinhole_problem, synthetic_pinhole
 
-FREE = FixedMasks(None, None, None)
+FREE = FixedMasks((None, None), None)
 
 
 @pytest.fixture(scope="module")
 def scene():
     """A pinhole scene with shared intrinsics (a parameter group), away from its optimum."""
-    problem, exact = pinhole_problem(synthetic_pinhole(seed=4, n_cam=4, n_pt=14, n_intrinsics=2, radial=True))
+    problem, exact = pinhole_problem(synthetic_pinhole(seed=4, num_cameras=4, num_points=14, num_intrinsics=2, radial=True))
     params = perturb_pinhole(exact, seed=2)
     structure = structure_of(problem, params)
     return problem, params, structure
@@ -42,9 +41,9 @@ def _unflat(params, x):
 
 
 def _split(params, x):
-    """A flat vector as (cameras, points, groups) tangent blocks (Euclidean: tangent = stored)."""
+    """A flat vector (cameras, points, groups) as a `Tangent` (Euclidean: tangent = stored)."""
     v = _unflat(params, x)
-    return v.cameras, v.points, v.groups["intrinsics"].ravel()
+    return Tangent((v.cameras, v.groups["intrinsics"]), v.points)
 
 
 def _dense_jacobian(problem, params):
@@ -61,11 +60,11 @@ def test_jacobian_products_equal_the_dense_jacobian(scene):
     lin = _linearize(problem, params)
     rng = np.random.default_rng(0)
     x, y = rng.standard_normal(J.shape[1]), rng.standard_normal(J.shape[0])
-    Jx = eqx.filter_jit(jacobian_matvec)(problem, lin, *_split(params, jnp.asarray(x)))
+    Jx = eqx.filter_jit(lambda J, x: J.mv(x))(lin.jacobian, _split(params, jnp.asarray(x)))
     np.testing.assert_allclose(np.asarray(Jx).ravel(), J @ x, rtol=1e-9, atol=1e-9 * np.abs(J @ x).max())
-    JTy = eqx.filter_jit(jacobian_rmatvec)(problem, lin, jnp.asarray(y).reshape(lin.residuals.shape))
+    JTy = eqx.filter_jit(lambda J, y: J.rmv(y))(lin.jacobian, jnp.asarray(y).reshape(lin.residuals.shape))
     expected = J.T @ y
-    got = np.concatenate([np.asarray(part).ravel() for part in JTy])
+    got = flat_tangent(JTy)
     np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
 
 
@@ -74,9 +73,9 @@ def test_normal_matvec_equals_dense_gauss_newton_product(scene):
     J = _dense_jacobian(problem, params)
     lin = _linearize(problem, params)
     x = np.random.default_rng(1).standard_normal(J.shape[1])
-    Hx = eqx.filter_jit(normal_matvec)(problem, lin, _split(params, jnp.asarray(x)), FREE)
+    Hx = eqx.filter_jit(normal_matvec)(lin.normal, _split(params, jnp.asarray(x)), FREE)
     expected = J.T @ (J @ x)
-    got = np.concatenate([np.asarray(part).ravel() for part in Hx])
+    got = flat_tangent(Hx)
     np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-9 * np.abs(expected).max())
 
 
@@ -92,17 +91,18 @@ def test_reduced_operator_equals_the_dense_schur_complement(scene):
     points = np.r_[nc:nc + npt]
     S = Hd[np.ix_(reduced, reduced)] - Hd[np.ix_(reduced, points)] @ np.linalg.solve(
         Hd[np.ix_(points, points)], Hd[np.ix_(points, reduced)])
-    D_cam, D_pt, D_grp = _split(params, jnp.asarray(D))
-    gradient = (lin.g_cam, lin.g_pt, lin.g_grp)
+    diagonal = _split(params, jnp.asarray(D))
 
     @eqx.filter_jit
     def products(lin, x_cam, x_grp):
-        system = ReducedSystem.build(problem, lin, gradient, D_cam, D_pt, lam, D_grp, FREE)
+        system = ReducedSystem.build(structure, problem.camera_pairs, lin.normal, lin.gradient,
+                                     diagonal, lam, FREE)
         return system.S_times((x_cam, x_grp)), system.matrix()
 
     x = np.random.default_rng(2).standard_normal(reduced.size)
-    Sx, S_explicit = products(lin, jnp.asarray(x[:nc]).reshape(params.cameras.shape), jnp.asarray(x[nc:]))
-    got = np.concatenate([np.asarray(Sx[0]).ravel(), np.asarray(Sx[1])])
+    x_grp = jnp.asarray(x[nc:]).reshape(params.groups["intrinsics"].shape)
+    Sx, S_explicit = products(lin, jnp.asarray(x[:nc]).reshape(params.cameras.shape), x_grp)
+    got = np.concatenate([np.asarray(Sx[0]).ravel(), np.asarray(Sx[1]).ravel()])
     np.testing.assert_allclose(got, S @ x, rtol=1e-8, atol=1e-9 * np.abs(S @ x).max())
     np.testing.assert_allclose(np.asarray(S_explicit), S, rtol=1e-8, atol=1e-9 * np.abs(S).max())
 
@@ -114,10 +114,10 @@ def test_exact_hessian_blocks_equal_the_hessian_of_the_cost(scene):
 
     @eqx.filter_jit
     def dense_from_blocks(problem, params):
-        lin = exact_hessian_blocks(problem, structure, params, FREE)
+        normal = exact_hessian_blocks(problem, structure, params, FREE)
         columns = jnp.eye(expected.shape[0], dtype=params.points.dtype)
-        return jax.vmap(lambda e: jnp.concatenate(
-            [part.ravel() for part in normal_matvec(problem, lin, _split(params, e), FREE)]))(columns)
+        as_flat = lambda t: jnp.concatenate([t.reduced[0].ravel(), t.points.ravel(), t.reduced[1].ravel()])
+        return jax.vmap(lambda e: as_flat(normal_matvec(normal, _split(params, e), FREE)))(columns)
 
     got = np.asarray(dense_from_blocks(robust, params))
     np.testing.assert_allclose(got, expected, rtol=1e-8, atol=1e-9 * np.abs(expected).max())
@@ -151,10 +151,10 @@ def test_corrected_normal_matrix_has_the_triggs_curvature_term(scene):
         H += weights[k] * (d1[k] * Jk.T @ Jk + 2 * d2 * np.outer(rJ, rJ))
     lin = _linearize(robust, params)
     x = np.random.default_rng(4).standard_normal(J.shape[1])
-    Hx = eqx.filter_jit(normal_matvec)(robust, lin, _split(params, jnp.asarray(x)), FREE)
-    got = np.concatenate([np.asarray(part).ravel() for part in Hx])
+    Hx = eqx.filter_jit(normal_matvec)(lin.normal, _split(params, jnp.asarray(x)), FREE)
+    got = flat_tangent(Hx)
     np.testing.assert_allclose(got, H @ x, rtol=1e-8, atol=1e-9 * np.abs(H @ x).max())
     # Its gradient is that of the robust cost ½·Σ w·ρ(‖r‖²): J̃ᵀr̃ = Σ w·ρ'·Jᵀr.
-    g = np.concatenate([np.asarray(lin.g_cam).ravel(), np.asarray(lin.g_pt).ravel(), np.asarray(lin.g_grp)])
+    g = flat_tangent(lin.gradient)
     expected_g = sum(weights[k] * d1[k] * J[k * m:(k + 1) * m].T @ r[k] for k in range(r.shape[0]))
     np.testing.assert_allclose(g, expected_g, rtol=1e-9, atol=1e-9 * np.abs(expected_g).max())

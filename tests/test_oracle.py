@@ -21,7 +21,7 @@ from helpers import flat, perturbed, synthetic_problem, unflat
                                     optx.GaussNewton(rtol=1e-12, atol=1e-12)],
                          ids=["levenberg_marquardt", "gauss_newton"])
 def test_solve_reaches_the_optimum_that_optimistix_finds(oracle):
-    problem, truth = synthetic_problem(seed=5, n_cam=4, n_pt=30, pixel_noise=0.5)
+    problem, truth = synthetic_problem(seed=5, num_cameras=4, num_points=30, pixel_noise=0.5)
     start = perturbed(truth, seed=6)
     # Camera 0 and camera 1's t_x hold the 7-DoF gauge; f, k1, k2 are held fixed everywhere.
     mask = np.zeros((4, 9), bool)

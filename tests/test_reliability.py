@@ -19,7 +19,7 @@ from helpers import synthetic_bal, write_bal_text
 
 @pytest.mark.filterwarnings("ignore:A JAX array is being set as static")  # equinox's own warning
 def test_a_traced_static_setting_is_refused_and_the_process_keeps_working():
-    problem_args = synthetic_bal(seed=1, n_cam=3, n_pt=8)
+    problem_args = synthetic_bal(seed=1, num_cameras=3, num_points=8)
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), *problem_args[:3])
     params = jaxba.BAParams(jnp.asarray(problem_args[3]), jnp.asarray(problem_args[4]))
     with pytest.raises(TypeError, match="function_tolerance must be a Python float"):
@@ -34,7 +34,7 @@ def test_a_traced_static_setting_is_refused_and_the_process_keeps_working():
 
 
 def test_wrong_widths_and_a_non_callable_residual_are_refused_at_build():
-    camera_index, point_index, observations, cameras, points = synthetic_bal(seed=2, n_cam=3, n_pt=8)
+    camera_index, point_index, observations, cameras, points = synthetic_bal(seed=2, num_cameras=3, num_points=8)
     with pytest.raises(ValueError, match=r"expects observations of shape \(n, 2\), got \(\d+,\)"):
         jaxba.Problem.build(jaxba.SnavelyReprojection(), camera_index, point_index, observations[:, 0])
     with pytest.raises(ValueError, match="camera dimension 8 .* built for 9"):
@@ -56,7 +56,7 @@ def test_wrong_widths_and_a_non_callable_residual_are_refused_at_build():
 
 def test_a_bal_file_is_read_from_a_pipe(tmp_path):
     text = (tmp_path / "small.txt")
-    write_bal_text(text, *synthetic_bal(seed=3, n_cam=3, n_pt=6))
+    write_bal_text(text, *synthetic_bal(seed=3, num_cameras=3, num_points=6))
     fifo = tmp_path / "fifo"
     os.mkfifo(fifo)
     writer = subprocess.Popen(["sh", "-c", f"bzip2 -c {text} > {fifo}"])
@@ -69,7 +69,7 @@ def test_a_bal_file_is_read_from_a_pipe(tmp_path):
 
 def test_cli_errors_are_one_line_and_its_json_is_strict(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    camera_index, point_index, observations, cameras, points = synthetic_bal(seed=4, n_cam=3, n_pt=6)
+    camera_index, point_index, observations, cameras, points = synthetic_bal(seed=4, num_cameras=3, num_points=6)
     # Point 0 exactly at the centre of the camera of its first observation: every input is
     # finite, but that residual divides by zero.
     k = int(np.flatnonzero(point_index == 0)[0])
@@ -96,7 +96,7 @@ def test_output_is_all_or_nothing_and_checked_before_the_solve(tmp_path, monkeyp
     from jaxba import _files
     from jaxba._cli import main
 
-    small = write_bal_text(tmp_path / "small.txt", *synthetic_bal(seed=5, n_cam=3, n_pt=8))
+    small = write_bal_text(tmp_path / "small.txt", *synthetic_bal(seed=5, num_cameras=3, num_points=8))
     # An unwritable destination is refused before the solve starts (as root, a plain file in
     # the way is what makes a destination impossible).
     (tmp_path / "blocker").write_text("x")

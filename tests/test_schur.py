@@ -4,37 +4,42 @@ import numpy as np
 import pytest
 
 import jaxba
-from jaxba._schur import damped_step, reduced_camera_matrix, _inverse_3x3, _add_to_diagonal
+from jaxba._schur import ReducedSystem, _inverse_3x3, reduced_camera_matrix, schur_solve
+from jaxba._structure import no_fixed
 from jaxba import _blocks as blocks
-from helpers import linearize, perturbed, synthetic_problem
+from helpers import flat_tangent, linearize, perturbed, synthetic_problem
 
 
 @pytest.fixture(scope="module")
 def setup():
-    problem, exact = synthetic_problem(seed=1, n_cam=5, n_pt=30, obs_fraction=0.6)
+    problem, exact = synthetic_problem(seed=1, num_cameras=5, num_points=30, obs_fraction=0.6)
     params = perturbed(exact)  # away from the solution, so that the gradient is not zero
     lin = linearize(problem, params)
-    D_cam = jnp.clip(jnp.diagonal(lin.U, axis1=1, axis2=2), 1e-6, 1e32)
-    D_pt = jnp.clip(jnp.diagonal(lin.V, axis1=1, axis2=2), 1e-6, 1e32)
+    diagonal = jax.tree_util.tree_map(lambda d: jnp.clip(d, 1e-6, 1e32), lin.normal.diagonal())
     H = np.asarray(jaxba.normal_matrix_bcoo(problem, lin).todense())
-    g = np.concatenate([np.asarray(lin.g_cam).ravel(), np.asarray(lin.g_pt).ravel()])
-    D = np.concatenate([np.asarray(D_cam).ravel(), np.asarray(D_pt).ravel()])
-    return problem, lin, D_cam, D_pt, H, g, D
+    g = flat_tangent(lin.gradient)
+    D = flat_tangent(diagonal)
+    return problem, lin, diagonal, H, g, D
 
 
-step_dense = jax.jit(lambda problem, lin, a, b, lam: damped_step(problem, lin, a, b, lam, jaxba.DenseSchur()))
-step_pcg = jax.jit(lambda problem, lin, a, b, lam: damped_step(
-    problem, lin, a, b, lam, jaxba.SchurPCG(eta=1e-14, max_iterations=200)))
+def damped_step(problem, lin, diagonal, lam, solver):
+    return schur_solve(problem.structure, problem.camera_pairs, lin.normal, lin.gradient, diagonal,
+                       lam, solver)
+
+
+step_dense = jax.jit(lambda problem, lin, diagonal, lam: damped_step(problem, lin, diagonal, lam, jaxba.DenseSchur()))
+step_pcg = jax.jit(lambda problem, lin, diagonal, lam: damped_step(
+    problem, lin, diagonal, lam, jaxba.SchurPCG(eta=1e-14, max_iterations=200)))
 
 
 @pytest.mark.parametrize("lam", [1e-4, 1e-2, 1.0])
 @pytest.mark.parametrize("which", ["dense", "pcg"])
 def test_schur_step_equals_dense_solve(setup, lam, which):
-    problem, lin, D_cam, D_pt, H, g, D = setup
+    problem, lin, diagonal, H, g, D = setup
     expected = np.linalg.solve(H + lam * np.diag(D), -g)
     assert np.abs(expected).max() > 1e-3
-    step = (step_dense if which == "dense" else step_pcg)(problem, lin, D_cam, D_pt, lam)
-    got = np.concatenate([np.asarray(step.delta_cameras).ravel(), np.asarray(step.delta_points).ravel()])
+    step = (step_dense if which == "dense" else step_pcg)(problem, lin, diagonal, lam)
+    got = flat_tangent(step.delta)
     # The gauge directions are damped only by λ·D, so at λ = 1e-4 S has condition ~1e8 and PCG in
     # floating point stops ~1e-6 short of Cholesky; compare the whole vector, relatively.
     tolerance = 1e-10 if which == "dense" else 1e-5
@@ -42,28 +47,34 @@ def test_schur_step_equals_dense_solve(setup, lam, which):
 
 
 def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
-    problem, lin, D_cam, D_pt, H, g, D = setup
+    problem, lin, diagonal, H, g, D = setup
     lam = 1e-2
     Hd = H + lam * np.diag(D)
     n = problem.num_cameras * 9
     S_expected = Hd[:n, :n] - Hd[:n, n:] @ np.linalg.solve(Hd[n:, n:], Hd[n:, :n])
-    S = jax.jit(lambda problem, lin: reduced_camera_matrix(
-        problem, lin, _add_to_diagonal(lin.U, lam * D_cam), _inverse_3x3(_add_to_diagonal(lin.V, lam * D_pt))))(problem, lin)
+
+    @jax.jit
+    def explicit(lin):
+        system = ReducedSystem.build(problem.structure, problem.camera_pairs, lin.normal, lin.gradient,
+                                     diagonal, lam, no_fixed(problem.structure))
+        return reduced_camera_matrix(system, system.diagonal_blocks()[0])
+
+    S = explicit(lin)
     np.testing.assert_allclose(S, S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
 
 
 def test_truncated_pcg_approaches_cholesky_as_eta_shrinks(setup):
     """The forcing tolerance trades model decrease for iterations: the quadratic model's decrease
     reaches the exact step's as eta shrinks (2-norm errors are dominated by the gauge)."""
-    problem, lin, D_cam, D_pt, H, g, D = setup
+    problem, lin, diagonal, H, g, D = setup
     lam = 1e-2
     A = H + lam * np.diag(D)
     model_decrease = lambda d: -g @ d - 0.5 * d @ A @ d
-    as_vector = lambda s: np.concatenate([np.asarray(s.delta_cameras).ravel(), np.asarray(s.delta_points).ravel()])
-    best = model_decrease(as_vector(step_dense(problem, lin, D_cam, D_pt, lam)))
+    as_vector = lambda s: flat_tangent(s.delta)
+    best = model_decrease(as_vector(step_dense(problem, lin, diagonal, lam)))
     ratios, iterations = [], []
     for eta in (1e-1, 1e-3, 1e-10):
-        step = jax.jit(lambda lin: damped_step(problem, lin, D_cam, D_pt, lam,
+        step = jax.jit(lambda lin: damped_step(problem, lin, diagonal, lam,
                                                jaxba.SchurPCG(eta=eta, max_iterations=500)))(lin)
         ratios.append(model_decrease(as_vector(step)) / best)
         iterations.append(int(step.linear_iterations))
@@ -108,16 +119,16 @@ def test_chunked_segment_sum_equals_segment_sum(sorted_ids):
 def test_schur_step_in_small_chunks_equals_dense_solve(setup, monkeypatch):
     """The chunked sums of linearize and of the reduced camera matrix (used from 65536 items on),
     here forced by a chunk of 7 items, give the same step as the dense solve."""
-    problem, lin, D_cam, D_pt, H, g, D = setup
+    problem, lin, diagonal, H, g, D = setup
     monkeypatch.setattr(blocks, "CHUNK_SIZE", 7)
     lam = 1e-2
     expected = np.linalg.solve(H + lam * np.diag(D), -g)
-    params = perturbed(synthetic_problem(seed=1, n_cam=5, n_pt=30, obs_fraction=0.6)[1])
+    params = perturbed(synthetic_problem(seed=1, num_cameras=5, num_points=30, obs_fraction=0.6)[1])
     # A new function for jit, so that no trace made with the default chunk size is reused.
     lin_chunked = jax.jit(lambda problem, params: linearize(problem, params))(problem, params)
-    np.testing.assert_allclose(lin_chunked.U, lin.U, rtol=1e-12)
-    np.testing.assert_allclose(lin_chunked.V, lin.V, rtol=1e-12)
+    np.testing.assert_allclose(lin_chunked.normal.U[0], lin.normal.U[0], rtol=1e-12)
+    np.testing.assert_allclose(lin_chunked.normal.V, lin.normal.V, rtol=1e-12)
     assert problem.camera_pairs.observation_a.shape[0] > 7 and problem.num_observations > 7
-    step = jax.jit(lambda lin: damped_step(problem, lin, D_cam, D_pt, lam, jaxba.DenseSchur()))(lin_chunked)
-    got = np.concatenate([np.asarray(step.delta_cameras).ravel(), np.asarray(step.delta_points).ravel()])
+    step = jax.jit(lambda lin: damped_step(problem, lin, diagonal, lam, jaxba.DenseSchur()))(lin_chunked)
+    got = flat_tangent(step.delta)
     assert np.linalg.norm(got - expected) <= 1e-10 * np.linalg.norm(expected)

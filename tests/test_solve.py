@@ -20,7 +20,7 @@ DENSE = jaxba.LevenbergMarquardt(linear_solver=jaxba.DenseSchur(), max_iteration
 
 @pytest.fixture(scope="module")
 def scene():
-    problem, truth = synthetic_problem(seed=7, n_cam=6, n_pt=50, obs_fraction=0.8)
+    problem, truth = synthetic_problem(seed=7, num_cameras=6, num_points=50, obs_fraction=0.8)
     return problem, truth, perturbed(truth, seed=8)
 
 
