@@ -231,17 +231,23 @@ class NormalBlocks(eqx.Module):
 
 
 class Linearization(eqx.Module):
-    """Residuals, Jacobian blocks, the Gauss-Newton normal-equation blocks and the gradient
-    ``Jᵀr`` at one parameter value.
+    """Residuals, Jacobian blocks, the diagonal blocks of the Gauss-Newton ``JᵀJ`` and the
+    gradient ``Jᵀr`` at one parameter value; `normal` is ``JᵀJ`` as `NormalBlocks`.
 
     With a robust loss or weights, `residuals` and the Jacobian blocks are the corrected ones
-    (see `_loss.robustify`) and `cost` is the robust cost."""
+    (see `_loss.robustify`) and `cost` is the robust cost. The Jacobian is held once: `normal`
+    is built on demand around it, so that the solver's loop carries no second copy of it."""
 
     cost: Float[Array, ""]
     residuals: Float[Array, "n_obs r"]
     jacobian: BlockJacobian
-    normal: NormalBlocks
+    U: tuple  # NormalBlocks.U
+    V: Float[Array, "n_pt 3 3"]
     gradient: Tangent
+
+    @property
+    def normal(self) -> NormalBlocks:
+        return NormalBlocks(self.U, self.V, self.jacobian.incidence, jacobian=self.jacobian)
 
 
 def observation_function(problem: Problem, structure: Structure, value_of_residual):
@@ -309,8 +315,8 @@ def linearize(problem: Problem, params: BAParams, structure: Optional[Structure]
                                                          J.points, *J.reduced)
         J = BlockJacobian(tuple(J_reduced), J_pt, J.incidence)
         total = jnp.sum(per_observation)
-    return Linearization(cost=total, residuals=r, jacobian=J, normal=NormalBlocks.gauss_newton(J),
-                         gradient=J.rmv(r))
+    normal = NormalBlocks.gauss_newton(J)
+    return Linearization(cost=total, residuals=r, jacobian=J, U=normal.U, V=normal.V, gradient=J.rmv(r))
 
 
 # ---------------------------------------------------------------------------------------

@@ -165,15 +165,23 @@ def _pair_products(system: ReducedSystem, b, c, a, d):
     return system.normal.coupling_products(b, c, V_inv, a, d)
 
 
-def _scatter_blocks(S, rows, cols, values):
-    """``S[rows[k, i], cols[k, j]] += values[k, i, j]``."""
-    return S.at[rows[:, :, None], cols[:, None, :]].add(values)
+def _summed_blocks(pieces, rows_b, rows_c, d_b, d_c, dtype):
+    """``Σ`` of per-item ``d_b×d_c`` blocks into the dense ``(rows_b·d_b, rows_c·d_c)`` matrix of
+    block rows and columns: `pieces` are ``(block_of, row, col)`` with `row`, `col` arrays of
+    block indices. The blocks are first summed per (row, col) by `chunked_segment_sum` (whole
+    blocks per index: an entry-by-entry scatter-add of blocks that mostly hit the same entries,
+    as a group row shared by every observation does, is several times slower on CPU)."""
+    total = jnp.zeros((rows_b * rows_c, d_b, d_c), dtype)
+    for block_of, row, col in pieces:
+        total = total + blocks.chunked_segment_sum(block_of, row * rows_c + col, rows_b * rows_c)
+    return jnp.transpose(total.reshape(rows_b, rows_c, d_b, d_c), (0, 2, 1, 3)).reshape(rows_b * d_b, rows_c * d_c)
 
 
 def reduced_matrix(system: ReducedSystem):
     """The explicit reduced matrix over all reduced blocks, in `ReducedBlock.offset` order: the
-    camera block as in `reduced_camera_matrix`; the blocks of the parameter groups scattered
-    entry by entry from every observation and every pair of observations of one point."""
+    camera block as in `reduced_camera_matrix`; every other block summed from each
+    observation's own terms and each pair of observations of one point (the upper blocks, the
+    lower ones by symmetry)."""
     normal = system.normal
     incidence = normal.incidence
     diagonal = system.diagonal_blocks()
@@ -182,25 +190,33 @@ def reduced_matrix(system: ReducedSystem):
         return S_cc
     pairs = system.camera_pairs
     a, d = pairs.observation_a, pairs.observation_b
+    index = incidence.reduced_index
     n = sum(block.size for block in system.blocks)
     S = jnp.zeros((n, n), S_cc.dtype).at[:S_cc.shape[0], :S_cc.shape[0]].set(S_cc)
-    # Entry indices of every observation's row of each block.
-    entries = [block.offset + index[:, None] * block.dim + jnp.arange(block.dim)[None, :]
-               for block, index in zip(system.blocks, incidence.reduced_index)]
+
+    def place(S, b, c, M):
+        rb, cb = system.blocks[b], system.blocks[c]
+        return S.at[rb.offset:rb.offset + rb.size, cb.offset:cb.offset + cb.size].add(M)
+
     for b, block in enumerate(system.blocks):
-        if b > 0:
-            own = block.offset + jnp.arange(block.size).reshape(block.rows, block.dim)
-            S = _scatter_blocks(S, own, own, diagonal[b])
-            pair_terms = -_pair_products(system, b, b, a, d)
-            S = _scatter_blocks(S, entries[b][a], entries[b][d], pair_terms)
-            S = _scatter_blocks(S, entries[b][d], entries[b][a], jnp.swapaxes(pair_terms, 1, 2))
-        for c in range(b + 1, len(system.blocks)):
-            k = jnp.arange(incidence.num_observations)
-            own = normal.cross_block(b, c) - _pair_products(system, b, c, k, k)
-            forward = -_pair_products(system, b, c, a, d)
-            backward = -_pair_products(system, b, c, d, a)
-            for rows, cols, values in ((entries[b], entries[c], own), (entries[b][a], entries[c][d], forward),
-                                       (entries[b][d], entries[c][a], backward)):
-                S = _scatter_blocks(S, rows, cols, values)
-                S = _scatter_blocks(S, cols, rows, jnp.swapaxes(values, 1, 2))
+        for c in range(max(b, 1), len(system.blocks)):
+            other = system.blocks[c]
+            if b == c:
+                # Each pair a < d once; the diagonal blocks carry the observations' own terms.
+                pieces = [(lambda k, b=b: -_pair_products(system, b, b, a[k], d[k]), index[b][a], index[b][d])]
+            else:
+                own = lambda k, b=b, c=c: normal.cross_block(b, c, k) - _pair_products(system, b, c, k, k)
+                pieces = [(own, index[b], index[c]),
+                          (lambda k, b=b, c=c: -_pair_products(system, b, c, a[k], d[k]), index[b][a], index[c][d]),
+                          (lambda k, b=b, c=c: -_pair_products(system, b, c, d[k], a[k]), index[b][d], index[c][a])]
+            M = _summed_blocks(pieces, block.rows, other.rows, block.dim, other.dim, S_cc.dtype)
+            if b == c:
+                rows = jnp.arange(block.rows)
+                diag = jnp.zeros((block.rows, block.rows, block.dim, block.dim), S_cc.dtype)
+                diag = diag.at[rows, rows].set(diagonal[b])
+                diag = jnp.transpose(diag, (0, 2, 1, 3)).reshape(block.size, block.size)
+                S = place(S, b, b, M + M.T + diag)
+            else:
+                S = place(S, b, c, M)
+                S = place(S, c, b, M.T)
     return S
