@@ -5,7 +5,13 @@ from . import colmap as colmap
 from . import ply as ply
 from . import synthetic as synthetic
 from ._blas import limit_blas_threads as limit_blas_threads
-from ._batch import pad as pad, stack as stack, unpad as unpad
+from ._batch import (
+    capacity_of as capacity_of,
+    pad as pad,
+    size_class as size_class,
+    stack as stack,
+    unpad as unpad,
+)
 from ._camera import (
     PinholeIntrinsicsReprojection as PinholeIntrinsicsReprojection,
     PinholeReprojection as PinholeReprojection,

@@ -6,8 +6,15 @@ repeat the last observation with weight zero (no cost, no Jacobian), padded came
 group rows are fixed copies of the last row (the identity in the linear system), and padded
 camera pairs point at a padded observation (a zero block). `stack` pads a list of problems to
 their common sizes and stacks them along a new leading axis, ready for `jax.vmap`.
+
+The same padding serves problems that grow (an incremental reconstruction): `size_class`
+rounds every size up to a geometric ladder, so that a problem padded to its class
+(``jaxba.solve(..., capacity="size_class")``) reuses the solver compiled for the class instead
+of compiling a new one for every size. With concrete arrays the padding is done in NumPy:
+eager ``jnp`` calls would compile a small XLA kernel for every new shape.
 """
 
+import math
 from typing import Optional, Sequence
 
 import equinox as eqx
@@ -19,6 +26,24 @@ from ._problem import BAParams, CameraPairs, Fix, Problem
 from ._structure import structure_of
 
 
+# Each size class is at most this factor above the one below it. Measured on the incremental
+# benchmark (docs/performance.md, "Problems that grow, measured"): against 1.25 and 2.0, 1.5 gave the
+# fewest seconds with a warm cache and as few as 2.0 with an empty one; it pads by 23 % on average.
+SIZE_CLASS_GROWTH = 1.5
+
+
+def _concrete(*xs) -> bool:
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+
+def _concatenate(parts):
+    """``jnp.concatenate`` along axis 0, in NumPy when nothing is traced (no kernel to compile
+    for each new shape)."""
+    if _concrete(parts):
+        return jnp.asarray(np.concatenate([np.asarray(p) for p in parts]))
+    return jnp.concatenate(parts)
+
+
 def _pad_rows(x, n):
     """Pad the leading axis of ``x`` to ``n`` rows with copies of the last row."""
     extra = n - x.shape[0]
@@ -26,15 +51,40 @@ def _pad_rows(x, n):
         raise ValueError(f"cannot pad {x.shape[0]} rows down to {n}.")
     if extra == 0:
         return x
+    if _concrete(x):
+        host = np.asarray(x)
+        return jnp.asarray(np.concatenate([host, np.repeat(host[-1:], extra, axis=0)]))
     return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
+
+
+def _first_rows(x, n):
+    return jnp.asarray(np.asarray(x)[:n]) if _concrete(x) else x[:n]
 
 
 def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int, dim: int) -> Fix:
     """The `Fix` of a padded group as a boolean ``(new_rows, dim)`` mask: the old fixed
     coordinates, plus every padded row. A mask has the same shape whatever is fixed, so padded
     problems that fix different rows still stack."""
-    old = jnp.zeros((old_rows, dim), bool) if fix is None else fix.resolve(old_rows, dim, jnp.float32) > 0
-    return Fix(mask=jnp.concatenate([old, jnp.ones((new_rows - old_rows, dim), bool)]))
+    if fix is None:
+        old = np.zeros((old_rows, dim), bool)
+    elif _concrete(fix):
+        old = _resolve_on_host(fix, old_rows, dim)
+    else:
+        old = fix.resolve(old_rows, dim, jnp.float32) > 0
+    return Fix(mask=_concatenate([old, np.ones((new_rows - old_rows, dim), bool)]))
+
+
+def _resolve_on_host(fix: Fix, rows: int, dim: int) -> np.ndarray:
+    """`Fix.resolve` in NumPy, for concrete specifications."""
+    if fix.mask is not None:
+        return np.asarray(fix.resolve(rows, dim, jnp.float32)) > 0
+    coordinates = np.ones(dim, bool) if fix.coordinates is None else np.zeros(dim, bool)
+    if fix.coordinates is not None:
+        coordinates[np.asarray(fix.coordinates)] = True
+    which = np.ones(rows, bool) if fix.rows is None else np.zeros(rows, bool)
+    if fix.rows is not None:
+        which[np.asarray(fix.rows)] = True
+    return which[:, None] & coordinates[None, :]
 
 
 def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observation: int) -> CameraPairs:
@@ -45,16 +95,16 @@ def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observ
             f"cannot pad {pairs.observation_a.shape[0]} camera pairs in {pairs.num_blocks} blocks "
             f"down to {num_pairs} pairs in {num_blocks} blocks."
         )
-    dummy = jnp.full((extra_pairs,), dummy_observation, jnp.int32)
+    dummy = np.full((extra_pairs,), dummy_observation, np.int32)
     # Padded pairs go to the last block, so the block indices stay sorted.
-    last_block = jnp.full((extra_pairs,), num_blocks - 1, jnp.int32)
-    zeros = jnp.zeros((extra_blocks,), jnp.int32)
+    last_block = np.full((extra_pairs,), num_blocks - 1, np.int32)
+    zeros = np.zeros((extra_blocks,), np.int32)
     return CameraPairs(
-        observation_a=jnp.concatenate([pairs.observation_a, dummy]),
-        observation_b=jnp.concatenate([pairs.observation_b, dummy]),
-        block_index=jnp.concatenate([pairs.block_index, last_block]),
-        block_row=jnp.concatenate([pairs.block_row, zeros]),
-        block_col=jnp.concatenate([pairs.block_col, zeros]),
+        observation_a=_concatenate([pairs.observation_a, dummy]),
+        observation_b=_concatenate([pairs.observation_b, dummy]),
+        block_index=_concatenate([pairs.block_index, last_block]),
+        block_row=_concatenate([pairs.block_row, zeros]),
+        block_col=_concatenate([pairs.block_col, zeros]),
         num_blocks=num_blocks,
     )
 
@@ -83,9 +133,10 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         if num_pairs > pairs.observation_a.shape[0] and extra == 0:
             raise ValueError("padding camera pairs needs at least one padded observation to point at.")
         pairs = _pad_pairs(pairs, num_pairs, num_pair_blocks, num_observations - 1)
-    weights = jnp.ones((n_obs,), params.points.dtype) if problem.weights is None else problem.weights
-    weights = jnp.concatenate([weights, jnp.zeros((extra,), weights.dtype)])
-    order = jnp.concatenate([problem.observation_order, jnp.arange(n_obs, num_observations, dtype=jnp.int32)])
+    dtype = params.points.dtype
+    weights = np.ones((n_obs,), dtype) if problem.weights is None else problem.weights
+    weights = _concatenate([weights, np.zeros((extra,), dtype)])
+    order = _concatenate([problem.observation_order, np.arange(n_obs, num_observations, dtype=np.int32)])
     structure = structure_of(problem, params)
     dims = {block.name: block.dim for block in structure.blocks} | {"points": structure.point_dim}
     sizes = {"cameras": (problem.num_cameras, num_cameras), "points": (problem.num_points, num_points)}
@@ -120,10 +171,40 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
 def unpad(params: BAParams, like: BAParams) -> BAParams:
     """The rows of padded `params` that belong to the problem `like` was the parameters of."""
     return BAParams(
-        cameras=params.cameras[: like.cameras.shape[0]],
-        points=params.points[: like.points.shape[0]],
-        groups={name: params.groups[name][: x.shape[0]] for name, x in like.groups.items()},
+        cameras=_first_rows(params.cameras, like.cameras.shape[0]),
+        points=_first_rows(params.points, like.points.shape[0]),
+        groups={name: _first_rows(params.groups[name], x.shape[0]) for name, x in like.groups.items()},
     )
+
+
+def size_class(n: int, growth: float = SIZE_CLASS_GROWTH) -> int:
+    """The smallest size of the ladder ``1, 2, 3, 5, 8, 12, 18, 27, 41, 62, ...`` (for the
+    default growth 1.5: each step ``⌈growth·previous⌉``, at least one more) that holds `n`."""
+    if not growth > 1:
+        raise ValueError(f"growth must be > 1, got {growth}.")
+    size = 1
+    while size < n:
+        size = max(size + 1, math.ceil(size * growth))
+    return size
+
+
+def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
+    """The sizes of `problem`'s size class, as keyword arguments of `pad`: every count
+    (observations, cameras, points, group rows, camera pairs and their blocks) rounded up with
+    `size_class`. Problems of one class share one compiled solver."""
+    sizes = dict(
+        num_observations=size_class(problem.num_observations, growth),
+        num_cameras=size_class(problem.num_cameras, growth),
+        num_points=size_class(problem.num_points, growth),
+        group_rows={name: size_class(rows, growth) for name, rows in problem.group_rows},
+    )
+    pairs = problem.camera_pairs
+    if pairs is not None:
+        # A padded pair points at a padded observation, so there must be one.
+        sizes["num_observations"] = size_class(problem.num_observations + 1, growth)
+        sizes["num_pairs"] = size_class(pairs.observation_a.shape[0], growth)
+        sizes["num_pair_blocks"] = size_class(pairs.num_blocks + 1, growth)
+    return sizes
 
 
 def stack(problems: Sequence[Problem], params: Sequence[BAParams]):

@@ -94,6 +94,12 @@ def _parser():
     cache.add_argument("--no-compilation-cache", dest="compilation_cache", action="store_const",
                        const=None, help="compile afresh and keep nothing; the iteration lines are "
                                         "then printed live, with times and phase timings")
+    p.add_argument("--size-class", action="store_true",
+                   help="pad the problem to its size class first (every size rounded up by at "
+                        "most 50%%, exactly: padded rows are fixed and padded observations weigh "
+                        "nothing), so that problems of one class share one compiled solver in the "
+                        "cache; for a pipeline that solves many problems of similar sizes (a single "
+                        "solve is slower: problem-49 took 1.6-2.0 s padded against 1.2 s)")
     p.add_argument("--blas-threads", type=_positive_int, default=_default_blas_threads(),
                    help="threads of the BLAS behind jax's CPU LAPACK (the DenseSchur "
                         "factorisation) during the solve; default $OPENBLAS_NUM_THREADS if set, "
@@ -254,6 +260,11 @@ def _solve(args) -> int:
     load_seconds = time.perf_counter() - t0
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
                      "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
+    jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
+    capacity = jaxba.capacity_of(problem) if args.size_class else None
+    user_params, residual_count = params, int(problem.observations.size)
+    if capacity is not None:
+        problem, params = jaxba.pad(problem, params, **capacity)
     structure = problem.structure  # the loaders record the dimensions
     if linear_solver is None and isinstance(structure.automatic_linear_solver(params.points.dtype), jaxba.SchurPCG):
         linear_solver = jaxba.SchurPCG(eta=args.eta)
@@ -268,7 +279,6 @@ def _solve(args) -> int:
           f"points, {counts['observations']} observations; {chosen}, {dtype}. "
           f"Costs are 0.5*sum(residual^2), as Ceres reports them.", file=log, flush=True)
 
-    jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     return_freed_host_memory()  # the parser's and Problem.build's temporaries
     print("compiling the solver" + (f" (cache {args.compilation_cache})" if args.compilation_cache else "")
           + " ...", end="", file=log, flush=True)
@@ -292,6 +302,7 @@ def _solve(args) -> int:
     if bool(sol.failed):
         jaxba.check(problem, params, residuals_too=True)  # names the first bad observation
         raise ValueError(sol.message)
+    refined = jaxba.unpad(sol.value, user_params)
     iterations = int(sol.stats.iterations)
     if args.compilation_cache and not args.quiet:
         _print_history(monitor, sol.stats.history, iterations)
@@ -300,8 +311,9 @@ def _solve(args) -> int:
     summary = {
         "file": str(args.file),
         **counts,
-        "parameters": int(sum(x.size for x in jax.tree_util.tree_leaves(params))),
-        "residuals": int(problem.observations.size),
+        "parameters": int(sum(x.size for x in jax.tree_util.tree_leaves(user_params))),
+        "residuals": residual_count,
+        "size_class": capacity,
         "linear_solver": type(sol.stats.linear_solver).__name__,
         "dtype": dtype,
         "initial_cost": float(sol.initial_cost),
@@ -329,7 +341,7 @@ def _solve(args) -> int:
         try:
             with transaction():
                 outputs[0].mkdir(parents=True, exist_ok=True)
-                summary.update(write(outputs, sol.params))
+                summary.update(write(outputs, refined))
         except BaseException:
             for directory in reversed(made):
                 with contextlib.suppress(OSError):

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._batch import capacity_of, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
@@ -407,6 +408,7 @@ def solve(
     *,
     throw: bool = True,
     blas_threads: Optional[int] = 1,
+    capacity: Optional[str | dict] = None,
 ) -> Solution:
     """Refine `params` by Levenberg-Marquardt; jit-compiled, and usable inside `jax.jit`.
 
@@ -431,11 +433,20 @@ def solve(
       OpenBLAS's busy-waiting threads otherwise slow a `DenseSchur` solve up to 8x on shared
       cores. ``None`` leaves BLAS alone. Under a transformation this has no effect: wrap the
       call of your compiled function in `jaxba.limit_blas_threads` instead.
+    - `capacity`: ``"size_class"`` pads the problem to its size class (`jaxba.capacity_of`:
+      every size rounded up on a geometric ladder of ratio 1.5) before solving, so that a
+      problem that grows (an incremental reconstruction) compiles one solver per class, not one
+      per size. A dict gives the sizes (`jaxba.pad`'s keywords). The padding is exact: padded
+      observations have weight zero and padded rows are fixed, so `value`, costs and
+      derivatives are those of the unpadded problem; the history and iteration counts are the
+      padded solve's. ``None`` (the default) solves the problem as it is.
 
     **Returns:** a `Solution`: the refined `value` (also `params`), the `result` (see
     `RESULTS`), the initial and final cost ``0.5·Σ‖r‖²`` and the `stats` (iterations, history,
     the linear solver used).
     """
+    if capacity is not None:
+        return _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacity)
     leaves = jax.tree_util.tree_leaves((problem, params))
     if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
         return _solve(problem, params, solver, adjoint, throw)
@@ -455,6 +466,24 @@ def solve(
         check(problem, params, residuals_too=True)
         raise ValueError(f"jaxba.solve: {solution.message}.")
     return solution
+
+
+def _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacity) -> Solution:
+    """`solve` of `problem` padded to `capacity`, with the value cut back to its rows."""
+    if capacity == "size_class":
+        sizes = capacity_of(problem)
+    elif isinstance(capacity, dict):
+        sizes = capacity
+    else:
+        raise ValueError(f"capacity must be None, 'size_class' or a dict of jaxba.pad's sizes, got {capacity!r}.")
+    leaves = jax.tree_util.tree_leaves((problem, params))
+    if throw and not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+        check(problem, params)  # before padding, so that a message names the user's rows
+    _check_shapes(problem, params)
+    _check_groups(problem, params)
+    padded_problem, padded_params = pad(problem, params, **sizes)
+    solution = solve(padded_problem, padded_params, solver, adjoint, throw=throw, blas_threads=blas_threads)
+    return eqx.tree_at(lambda s: s.value, solution, unpad(solution.value, params))
 
 
 @eqx.filter_jit

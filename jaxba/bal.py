@@ -178,13 +178,15 @@ def read(path) -> BALData:
     return BALData(camera_index, point_index, observations, cameras, points)
 
 
-def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dtype=None):
+def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dtype=None, fixed=None):
     """A `Problem` and initial `BAParams` from `BALData`.
 
     `pose="angle_axis"` keeps BAL's 9-number cameras, updated by addition (as Ceres' BAL
     example); `pose="se3"` stores ``(quaternion, t, f, k1, k2)`` and retracts on SE(3).
     `dtype`: float64 by default (float32, with a warning, when JAX's x64 mode is off);
-    ``numpy.float32`` chooses float32; float64 with x64 off raises `ValueError`.
+    ``numpy.float32`` chooses float32; float64 with x64 off raises `ValueError`. `fixed` is
+    passed to `Problem.build` (for example ``{"cameras": [0]}`` to hold camera 0 as a gauge
+    anchor).
     """
     dtype = float_dtype(dtype, "jaxba.bal")
     if pose == "angle_axis":
@@ -205,6 +207,7 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
         num_points=data.num_points,
         camera_pairs=camera_pairs,
         params=params,
+        fixed=fixed,
     )
     return problem, params
 

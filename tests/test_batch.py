@@ -59,3 +59,90 @@ def test_pad_refuses_to_shrink():
     problem, init = small_problem(0, 3, 8)
     with pytest.raises(ValueError, match="cannot pad"):
         jaxba.pad(problem, init, num_observations=problem.num_observations - 1)
+
+
+def test_size_classes_form_a_geometric_ladder():
+    ladder = sorted({jaxba.size_class(n) for n in range(1, 5000)})
+    assert ladder[:10] == [1, 2, 3, 5, 8, 12, 18, 27, 41, 62]
+    assert all(b <= max(a + 1, np.ceil(1.5 * a)) for a, b in zip(ladder, ladder[1:]))
+    assert all(jaxba.size_class(n) >= n for n in range(1, 5000))
+    assert jaxba.size_class(7, growth=2.0) == 8
+    assert sorted({jaxba.size_class(n, growth=1.25) for n in range(1, 20)}) == [1, 2, 3, 4, 5, 7, 9, 12, 15, 19]
+    with pytest.raises(ValueError, match="growth must be > 1"):
+        jaxba.size_class(3, growth=1.0)
+
+
+def _growing_scene(num_points):
+    """A pinhole problem with shared intrinsics, a fixed camera, fixed intrinsics coordinates
+    and a robust loss: everything padding has to carry."""
+    from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
+
+    scene = dict(synthetic_pinhole(seed=5, num_cameras=5, num_points=40, num_intrinsics=2, radial=True,
+                                   pixel_noise=0.3))
+    keep = np.asarray(scene["point_index"]) < num_points  # the first points, as a growing problem
+    for key in ("camera_index", "point_index", "observations"):
+        scene[key] = np.asarray(scene[key])[keep]
+    scene["points"] = np.asarray(scene["points"])[:num_points]
+    problem, exact = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": jaxba.Fix(coordinates=(2, 3))},
+                                     loss=jaxba.CauchyLoss(2.0))
+    return problem, perturb_pinhole(exact, seed=7)
+
+
+GROWING_SOLVER = jaxba.LevenbergMarquardt(max_iterations=30)
+
+
+def _compilations(function):
+    """How many XLA compilations of at least 0.1 s (a solver, not an eager kernel) `function`
+    caused."""
+    seen = []
+
+    def listen(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration" and seconds >= 0.1:
+            seen.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        result = function()
+    finally:
+        jax._src.monitoring.unregister_event_duration_listener(listen)
+    return result, len(seen)
+
+
+def test_size_class_solve_equals_the_unpadded_solve_and_compiles_once_per_class():
+    # Two sizes of the growing scene in one size class.
+    sizes = [(n, jaxba.capacity_of(_growing_scene(n)[0])) for n in range(16, 30)]
+    small, large = next((a, b) for (a, ca), (b, cb) in zip(sizes, sizes[1:]) if ca == cb)
+    problem, init = _growing_scene(small)
+    plain = jaxba.solve(problem, init, GROWING_SOLVER)
+    padded = jaxba.solve(problem, init, GROWING_SOLVER, capacity="size_class")
+    assert jaxba.capacity_of(problem)["num_observations"] > problem.num_observations
+    np.testing.assert_allclose(padded.final_cost, plain.final_cost, rtol=1e-10)
+    np.testing.assert_allclose(padded.initial_cost, plain.initial_cost, rtol=1e-12)
+    for got, want in zip(jax.tree_util.tree_leaves(padded.value), jax.tree_util.tree_leaves(plain.value)):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-9)
+    # A larger problem of the same class reuses the compiled solver.
+    bigger, bigger_init = _growing_scene(large)
+    grown, compilations = _compilations(lambda: jaxba.solve(bigger, bigger_init, GROWING_SOLVER, capacity="size_class"))
+    assert compilations == 0 and grown.value.points.shape == (large, 3)
+
+
+def test_size_class_solve_has_the_unpadded_implicit_gradient():
+    problem, init = _growing_scene(18)
+
+    def loss(observations, capacity):
+        moved = eqx.tree_at(lambda p: p.observations, problem, observations)
+        return jnp.sum(jaxba.solve(moved, init, GROWING_SOLVER, capacity=capacity).value.points ** 2)
+
+    plain = eqx.filter_jit(jax.grad(lambda o: loss(o, None)))(problem.observations)
+    padded = eqx.filter_jit(jax.grad(lambda o: loss(o, "size_class")))(problem.observations)
+    assert np.abs(plain).max() > 0
+    np.testing.assert_allclose(padded, plain, rtol=1e-6, atol=1e-9 * np.abs(plain).max())
+
+
+def test_capacity_is_checked():
+    problem, init = small_problem(0, 3, 8)
+    with pytest.raises(ValueError, match="capacity must be"):
+        jaxba.solve(problem, init, capacity="large")
+    with pytest.raises(ValueError, match="cannot pad"):
+        jaxba.solve(problem, init, capacity={"num_observations": 2})

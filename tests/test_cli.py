@@ -123,10 +123,17 @@ def test_compilation_cache_is_written_and_reused(small_file, tmp_path):
 
 @pytest.mark.slow
 def test_cli_on_the_shipped_problem(tmp_path, capsys):
-    assert main(["solve", "--no-compilation-cache", str(SHIPPED_BAL), "--json", "--quiet", "--output", str(tmp_path)]) == 0
+    assert main(["solve", "--no-compilation-cache", "--size-class", str(SHIPPED_BAL), "--json", "--quiet",
+                 "--output", str(tmp_path)]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["final_cost"] <= 13357.0
     assert summary["observations"] == 31843
+    # Solved padded to its size class, written at its own sizes.
+    assert summary["size_class"]["num_cameras"] > 49 and summary["size_class"]["num_observations"] > 31843
+    from jaxba import bal
+
+    written = bal.read(summary["output_bal"])
+    assert (written.num_cameras, written.num_points, written.num_observations) == (49, 7776, 31843)
 
 
 COLMAP_MOUSE = ROOT.parent / "shared" / "data" / "colmap" / "mouse-myhan1023"
