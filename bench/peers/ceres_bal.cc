@@ -5,7 +5,7 @@
 //             [--function-tolerance 1e-6] [--gradient-tolerance 1e-10]
 //             [--parameter-tolerance 1e-8] [--threads 2] [--eta 0.1]
 //             [--sparse-library suite_sparse|eigen_sparse|cx_sparse] [--ordering user|automatic]
-//             [--output PARAMS.bin] [--progress]
+//             [--output PARAMS.bin] [--progress] [--fix-camera K]
 //
 // PROBLEM is a plain-text BAL file (the Python side decompresses .bz2 first). Every camera is
 // one 9-vector (angle-axis, t, f, k1, k2) updated by plain addition, every point a 3-vector;
@@ -152,7 +152,8 @@ void Usage() {
                "         [--max-iterations N] [--function-tolerance X] [--gradient-tolerance X]\n"
                "         [--parameter-tolerance X] [--threads N] [--eta X]\n"
                "         [--sparse-library suite_sparse|eigen_sparse|cx_sparse]\n"
-               "         [--ordering user|automatic] [--output PARAMS.bin] [--progress]\n";
+               "         [--ordering user|automatic] [--output PARAMS.bin] [--progress]\n"
+               "         [--fix-camera K]\n";
   std::exit(2);
 }
 
@@ -163,6 +164,7 @@ int main(int argc, char** argv) {
   int max_iterations = 50, threads = 2;
   double function_tolerance = 1e-6, gradient_tolerance = 1e-10, parameter_tolerance = 1e-8, eta = 1e-1;
   bool progress = false;
+  int fix_camera = -1;  // --fix-camera K holds camera K constant (a gauge anchor)
   for (int i = 1; i < argc; ++i) {
     const std::string arg = argv[i];
     auto value = [&]() -> std::string {
@@ -187,6 +189,7 @@ int main(int argc, char** argv) {
     else if (arg == "--ordering") ordering = value();
     else if (arg == "--output") output = value();
     else if (arg == "--progress") progress = true;
+    else if (arg == "--fix-camera") fix_camera = static_cast<int>(number());
     else if (arg == "-h" || arg == "--help") Usage();
     else if (!arg.empty() && arg[0] == '-') Fail("unknown option " + arg);
     else if (path.empty()) path = arg;
@@ -200,6 +203,10 @@ int main(int argc, char** argv) {
   for (int k = 0; k < bal.num_observations; ++k) {
     problem.AddResidualBlock(SnavelyResidual::Create(bal.observations[2 * k], bal.observations[2 * k + 1]),
                              nullptr, bal.camera(bal.camera_index[k]), bal.point(bal.point_index[k]));
+  }
+  if (fix_camera >= 0) {
+    if (fix_camera >= bal.num_cameras) Fail("--fix-camera is outside the cameras");
+    problem.SetParameterBlockConstant(bal.camera(fix_camera));
   }
 
   ceres::Solver::Options options;
