@@ -11,6 +11,7 @@ nothing is silently dropped.
 
 import bz2
 import gzip
+import zlib
 from pathlib import Path
 from typing import Optional
 
@@ -67,7 +68,8 @@ def _read_text(path: Path) -> str:
         elif raw[:2] == b"\x1f\x8b":
             raw = gzip.decompress(raw)
         return raw.decode("ascii")
-    except (OSError, EOFError, ValueError) as e:
+    except (OSError, EOFError, ValueError, zlib.error) as e:
+        # zlib.error is no OSError: a damaged .gz body would otherwise escape as an internal error.
         raise ValueError(f"{path}: cannot be read as a (possibly compressed) text file: {e}") from e
 
 

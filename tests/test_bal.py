@@ -100,6 +100,18 @@ def test_corrupt_compressed_file(tmp_path):
         bal.read(path)
 
 
+def test_corrupt_gzip_body_is_a_clear_error(tmp_path):
+    """A .gz whose header is intact but whose deflate stream is damaged raises zlib.error
+    inside gzip, which is no OSError; it must still come out as the file's ValueError."""
+    import gzip
+
+    raw = gzip.compress(b"1 1 1\n0 0 1.0 2.0\n" + b"0.1\n" * 12)
+    path = tmp_path / "bad.txt.gz"
+    path.write_bytes(raw[:12] + bytes(b ^ 0x5A for b in raw[12:30]) + raw[30:])
+    with pytest.raises(ValueError, match=r"bad\.txt\.gz: cannot be read as a \(possibly compressed\) text file"):
+        bal.read(path)
+
+
 def test_write_read_roundtrip_and_no_overwrite(tmp_path):
     cam_idx, pt_idx, obs, cameras, points = synthetic_bal(seed=4, num_cameras=3, num_points=5)
     source = write_bal_text(tmp_path / "in.txt", cam_idx, pt_idx, obs, cameras, points)
