@@ -90,7 +90,13 @@ def _write_all(entries: dict) -> None:
             tmp = path.with_name(f".{path.name[:100]}.{secrets.token_hex(8)}.partial")
             fd = os.open(tmp, _CREATE, 0o666)
             temporaries[path] = tmp
-            _write(fd, data, encoding)
+            try:
+                _write(fd, data, encoding)
+            except OSError as e:
+                # A full disk or a file-size limit (EFBIG, with SIGXFSZ ignored as Python does)
+                # names no file by itself; say which one, and that nothing was left behind.
+                raise type(e)(e.errno, f"{path}: could not be written ({e.strerror or e}); "
+                                       f"nothing was written") from e
         for path, tmp in temporaries.items():
             overwrite = entries[path][2]
             st = os.lstat(tmp)
