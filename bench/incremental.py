@@ -125,8 +125,10 @@ def worker(args) -> None:
         n_compiles, n_compile_seconds, n_hits = len(compiles), sum(compiles), len(hits)
         t = time.perf_counter()
         problem, params = bal.to_problem(sub, fixed={"cameras": [0]} if args.fix_first_camera else None)
-        growth = jaxba._batch.SIZE_CLASS_GROWTH if args.growth is None else args.growth
-        capacity = None if args.capacity == "none" else jaxba.capacity_of(problem, growth)
+        if args.capacity == "none":
+            capacity = None
+        else:
+            capacity = "size_class" if args.growth is None else jaxba.capacity_of(problem, args.growth)
         solution = jaxba.solve(problem, params, solver, capacity=capacity)
         value = jax.block_until_ready(solution.value)
         seconds = time.perf_counter() - t

@@ -104,7 +104,7 @@ def _compilations(function):
     try:
         result = function()
     finally:
-        jax._src.monitoring.unregister_event_duration_listener(listen)
+        jax.monitoring.unregister_event_duration_listener(listen)
     return result, len(seen)
 
 
