@@ -122,7 +122,7 @@ def worker(args) -> None:
             data.observations[observations], cameras[cam_ids], points[pt_ids])
         if args.write_bal:
             bal.write(Path(args.write_bal) / f"call-{i:03d}.txt", sub, overwrite=True)
-        n_compiles, n_compile_seconds, n_hits = len(compiles), sum(compiles), len(hits)
+        n_compiles, n_hits = len(compiles), len(hits)
         t = time.perf_counter()
         problem, params = bal.to_problem(sub, fixed={"cameras": [0]} if args.fix_first_camera else None)
         if args.capacity == "none":

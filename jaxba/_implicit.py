@@ -18,7 +18,6 @@ from typing import Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array
 
 from ._jacobian import Incidence, NormalBlocks, gathered_rows, linearize, observation_function
 from ._linear_solvers import AbstractReducedSolver, SchurPCG

@@ -22,7 +22,6 @@ size) and `DenseSchur` (explicit ``S`` and a Cholesky factorisation, for small c
 from typing import Optional
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
