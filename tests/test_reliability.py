@@ -120,14 +120,16 @@ def test_output_is_all_or_nothing_and_checked_before_the_solve(tmp_path, monkeyp
     assert len(calls) == 3 and not out.exists()  # no file, and not the folder this run made
 
 
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="RLIMIT_FSIZE needs a POSIX child process")
+@pytest.mark.skipif(sys.platform == "win32", reason="RLIMIT_FSIZE is POSIX")
 def test_a_file_size_limit_leaves_nothing_behind_and_names_the_file(tmp_path):
     """Writing past RLIMIT_FSIZE (a full disk behaves alike) raises an OSError that names the
     target, and leaves neither the target nor a temporary."""
-    import resource
-
     target = tmp_path / "out.txt"
+    # The child sets its own limit: a preexec_fn would run Python in a fork of this
+    # multithreaded (JAX) process.
     code = f"""
+import resource
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
 import numpy as np
 from jaxba import bal
 n = 400
@@ -137,11 +139,7 @@ try:
 except OSError as e:
     print("OSError:", e)
 """
-
-    def limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
-
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=limit,
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stdout.startswith("OSError: [Errno 27] ") and f"{target}: could not be written (File too large); nothing was written" in run.stdout, run.stdout
