@@ -114,7 +114,8 @@ def test_size_class_solve_equals_the_unpadded_solve_and_compiles_once_per_class(
     small, large = next((a, b) for (a, ca), (b, cb) in zip(sizes, sizes[1:]) if ca == cb)
     problem, init = _growing_scene(small)
     plain = jaxba.solve(problem, init, GROWING_SOLVER)
-    padded = jaxba.solve(problem, init, GROWING_SOLVER, capacity="size_class")
+    padded, first = _compilations(lambda: jaxba.solve(problem, init, GROWING_SOLVER, capacity="size_class"))
+    assert first >= 1  # the listener hears a solver being compiled, so the 0 below means something
     assert jaxba.capacity_of(problem)["num_observations"] > problem.num_observations
     np.testing.assert_allclose(padded.final_cost, plain.final_cost, rtol=1e-10)
     np.testing.assert_allclose(padded.initial_cost, plain.initial_cost, rtol=1e-12)
