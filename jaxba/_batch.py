@@ -67,24 +67,9 @@ def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int, dim: int) -> Fix
     problems that fix different rows still stack."""
     if fix is None:
         old = np.zeros((old_rows, dim), bool)
-    elif _concrete(fix):
-        old = _resolve_on_host(fix, old_rows, dim)
     else:
-        old = fix.resolve(old_rows, dim, jnp.float32) > 0
+        old = fix.resolve(old_rows, dim, bool, xp=np if _concrete(fix) else jnp)
     return Fix(mask=_concatenate([old, np.ones((new_rows - old_rows, dim), bool)]))
-
-
-def _resolve_on_host(fix: Fix, rows: int, dim: int) -> np.ndarray:
-    """`Fix.resolve` in NumPy, for concrete specifications."""
-    if fix.mask is not None:
-        return np.asarray(fix.resolve(rows, dim, jnp.float32)) > 0
-    coordinates = np.ones(dim, bool) if fix.coordinates is None else np.zeros(dim, bool)
-    if fix.coordinates is not None:
-        coordinates[np.asarray(fix.coordinates)] = True
-    which = np.ones(rows, bool) if fix.rows is None else np.zeros(rows, bool)
-    if fix.rows is not None:
-        which[np.asarray(fix.rows)] = True
-    return which[:, None] & coordinates[None, :]
 
 
 def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observation: int) -> CameraPairs:

@@ -95,9 +95,14 @@ class BlockJacobian(eqx.Module):
 
     def mv(self, x: Tangent) -> Float[Array, "n_obs r"]:
         """``J x`` as one ``r``-vector per observation."""
-        out = blocks.matvec(self.points, x.points[self.incidence.point_index])
-        for J, y in zip(self.reduced, self.incidence.gather(x.reduced)):
-            out = out + blocks.matvec(J, y)
+        return (self.reduced_mv(self.incidence.gather(x.reduced))
+                + blocks.matvec(self.points, x.points[self.incidence.point_index]))
+
+    def reduced_mv(self, y: tuple) -> Float[Array, "n_obs r"]:
+        """``Σ_b J_b y_b`` per observation, for per-observation reduced values `y`."""
+        out = blocks.matvec(self.reduced[0], y[0])
+        for J_b, y_b in zip(self.reduced[1:], y[1:]):
+            out = out + blocks.matvec(J_b, y_b)
         return out
 
     def rmv(self, y: Float[Array, "n_obs r"]) -> Tangent:
@@ -147,18 +152,10 @@ class NormalBlocks(eqx.Module):
         return NormalBlocks(U, incidence.sum_points(H[:, p, p]), incidence,
                             W=tuple(H[:, s, p] for s in part), cross=cross)
 
-    def _reduced_jacobian_times(self, y: tuple):
-        """``Σ_b J_b y_b`` per observation (Gauss-Newton)."""
-        J = self.jacobian.reduced
-        out = blocks.matvec(J[0], y[0])
-        for J_b, y_b in zip(J[1:], y[1:]):
-            out = out + blocks.matvec(J_b, y_b)
-        return out
-
     def point_coupling(self, y: tuple) -> Float[Array, "n_obs 3"]:
         """``Σ_b W_bᵀ y_b`` per observation, for per-observation reduced values `y`."""
         if self.jacobian is not None:
-            return blocks.rmatvec(self.jacobian.points, self._reduced_jacobian_times(y))
+            return blocks.rmatvec(self.jacobian.points, self.jacobian.reduced_mv(y))
         return sum(blocks.rmatvec(W_b, y_b) for W_b, y_b in zip(self.W, y))
 
     def reduced_times(self, x_reduced: tuple, z: Float[Array, "n_obs 3"]) -> tuple:
@@ -167,7 +164,7 @@ class NormalBlocks(eqx.Module):
         incidence = self.incidence
         y = incidence.gather(x_reduced)
         if self.jacobian is not None:
-            u = self._reduced_jacobian_times(y) + blocks.matvec(self.jacobian.points, z)
+            u = self.jacobian.reduced_mv(y) + blocks.matvec(self.jacobian.points, z)
             return incidence.sum_reduced(tuple(blocks.rmatvec(J_b, u) for J_b in self.jacobian.reduced))
         per_observation = []
         for b, W_b in enumerate(self.W):

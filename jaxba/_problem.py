@@ -112,28 +112,27 @@ class Fix(eqx.Module):
     coordinates: Optional[tuple] = eqx.field(static=True, default=None)
     mask: Optional[Array] = None
 
-    def resolve(self, num_rows: int, dim: int, dtype) -> Float[Array, "rows dim"]:
-        """The mask as ``1.0`` (fixed) / ``0.0`` (free), shape ``(num_rows, dim)``."""
+    def resolve(self, num_rows: int, dim: int, dtype, xp=jnp) -> Float[Array, "rows dim"]:
+        """The mask as ``1.0`` (fixed) / ``0.0`` (free), shape ``(num_rows, dim)``. `xp` is the
+        array module to build it with: `jax.numpy` (traced or not), or `numpy` for concrete
+        specifications (`jaxba.pad` on the host, which then compiles nothing)."""
         if self.mask is not None:
             if self.mask.shape != (num_rows, dim):
                 raise ValueError(
                     f"a fixed-parameter mask must have shape ({num_rows}, {dim}) (rows, tangent "
                     f"dimension), got {self.mask.shape}."
                 )
-            return self.mask.astype(dtype)
-        coordinates = jnp.zeros((dim,), dtype)
+            return xp.asarray(self.mask).astype(dtype)
         if self.coordinates is None:
-            coordinates = coordinates + 1
+            coordinates = xp.ones((dim,), bool)
         else:
             bad = [c for c in self.coordinates if not -dim <= c < dim]
             if bad:
                 raise ValueError(f"fixed coordinate {bad[0]} is outside 0..{dim - 1}.")
-            coordinates = coordinates.at[jnp.asarray(self.coordinates)].set(1)
-        if self.rows is None:
-            rows = jnp.ones((num_rows,), dtype)
-        else:
-            rows = jnp.zeros((num_rows,), dtype).at[self.rows].set(1)
-        return rows[:, None] * coordinates[None, :]
+            coordinates = xp.isin(xp.arange(dim), xp.asarray([c % dim for c in self.coordinates]))
+        # Problem.build has checked that the rows lie in 0..num_rows-1.
+        rows = xp.ones((num_rows,), bool) if self.rows is None else xp.isin(xp.arange(num_rows), self.rows)
+        return (rows[:, None] & coordinates[None, :]).astype(dtype)
 
 
 class FunctionResidual(eqx.Module):

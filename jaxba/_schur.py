@@ -127,11 +127,9 @@ class ReducedSystem(eqx.Module):
         observations of one point they leave out those observations' pair terms, and stay
         positive definite (``J_pt,k V*⁻¹ J_pt,kᵀ ≤ I``)."""
         normal = self.normal
-        incidence = normal.incidence
-        V_inv_obs = lambda k: self.V_inv[incidence.point_index[k]]
         return tuple(
-            _add_to_diagonal(normal.U[b], self.damping[b]) - incidence.sum_block_products(
-                b, lambda k, b=b: normal.coupling_products(b, b, V_inv_obs(k), k, k))
+            _add_to_diagonal(normal.U[b], self.damping[b]) - normal.incidence.sum_block_products(
+                b, lambda k, b=b: _pair_products(self, b, b, k, k))
             for b in range(len(self.blocks))
         )
 
