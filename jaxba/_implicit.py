@@ -168,11 +168,15 @@ def _solve_normal(structure, camera_pairs, normal, masks, b, adjoint: ImplicitAd
         return schur_solve(structure, camera_pairs, normal, gradient, diagonal, damping,
                            linear_solver, masks).delta
 
-    x = damped_inverse(b)
-    for _ in range(adjoint.refinement_steps):
+    def refine(_, x):
         residual = jax.tree_util.tree_map(jnp.subtract, b, normal_matvec(normal, x, masks))
-        x = jax.tree_util.tree_map(jnp.add, x, damped_inverse(residual))
-    return x
+        return jax.tree_util.tree_map(jnp.add, x, damped_inverse(residual))
+
+    # From x = 0 (whose residual is b exactly), one damped solve and then the refinement
+    # steps, as a loop: unrolled, the program held 1 + refinement_steps copies of the Schur
+    # solve, and compiled that much longer.
+    x = jax.tree_util.tree_map(jnp.zeros_like, b)
+    return jax.lax.fori_loop(0, 1 + adjoint.refinement_steps, refine, x)
 
 
 def implicit_solution(problem: Problem, structure: Structure, params0: BAParams, x_star: BAParams,

@@ -293,6 +293,28 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     return r, BlockJacobian(J_reduced, J_pt, incidence)
 
 
+def zero_linearization(problem: Problem, structure: Structure, dtype) -> Linearization:
+    """A `Linearization` of zeros in the shapes `linearize` returns (the solver's loop state
+    before its first pass). Only the residual of one observation is traced for its size:
+    `jax.eval_shape` of `linearize` traced the whole Jacobian a second time."""
+    f = observation_function(problem, structure, lambda r: r)
+    one = lambda shape, d=dtype: jax.ShapeDtypeStruct(shape, d)
+    r_dim = jax.eval_shape(
+        f, tuple(one((b.dim,)) for b in structure.blocks), one((3,)),
+        tuple(one((b.stored_dim,)) for b in structure.blocks), one((3,)),
+        jax.tree_util.tree_map(lambda o: one(o.shape[1:], o.dtype), problem.observations),
+    ).shape[0]
+    n_obs = problem.num_observations
+    zeros = lambda *shape: jnp.zeros(shape, dtype)
+    jacobian = BlockJacobian(tuple(zeros(n_obs, r_dim, b.dim) for b in structure.blocks),
+                             zeros(n_obs, r_dim, 3), Incidence.of(problem, structure))
+    return Linearization(
+        cost=zeros(), residuals=zeros(n_obs, r_dim), jacobian=jacobian,
+        U=tuple(zeros(b.rows, b.dim, b.dim) for b in structure.blocks),
+        V=zeros(structure.num_points, 3, 3), gradient=Tangent.zeros(structure, dtype),
+    )
+
+
 def linearize(problem: Problem, params: BAParams, structure: Optional[Structure] = None,
               masks: Optional[FixedMasks] = None) -> Linearization:
     """Residuals, the `BlockJacobian`, the blocks of ``JᵀJ`` and the gradient ``Jᵀr``.

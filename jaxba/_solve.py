@@ -13,11 +13,12 @@ from typing import Callable, Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batch import capacity_of, pad, unpad
 from ._blas import limit_blas_threads
-from ._jacobian import Linearization, linearize
+from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
@@ -138,94 +139,100 @@ class LevenbergMarquardt(eqx.Module):
             )
 
     def init(self, ctx: "_Context", params: BAParams) -> "_State":
-        """The state before the first iteration: linearised at `params`, the initial result
-        (non-finite cost, already converged, no iterations allowed, or running)."""
+        """The state before the first pass of the loop: `params` not yet linearised. The first
+        `step` linearises them and sets the initial result (non-finite cost, already converged,
+        no iterations allowed, or running); the loop thus holds the one linearisation site of
+        the program (two sites compiled the residual's Jacobian twice: 0.55 s of its 2.4 s)."""
         dtype = params.points.dtype
-        lin = ctx.linearize(params)
-        g0 = _gradient_max_norm(lin)
-        result = RESULTS.where(
-            ~jnp.isfinite(lin.cost),
-            RESULTS.non_finite_initial_cost,
-            RESULTS.where(
-                g0 <= self.gradient_tolerance,
-                RESULTS.gradient_tolerance,
-                RESULTS.max_iterations if self.max_iterations == 0 else RESULTS.running,
-            ),
-        )
-        radius = jnp.asarray(self.initial_radius, dtype)
+        lin = zero_linearization(ctx.problem, ctx.structure, dtype)
         zero = jnp.zeros((), dtype)
         first = IterationInfo(
-            iteration=jnp.asarray(0, jnp.int32), cost=lin.cost, cost_change=zero,
-            gradient_max_norm=g0, step_norm=zero, relative_decrease=zero, radius=radius,
-            accepted=jnp.asarray(False), linear_iterations=jnp.asarray(0, jnp.int32), result=result,
+            iteration=jnp.asarray(0, jnp.int32), cost=zero, cost_change=zero,
+            gradient_max_norm=zero, step_norm=zero, relative_decrease=zero,
+            radius=jnp.asarray(self.initial_radius, dtype), accepted=jnp.asarray(False),
+            linear_iterations=jnp.asarray(0, jnp.int32), result=RESULTS.running,
         )
         # Entry 0 is the start; entries past the last iteration stay zero (running).
         history = jax.tree_util.tree_map(
-            lambda x: jnp.zeros((self.max_iterations + 1,) + jnp.shape(x), jnp.asarray(x).dtype).at[0].set(x),
-            first,
-        )
+            lambda x: jnp.zeros((self.max_iterations + 1,) + jnp.shape(x), jnp.asarray(x).dtype), first)
         return _State(
-            params=params, lin=lin, cost=lin.cost, diagonal=_marquardt_diagonal(lin, self),
-            gradient_max_norm=g0, radius=radius, decrease_factor=jnp.asarray(2.0, dtype),
-            iteration=jnp.asarray(0, jnp.int32), result=result, history=history,
+            params=params, lin=lin, cost=zero, diagonal=Tangent.zeros(ctx.structure, dtype),
+            gradient_max_norm=zero, radius=first.radius, decrease_factor=jnp.asarray(2.0, dtype),
+            iteration=first.iteration, result=RESULTS.running, history=history,
+            linearized=jnp.asarray(False),
         )
 
     def terminate(self, state: "_State") -> Bool[Array, ""]:
-        return state.result != RESULTS.running
+        return state.linearized & (state.result != RESULTS.running)
 
-    def step(self, ctx: "_Context", state: "_State") -> "_State":
-        """One iteration: solve the damped step, try it, accept or reject it, update the
-        radius, record the iteration and decide whether to stop."""
+    def _try_step(self, ctx: "_Context", state: "_State"):
+        """Solve the damped step at `state` and evaluate the cost at the trial point."""
         lin = state.lin
         monitor = self.callback if isinstance(self.callback, Monitor) else None
         if monitor is not None:
             jax.debug.callback(lambda _: monitor.iteration_started(), state.cost, ordered=True)
         step = schur_solve(ctx.structure, ctx.problem.camera_pairs, lin.normal, lin.gradient,
                            state.diagonal, 1.0 / state.radius, ctx.linear_solver, ctx.masks)
-        delta = step.delta
-        step_norm = _norm(delta)
+        step_norm = _norm(step.delta)
         if monitor is not None:
             jax.debug.callback(lambda _: monitor.linear_solve_finished(), step_norm, ordered=True)
         # Predicted decrease of ½‖r + Jδ‖² from ½‖r‖².
-        Jd = lin.jacobian.mv(delta)
+        Jd = lin.jacobian.mv(step.delta)
         model_decrease = -jnp.sum(lin.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
-        step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
+        trial = retract(ctx.problem, ctx.structure, state.params, step.delta, ctx.masks)
+        return trial, cost(ctx.problem, trial), step_norm, model_decrease, step.linear_iterations
 
+    def step(self, ctx: "_Context", state: "_State") -> "_State":
+        """One pass of the loop. The first linearises the start and records it as entry 0 of
+        the history; every later one is an iteration: solve the damped step, try it, accept or
+        reject it (linearising again on acceptance), update the radius, record the iteration
+        and decide whether to stop."""
+        first = ~state.linearized
+        dtype = state.cost.dtype
+
+        def no_step():
+            zero = jnp.zeros((), dtype)
+            return state.params, zero, zero, zero, jnp.asarray(0, jnp.int32)
+
+        trial, trial_cost, step_norm, model_decrease, linear_iterations = jax.lax.cond(
+            first, no_step, lambda: self._try_step(ctx, state))
+        step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
         x_norm = _norm(state.params)
-        tiny_step = step_valid & (
+        tiny_step = ~first & step_valid & (
             step_norm <= self.parameter_tolerance * (x_norm + self.parameter_tolerance)
         )
-
-        trial = retract(ctx.problem, ctx.structure, state.params, delta, ctx.masks)
-        trial_cost = cost(ctx.problem, trial)
-        cost_change = state.cost - trial_cost
-        relative_decrease = cost_change / jnp.where(step_valid, model_decrease, 1.0)
+        cost_change = jnp.where(first, 0.0, state.cost - trial_cost)
+        relative_decrease = jnp.where(first, 0.0, cost_change / jnp.where(step_valid, model_decrease, 1.0))
         accepted = (
-            step_valid
+            ~first
+            & step_valid
             & ~tiny_step
             & jnp.isfinite(trial_cost)
             & (relative_decrease > self.min_relative_decrease)
         )
 
+        moved = first | accepted
         new_params = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), trial, state.params)
-        new_lin = jax.lax.cond(accepted, lambda: ctx.linearize(trial), lambda: state.lin)
-        new_cost = jnp.where(accepted, trial_cost, state.cost)
+        new_lin = jax.lax.cond(moved, lambda: ctx.linearize(new_params), lambda: state.lin)
+        new_cost = jnp.where(first, new_lin.cost, jnp.where(accepted, trial_cost, state.cost))
         new_g = _gradient_max_norm(new_lin)
 
         grown = state.radius / jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * relative_decrease - 1.0) ** 3)
         radius = jnp.where(
-            accepted, jnp.minimum(grown, self.max_radius), state.radius / state.decrease_factor
+            first, state.radius,
+            jnp.where(accepted, jnp.minimum(grown, self.max_radius), state.radius / state.decrease_factor),
         )
-        decrease_factor = jnp.where(accepted, 2.0, 2.0 * state.decrease_factor)
-        iteration = state.iteration + 1
+        decrease_factor = jnp.where(moved, 2.0, 2.0 * state.decrease_factor)
+        iteration = state.iteration + jnp.where(first, 0, 1).astype(state.iteration.dtype)
 
         function_converged = accepted & (jnp.abs(cost_change) <= self.function_tolerance * state.cost)
         # The first condition that holds wins, in this order.
         stops = [
+            (first & ~jnp.isfinite(new_cost), RESULTS.non_finite_initial_cost),
             (tiny_step, RESULTS.parameter_tolerance),
             (function_converged, RESULTS.function_tolerance),
-            (accepted & (new_g <= self.gradient_tolerance), RESULTS.gradient_tolerance),
-            (~accepted & (radius < self.min_radius), RESULTS.min_radius),
+            (moved & (new_g <= self.gradient_tolerance), RESULTS.gradient_tolerance),
+            (~moved & (radius < self.min_radius), RESULTS.min_radius),
             (iteration >= self.max_iterations, RESULTS.max_iterations),
         ]
         result = RESULTS.running
@@ -235,22 +242,25 @@ class LevenbergMarquardt(eqx.Module):
         info = IterationInfo(
             iteration=iteration, cost=new_cost, cost_change=cost_change, gradient_max_norm=new_g,
             step_norm=step_norm, relative_decrease=relative_decrease, radius=radius,
-            accepted=accepted, linear_iterations=step.linear_iterations, result=result,
+            accepted=accepted, linear_iterations=linear_iterations, result=result,
         )
         history = jax.tree_util.tree_map(lambda h, x: h.at[iteration].set(x), state.history, info)
         if self.callback is not None:
-            jax.debug.callback(self.callback, info, ordered=True)
+            # The first pass is the start, not an iteration: callbacks hear iterations only.
+            callback = self.callback
+            jax.debug.callback(lambda info, report: callback(info) if np.all(report) else None,
+                               info, ~first, ordered=True)
         return _State(
             params=new_params, lin=new_lin, cost=new_cost, diagonal=_marquardt_diagonal(new_lin, self),
             gradient_max_norm=new_g, radius=radius, decrease_factor=decrease_factor,
-            iteration=iteration, result=result, history=history,
+            iteration=iteration, result=result, history=history, linearized=jnp.asarray(True),
         )
 
     def postprocess(self, ctx: "_Context", initial: "_State", final: "_State") -> "Solution":
         return Solution(
             value=final.params,
             result=final.result,
-            initial_cost=initial.cost,
+            initial_cost=final.history.cost[0],
             final_cost=final.cost,
             stats=Stats(iterations=final.iteration, history=final.history,
                         linear_solver=ctx.linear_solver),
@@ -352,6 +362,7 @@ class _State(eqx.Module):
     iteration: Int[Array, ""]
     result: RESULTS
     history: IterationInfo
+    linearized: Bool[Array, ""]  # False until the first pass has linearised the start
 
 
 class _Context(eqx.Module):
@@ -389,12 +400,13 @@ def _run(problem: Problem, structure: Structure, params: BAParams, solver: Leven
     running = lambda state: ~solver.terminate(state)
     step = lambda state: solver.step(ctx, state)
     if unrolled:
-        # A fixed-length scan so that reverse mode can differentiate through every iteration;
-        # iterations after termination pass the state through unchanged.
+        # A fixed-length scan so that reverse mode can differentiate through every iteration
+        # (one pass more than iterations: the first linearises the start); passes after
+        # termination leave the state unchanged.
         def scan_step(state, _):
             return jax.lax.cond(running(state), step, lambda s: s, state), None
 
-        final, _ = jax.lax.scan(scan_step, initial, None, length=solver.max_iterations)
+        final, _ = jax.lax.scan(scan_step, initial, None, length=solver.max_iterations + 1)
     else:
         final = jax.lax.while_loop(running, step, initial)
     return solver.postprocess(ctx, initial, final)
@@ -509,10 +521,7 @@ def _solve(problem, params, solver, adjoint, throw) -> Solution:
     elif isinstance(adjoint, ImplicitAdjoint):
         solution = _run(_stop_gradient(problem), structure, _stop_gradient(params), solver)
         x = implicit_solution(problem, structure, params, solution.value, adjoint)
-        # The value is the solver's; the derivative is that of the cost at the (differentiable)
-        # solution, which by the envelope theorem is the derivative of the optimal cost.
-        final = cost(problem, x)
-        final_cost = solution.final_cost + (final - jax.lax.stop_gradient(final))
+        final_cost = _with_cost_derivative(solution.final_cost, problem, x)
         solution = eqx.tree_at(lambda s: (s.value, s.final_cost), solution, (x, final_cost))
     else:
         raise TypeError(
@@ -522,6 +531,29 @@ def _solve(problem, params, solver, adjoint, throw) -> Solution:
     if throw:
         solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
     return solution
+
+
+def _with_cost_derivative(final_cost, problem: Problem, x: BAParams):
+    """`final_cost` (the solver's value) with the derivative of ``cost(problem, x)`` at the
+    differentiable solution `x`, which by the envelope theorem is that of the optimal cost.
+
+    A `custom_jvp`, so that the cost is evaluated only when differentiated: written as
+    ``final_cost + (c - stop_gradient(c))`` it was computed (and compiled) in every solve."""
+    diff, rest = eqx.partition((problem, x), eqx.is_inexact_array)
+    arrays, static = eqx.partition(rest, eqx.is_array)  # indices: arguments, not closed over
+
+    @jax.custom_jvp
+    def envelope(value, diff, arrays):
+        return value
+
+    @envelope.defjvp
+    def envelope_jvp(primals, tangents):
+        value, diff, arrays = primals
+        _, diff_dot, _ = tangents
+        _, cost_dot = jax.jvp(lambda d: cost(*eqx.combine(d, arrays, static)), (diff,), (diff_dot,))
+        return value, cost_dot
+
+    return envelope(final_cost, diff, arrays)
 
 
 def _error_if_out_of_range(problem: Problem) -> Problem:
