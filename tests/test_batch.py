@@ -73,8 +73,10 @@ def test_size_classes_form_a_geometric_ladder():
 
 
 def _growing_scene(num_points):
-    """A pinhole problem with shared intrinsics, a fixed camera, fixed intrinsics coordinates
-    and a robust loss: everything padding has to carry."""
+    """A pinhole problem with shared intrinsics, fixed cameras, fixed intrinsics coordinates
+    and a robust loss: everything padding has to carry. Cameras 0 and 1 fix the gauge, so that
+    the derivative of the points is defined (with the scale free the implicit solve's damping
+    amplified rounding to 1e-8 of the gradient, and padded and plain agreed only by luck)."""
     from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
 
     scene = dict(synthetic_pinhole(seed=5, num_cameras=5, num_points=40, num_intrinsics=2, radial=True,
@@ -83,7 +85,7 @@ def _growing_scene(num_points):
     for key in ("camera_index", "point_index", "observations"):
         scene[key] = np.asarray(scene[key])[keep]
     scene["points"] = np.asarray(scene["points"])[:num_points]
-    problem, exact = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": jaxba.Fix(coordinates=(2, 3))},
+    problem, exact = pinhole_problem(scene, fixed={"cameras": [0, 1], "intrinsics": jaxba.Fix(coordinates=(2, 3))},
                                      loss=jaxba.CauchyLoss(2.0))
     return problem, perturb_pinhole(exact, seed=7)
 

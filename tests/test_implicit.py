@@ -48,6 +48,14 @@ def robust_setup():
     return theta, outer, with_theta
 
 
+@pytest.fixture(scope="module")
+def robust_gradient(robust_setup):
+    """The implicit gradient of the robust scene's outer function at theta, compiled and
+    computed once for the tests that check it against other derivatives."""
+    theta, outer, _ = robust_setup
+    return jax.jit(jax.grad(outer))(theta)
+
+
 def _directions(theta, seed):
     rng = np.random.default_rng(seed)
     return jax.tree_util.tree_map(lambda x: jnp.asarray(rng.standard_normal(np.shape(x))), theta)
@@ -63,9 +71,9 @@ def _along(g, v):
     return sum(jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(v)))
 
 
-def test_implicit_gradient_matches_central_differences(robust_setup):
+def test_implicit_gradient_matches_central_differences(robust_setup, robust_gradient):
     theta, outer, _ = robust_setup
-    grad = jax.jit(jax.grad(outer))(theta)
+    grad = robust_gradient
     f = jax.jit(outer)
     errors = {}
     # Steps where central differences are flat (truncation error below the solve's noise).
@@ -81,10 +89,10 @@ def test_implicit_gradient_matches_central_differences(robust_setup):
     assert max(errors.values()) <= 1e-5, f"relative errors against central differences: {errors}"
 
 
-def test_jvp_equals_vjp_and_unrolled_solve(robust_setup):
+def test_jvp_equals_vjp_and_unrolled_solve(robust_setup, robust_gradient):
     theta, outer, _ = robust_setup
     v = _directions(theta, seed=7)
-    grad = jax.jit(jax.grad(outer))(theta)
+    grad = robust_gradient
     _, tangent = jax.jit(lambda t, v: jax.jvp(outer, (t,), (v,)))(theta, v)
     np.testing.assert_allclose(float(tangent), float(_along(grad, v)), rtol=1e-10)
     unrolled = jax.jit(jax.grad(lambda t: outer(t, jaxba.UnrolledAdjoint(), TIGHT)))(theta)
