@@ -294,9 +294,11 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
 
 
 def zero_linearization(problem: Problem, structure: Structure, dtype) -> Linearization:
-    """A `Linearization` of zeros in the shapes `linearize` returns (the solver's loop state
-    before its first pass). Only the residual of one observation is traced for its size:
-    `jax.eval_shape` of `linearize` traced the whole Jacobian a second time."""
+    """A `Linearization` in the shapes `linearize` returns, for the solver's loop state before
+    its first pass: zero Jacobian, residuals and gradient, identity diagonal blocks, so that a
+    step computed from it is zero and finite (under `vmap` the first pass computes one and
+    selects it away; zero blocks made it NaN). Only the residual of one observation is traced
+    for its size: `jax.eval_shape` of `linearize` traced the whole Jacobian a second time."""
     f = observation_function(problem, structure, lambda r: r)
     one = lambda shape, d=dtype: jax.ShapeDtypeStruct(shape, d)
     r_dim = jax.eval_shape(
@@ -306,12 +308,13 @@ def zero_linearization(problem: Problem, structure: Structure, dtype) -> Lineari
     ).shape[0]
     n_obs = problem.num_observations
     zeros = lambda *shape: jnp.zeros(shape, dtype)
+    identity = lambda rows, dim: jnp.broadcast_to(jnp.eye(dim, dtype=dtype), (rows, dim, dim))
     jacobian = BlockJacobian(tuple(zeros(n_obs, r_dim, b.dim) for b in structure.blocks),
                              zeros(n_obs, r_dim, 3), Incidence.of(problem, structure))
     return Linearization(
         cost=zeros(), residuals=zeros(n_obs, r_dim), jacobian=jacobian,
-        U=tuple(zeros(b.rows, b.dim, b.dim) for b in structure.blocks),
-        V=zeros(structure.num_points, 3, 3), gradient=Tangent.zeros(structure, dtype),
+        U=tuple(identity(b.rows, b.dim) for b in structure.blocks),
+        V=identity(structure.num_points, 3), gradient=Tangent.zeros(structure, dtype),
     )
 
 

@@ -233,3 +233,22 @@ def test_shipped_ladybug_problem_reaches_the_ceres_cost(linear_solver):
     # Ceres 2.1 (same model, no gauge fixing, 50 iterations) reaches 13,344.3 (REFERENCE.md).
     assert float(sol.final_cost) <= 13357.0, float(sol.final_cost)
     assert bool(sol.converged), sol.message
+
+
+@pytest.mark.parametrize("solver", [PCG, DENSE], ids=["pcg", "dense"])
+def test_the_step_from_the_state_before_the_first_pass_is_zero_and_finite(scene, solver):
+    """Under vmap the loop's first pass (which linearises the start) also computes a step from
+    the initial state and selects it away; a NaN there would poison the derivatives of a
+    vmapped unrolled solve and trip jax_debug_nans."""
+    from jaxba._solve import _Context
+    from jaxba._structure import fixed_masks, structure_of
+
+    problem, _, start = scene
+    structure = structure_of(problem, start)
+    ctx = _Context(problem, structure, fixed_masks(structure, problem.fixed, start.points.dtype),
+                   solver.linear_solver)
+    trial, trial_cost, step_norm, model_decrease, _ = eqx.filter_jit(
+        lambda state: solver._try_step(ctx, state))(solver.init(ctx, start))
+    assert float(step_norm) == 0.0 and float(model_decrease) == 0.0 and np.isfinite(float(trial_cost))
+    for got, want in zip(jax.tree_util.tree_leaves(trial), jax.tree_util.tree_leaves(start)):
+        np.testing.assert_array_equal(got, want)
