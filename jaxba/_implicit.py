@@ -179,28 +179,44 @@ def _solve_normal(structure, camera_pairs, normal, masks, b, adjoint: ImplicitAd
     return jax.lax.fori_loop(0, 1 + adjoint.refinement_steps, refine, x)
 
 
+def attach_derivative(value, inputs, tangent_of):
+    """`value`, with the derivative ``tangent_of(value, diff, diff_dot, rebuild)`` with respect
+    to the floating-point arrays of the pytree `inputs`: `diff` are those arrays (a partition of
+    `inputs`), `diff_dot` their tangents, and ``rebuild(diff)`` is `inputs` again.
+
+    A `jax.custom_jvp` whose arguments are every array of `inputs` (the integer ones too: a
+    custom_jvp rule must not close over tracers), so that nothing is computed for the
+    derivative unless something is differentiated."""
+    diff, rest = eqx.partition(inputs, eqx.is_inexact_array)
+    arrays, static = eqx.partition(rest, eqx.is_array)
+
+    @jax.custom_jvp
+    def attach(value, diff, arrays):
+        return value
+
+    @attach.defjvp
+    def attach_jvp(primals, tangents):
+        value, diff, arrays = primals
+        _, diff_dot, _ = tangents
+        rebuild = lambda d: eqx.combine(d, arrays, static)
+        return value, tangent_of(value, diff, diff_dot, rebuild)
+
+    return attach(value, diff, arrays)
+
+
 def implicit_solution(problem: Problem, structure: Structure, params0: BAParams, x_star: BAParams,
                       adjoint: ImplicitAdjoint):
     """``x_star`` (already solved) with the implicit-function derivative attached, as a function
     of every floating-point array of `problem` and `params0`."""
-    diff, rest = eqx.partition((problem, params0), eqx.is_inexact_array)
-    arrays, static = eqx.partition(rest, eqx.is_array)
 
-    @jax.custom_jvp
-    def attach(x_star, diff, arrays):
-        return x_star
-
-    @attach.defjvp
-    def attach_jvp(primals, tangents):
-        x_star, diff, arrays = primals
-        _, diff_dot, _ = tangents
-        problem, params0 = eqx.combine(diff, arrays, static)
+    def tangent_of(x_star, diff, diff_dot, rebuild):
+        problem, params0 = rebuild(diff)
         dtype = x_star.points.dtype
         masks = fixed_masks(structure, problem.fixed, dtype)
         fixed = _ambient_fixed(problem, structure, masks)
 
         def G(diff):
-            problem, params0 = eqx.combine(diff, arrays, static)
+            problem, params0 = rebuild(diff)
             return tangent_gradient(problem, structure, _with_fixed_from(structure, x_star, params0, fixed), masks)
 
         _, G_dot = jax.jvp(G, (diff,), (diff_dot,))
@@ -221,6 +237,6 @@ def implicit_solution(problem: Problem, structure: Structure, params0: BAParams,
         zeros = jax.tree_util.tree_map(jnp.zeros_like, delta_dot)
         _, moved = jax.jvp(lambda d: retract(problem, structure, x_star, d), (zeros,), (delta_dot,))
         params0_dot = diff_dot[1]
-        return x_star, _with_fixed_from(structure, moved, params0_dot, fixed)
+        return _with_fixed_from(structure, moved, params0_dot, fixed)
 
-    return attach(_stop_gradient(x_star), diff, arrays)
+    return attach_derivative(_stop_gradient(x_star), (problem, params0), tangent_of)

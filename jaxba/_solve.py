@@ -19,7 +19,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._batch import capacity_of, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize, zero_linearization
-from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution
+from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
 from ._problem import BAParams, Problem, _check_groups, check, cost, retract
@@ -539,21 +539,10 @@ def _with_cost_derivative(final_cost, problem: Problem, x: BAParams):
 
     A `custom_jvp`, so that the cost is evaluated only when differentiated: written as
     ``final_cost + (c - stop_gradient(c))`` it was computed (and compiled) in every solve."""
-    diff, rest = eqx.partition((problem, x), eqx.is_inexact_array)
-    arrays, static = eqx.partition(rest, eqx.is_array)  # indices: arguments, not closed over
+    def tangent_of(value, diff, diff_dot, rebuild):
+        return jax.jvp(lambda d: cost(*rebuild(d)), (diff,), (diff_dot,))[1]
 
-    @jax.custom_jvp
-    def envelope(value, diff, arrays):
-        return value
-
-    @envelope.defjvp
-    def envelope_jvp(primals, tangents):
-        value, diff, arrays = primals
-        _, diff_dot, _ = tangents
-        _, cost_dot = jax.jvp(lambda d: cost(*eqx.combine(d, arrays, static)), (diff,), (diff_dot,))
-        return value, cost_dot
-
-    return envelope(final_cost, diff, arrays)
+    return attach_derivative(final_cost, (problem, x), tangent_of)
 
 
 def _error_if_out_of_range(problem: Problem) -> Problem:
