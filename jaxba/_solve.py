@@ -141,8 +141,8 @@ class LevenbergMarquardt(eqx.Module):
     def init(self, ctx: "_Context", params: BAParams) -> "_State":
         """The state before the first pass of the loop: `params` not yet linearised. The first
         `step` linearises them and sets the initial result (non-finite cost, already converged,
-        no iterations allowed, or running); the loop thus holds the one linearisation site of
-        the program (two sites compiled the residual's Jacobian twice: 0.55 s of its 2.4 s)."""
+        no iterations allowed, or running). The loop thus holds the one linearisation site of
+        the program: with a second one here, XLA compiled the residual's Jacobian twice."""
         dtype = params.points.dtype
         lin = zero_linearization(ctx.problem, ctx.structure, dtype)
         zero = jnp.zeros((), dtype)
