@@ -32,14 +32,16 @@ from ._structure import structure_of
 SIZE_CLASS_GROWTH = 1.5
 
 
-def _concrete(*xs) -> bool:
+def is_concrete(*xs) -> bool:
+    """Whether nothing in the pytrees `xs` is traced (a call with concrete arrays, not under
+    `jax.jit`, `vmap` or `grad`)."""
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
 
 
 def _concatenate(parts):
     """``jnp.concatenate`` along axis 0, in NumPy when nothing is traced (no kernel to compile
     for each new shape)."""
-    if _concrete(parts):
+    if is_concrete(parts):
         return jnp.asarray(np.concatenate([np.asarray(p) for p in parts]))
     return jnp.concatenate(parts)
 
@@ -51,14 +53,14 @@ def _pad_rows(x, n):
         raise ValueError(f"cannot pad {x.shape[0]} rows down to {n}.")
     if extra == 0:
         return x
-    if _concrete(x):
+    if is_concrete(x):
         host = np.asarray(x)
         return jnp.asarray(np.concatenate([host, np.repeat(host[-1:], extra, axis=0)]))
     return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
 
 
 def _first_rows(x, n):
-    return jnp.asarray(np.asarray(x)[:n]) if _concrete(x) else x[:n]
+    return jnp.asarray(np.asarray(x)[:n]) if is_concrete(x) else x[:n]
 
 
 def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int, dim: int) -> Fix:
@@ -68,7 +70,7 @@ def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int, dim: int) -> Fix
     if fix is None:
         old = np.zeros((old_rows, dim), bool)
     else:
-        old = fix.resolve(old_rows, dim, bool, xp=np if _concrete(fix) else jnp)
+        old = fix.resolve(old_rows, dim, bool, xp=np if is_concrete(fix) else jnp)
     return Fix(mask=_concatenate([old, np.ones((new_rows - old_rows, dim), bool)]))
 
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batch import capacity_of, pad, unpad
+from ._batch import capacity_of, is_concrete, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
@@ -459,8 +459,7 @@ def solve(
     """
     if capacity is not None:
         return _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacity)
-    leaves = jax.tree_util.tree_leaves((problem, params))
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+    if not is_concrete(problem, params):
         return _solve(problem, params, solver, adjoint, throw)
     if throw:
         check(problem, params)
@@ -488,8 +487,7 @@ def _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacit
         sizes = capacity
     else:
         raise ValueError(f"capacity must be None, 'size_class' or a dict of jaxba.pad's sizes, got {capacity!r}.")
-    leaves = jax.tree_util.tree_leaves((problem, params))
-    if throw and not any(isinstance(leaf, jax.core.Tracer) for leaf in leaves):
+    if throw and is_concrete(problem, params):
         check(problem, params)  # before padding, so that a message names the user's rows
     _check_shapes(problem, params)
     _check_groups(problem, params)
