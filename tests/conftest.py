@@ -1,6 +1,16 @@
+import os
 from pathlib import Path
 
-import jax
+# Without XLA's CPU fusion emitters a solver compiles in a third to a half less time but runs
+# 20-45 % slower (docs/performance.md). The suite is compile-bound, so it uses the other
+# pipeline, set before jax starts so that notebook kernels and command-line subprocesses
+# inherit it: 27 % less time on test_solve, test_docs and test_batch. JAXBA_TEST_XLA_DEFAULTS=1
+# runs the suite with XLA's defaults, as users' solves and the benchmarks run.
+if os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
+    os.environ["XLA_FLAGS"] = " ".join(
+        filter(None, [os.environ.get("XLA_FLAGS"), "--xla_cpu_use_fusion_emitters=false"]))
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
