@@ -25,7 +25,7 @@ from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
 from ._problem import BAParams, Problem, _check_groups, check, cost, retract
 from ._schur import schur_solve
 from ._static import require_python_numbers
-from ._structure import FixedMasks, Structure, Tangent, fixed_masks, structure_of
+from ._structure import FixedMasks, Structure, Tangent, block_values, fixed_masks, structure_of
 
 
 class RESULTS(eqx.Enumeration):
@@ -99,7 +99,8 @@ class LevenbergMarquardt(eqx.Module):
     - `max_iterations`: iterations, accepted and rejected together (Ceres counts both).
     - `function_tolerance`: stop when ``|Δcost| ≤ function_tolerance · cost`` on a step.
     - `gradient_tolerance`: stop when ``max|Jᵀr| ≤ gradient_tolerance``.
-    - `parameter_tolerance`: stop when ``‖δ‖ ≤ parameter_tolerance · (‖x‖ + parameter_tolerance)``.
+    - `parameter_tolerance`: stop when ``‖δ‖ ≤ parameter_tolerance · (‖x‖ + parameter_tolerance)``,
+      with ``‖x‖`` over the free parameters only (fixed ones do not move).
     - `initial_radius`, `max_radius`, `min_radius`: the trust region; damping is ``1/radius``.
     - `min_diagonal`, `max_diagonal`: the clamp of Marquardt's ``diag(JᵀJ)``.
     - `min_relative_decrease`: the smallest ``ρ`` that accepts a step.
@@ -197,7 +198,7 @@ class LevenbergMarquardt(eqx.Module):
         trial, trial_cost, step_norm, model_decrease, linear_iterations = jax.lax.cond(
             first, no_step, lambda: self._try_step(ctx, state))
         step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
-        x_norm = _norm(state.params)
+        x_norm = _free_norm(ctx, state.params)
         tiny_step = ~first & step_valid & (
             step_norm <= self.parameter_tolerance * (x_norm + self.parameter_tolerance)
         )
@@ -387,9 +388,30 @@ def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt) -> Tange
     return jax.tree_util.tree_map(clamp, lin.normal.diagonal())
 
 
-def _norm(params_like) -> Float[Array, ""]:
-    leaves = jax.tree_util.tree_leaves(params_like)
-    return jnp.sqrt(sum(jnp.sum(x * x) for x in leaves))
+def _norm(tree) -> Float[Array, ""]:
+    return jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def _free_norm(ctx: "_Context", params: BAParams) -> Float[Array, ""]:
+    """``‖x‖`` over the free parameters only, the scale of the parameter tolerance.
+
+    Fixed values do not move, so they say nothing about how small a step is: with them, a
+    motion-only solve against a large fixed map, or a size-class solve (whose padded rows are
+    fixed copies of a real row), stopped on a step that the same free unknowns alone would not
+    call small. A row stored in more numbers than its tangent (a quaternion) counts whole when
+    any of its coordinates is free."""
+    kinds = zip(block_values(params, ctx.structure) + (params.points,),
+                ctx.masks.reduced + (ctx.masks.points,))
+    total = jnp.zeros((), params.points.dtype)
+    for values, fixed in kinds:
+        squares = values * values
+        if fixed is not None:
+            free = 1.0 - fixed
+            if free.shape[1] != values.shape[1]:
+                free = jnp.max(free, axis=1, keepdims=True)
+            squares = squares * free
+        total = total + jnp.sum(squares)
+    return jnp.sqrt(total)
 
 
 def _run(problem: Problem, structure: Structure, params: BAParams, solver: LevenbergMarquardt,

@@ -40,6 +40,22 @@ def test_padded_solve_equals_unpadded():
     np.testing.assert_array_equal(grown.params.points[24:], padded_init.points[24:])
 
 
+def test_padded_rows_do_not_loosen_the_parameter_tolerance():
+    # Padded rows are fixed copies of a real row. Counted in the step test's ||x||, they made a
+    # padded solve call a step small that the plain solve did not; only free parameters count.
+    problem, init = small_problem(0, 4, 24)
+    padded, padded_init = jaxba.pad(problem, init, num_observations=problem.num_observations,
+                                    num_cameras=40, num_points=400)
+    solver = jaxba.LevenbergMarquardt(max_iterations=15, linear_solver=jaxba.DenseSchur(),
+                                      function_tolerance=0.0, parameter_tolerance=1e-4)
+    run = eqx.filter_jit(lambda p, x: jaxba.solve(p, x, solver))
+    plain, grown = run(problem, init), run(padded, padded_init)
+    assert plain.result_name == "parameter_tolerance"
+    assert grown.result_name == plain.result_name
+    assert int(grown.iterations) == int(plain.iterations)
+    np.testing.assert_allclose(grown.final_cost, plain.final_cost, rtol=1e-12)
+
+
 def test_vmap_over_problems_of_different_sizes_equals_a_loop():
     # Different sizes, and different numbers of fixed cameras: padding turns them into masks.
     items = [small_problem(seed, num_cameras, num_points, fixed) for seed, num_cameras, num_points, fixed in
