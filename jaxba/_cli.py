@@ -82,6 +82,11 @@ def _parser():
                         "centres (PLY) into DIR; nothing is overwritten")
     p.add_argument("--fix-intrinsics", action="store_true",
                    help="COLMAP: hold the intrinsics fixed (they are refined by default)")
+    p.add_argument("--normalize", action="store_true",
+                   help="BAL: solve the scene moved and scaled as Ceres' BALProblem::Normalize does "
+                        "(median point at the origin, points' median absolute deviation 100) and map "
+                        "the result back; for large (e.g. georeferenced) coordinates, where the plain "
+                        "solve stalls")
     p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--compilation-cache", metavar="DIR", default=_default_cache_dir(),
@@ -190,6 +195,11 @@ def _output_paths(args):
     return out_dir, refined, ply_path, cameras_path
 
 
+# bal.offset_ratio above which the command line suggests --normalize: the shared BAL problems
+# lie at 1.3-1.8, and problem-49 moved 1e4 away (ratio 5.7e3) already stalled.
+_FAR_FROM_THE_ORIGIN = 100.0
+
+
 def _load(args):
     """``(problem, params, counts, write)`` for a BAL file or a COLMAP model directory;
     ``write(outputs, params)`` writes the refined result and returns what it wrote."""
@@ -201,6 +211,8 @@ def _load(args):
     dtype = np.float32 if args.float32 else np.float64
     path = Path(args.file)
     if path.is_dir():
+        if args.normalize:
+            raise ValueError("--normalize applies to BAL files; recentre a COLMAP model before solving it.")
         rec = colmap.read(path)
         binary = (path / "images.bin").exists()
         problem, params, index = colmap.to_problem(
@@ -222,14 +234,24 @@ def _load(args):
     if args.fix_intrinsics:
         raise ValueError("--fix-intrinsics applies to COLMAP models; BAL cameras hold f, k1, k2 in the camera rows.")
     data = bal.read(path)
-    problem, params = bal.to_problem(data, camera_pairs=pairs, dtype=dtype)
+    ratio = bal.offset_ratio(data)
+    if not args.normalize and ratio > _FAR_FROM_THE_ORIGIN:
+        print(f"note: the scene's median point lies {ratio:.3g} times the points' spread from the "
+              "origin; Levenberg-Marquardt converges poorly in such coordinates (problem-49 moved "
+              "1e4 away stopped 1.3% above its optimum): --normalize solves it recentred.",
+              file=sys.stderr, flush=True)
+    solved = bal.normalize(data) if args.normalize else data
+    problem, params = bal.to_problem(solved, camera_pairs=pairs, dtype=dtype)
     counts = dict(cameras=data.num_cameras, points=data.num_points, observations=data.num_observations)
 
     def write(outputs, solution_params):
         out_dir, bal_path, ply_path, cameras_path = outputs
-        bal.save(bal_path, problem, solution_params)
-        ply.write_points(ply_path, np.asarray(solution_params.points))
-        ply.write_cameras(cameras_path, bal.camera_centers(np.asarray(solution_params.cameras)))
+        result = bal.from_params(problem, solution_params)
+        if args.normalize:
+            result = bal.denormalize(result, data)
+        bal.write(bal_path, result)
+        ply.write_points(ply_path, result.points)
+        ply.write_cameras(cameras_path, bal.camera_centers(result.cameras))
         return {"output_bal": str(bal_path), "output_ply": str(ply_path),
                 "output_cameras_ply": str(cameras_path)}
 
@@ -314,6 +336,7 @@ def _solve(args) -> int:
         "parameters": int(sum(x.size for x in jax.tree_util.tree_leaves(user_params))),
         "residuals": residual_count,
         "size_class": capacity,
+        "normalized": bool(getattr(args, "normalize", False)),
         "linear_solver": type(sol.stats.linear_solver).__name__,
         "dtype": dtype,
         "initial_cost": float(sol.initial_cost),

@@ -24,7 +24,7 @@ from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_t
 from ._problem import BAParams, Problem, float_dtype
 
 __all__ = ["BALData", "read", "load", "to_problem", "from_params", "write", "save", "camera_centers",
-           "normalize", "perturb"]
+           "normalize", "denormalize", "offset_ratio", "perturb"]
 
 
 class BALData:
@@ -261,22 +261,53 @@ def camera_centers(cameras: np.ndarray) -> np.ndarray:
     return np.asarray(jax.vmap(lambda c: angle_axis_rotate(-c[:3], -c[3:6]))(cameras))
 
 
-def normalize(data: BALData) -> BALData:
-    """Ceres' ``BALProblem::Normalize``: move the median point to the origin and scale so that
-    the median absolute deviation (L1) of the points is 100. Returns new data."""
-    points = data.points
+def _median_and_spread(points):
+    """The median point and the points' median absolute deviation (L1) from it."""
     median = np.median(points, axis=0)
-    mad = np.median(np.abs(points - median).sum(axis=1))
+    return median, np.median(np.abs(points - median).sum(axis=1))
+
+
+def _similarity(data: BALData):
+    """Ceres' normalisation of `data`: the median point and the factor that makes the points'
+    median absolute deviation (L1) 100."""
+    median, mad = _median_and_spread(data.points)
     if not mad > 0:
         raise ValueError("cannot normalise: the points' median absolute deviation is zero.")
-    scale = 100.0 / mad
-    new_points = scale * (points - median)
-    centers = scale * (camera_centers(data.cameras) - median)
-    aa = jax.numpy.asarray(data.cameras[:, :3])
-    t = -np.asarray(jax.vmap(angle_axis_rotate)(aa, jax.numpy.asarray(centers)))
+    return median, 100.0 / mad
+
+
+def _transformed(data: BALData, points, centers) -> BALData:
+    """`data` with new points and camera centres (rotations and intrinsics kept)."""
+    angle_axis = jax.numpy.asarray(data.cameras[:, :3])
     cameras = data.cameras.copy()
-    cameras[:, 3:6] = t
-    return BALData(data.camera_index, data.point_index, data.observations, cameras, new_points)
+    cameras[:, 3:6] = -np.asarray(jax.vmap(angle_axis_rotate)(angle_axis, jax.numpy.asarray(centers)))
+    return BALData(data.camera_index, data.point_index, data.observations, cameras, points)
+
+
+def normalize(data: BALData) -> BALData:
+    """Ceres' ``BALProblem::Normalize``: move the median point to the origin and scale so that
+    the median absolute deviation (L1) of the points is 100. Returns new data.
+
+    Reprojection errors are unchanged (a similarity of the world), but Levenberg-Marquardt
+    converges far better on the normalised scene when the coordinates are large, for example
+    georeferenced: `denormalize` maps a solution back."""
+    median, scale = _similarity(data)
+    return _transformed(data, scale * (data.points - median), scale * (camera_centers(data.cameras) - median))
+
+
+def denormalize(data: BALData, original: BALData) -> BALData:
+    """Map `data` (a solution of ``normalize(original)``) back into the coordinates of
+    `original`: the inverse of the similarity `normalize` applied to it. Returns new data."""
+    median, scale = _similarity(original)
+    return _transformed(data, data.points / scale + median, camera_centers(data.cameras) / scale + median)
+
+
+def offset_ratio(data: BALData) -> float:
+    """How far the scene lies from the origin, in units of its own size: the norm of the median
+    point over the points' median absolute deviation (L1). About 1-2 on the shared BAL
+    problems; georeferenced scenes reach 1e4 and more, where an unnormalised solve stalls."""
+    median, mad = _median_and_spread(data.points)
+    return float(np.linalg.norm(median) / mad) if mad > 0 else float("inf")
 
 
 def perturb(

@@ -92,6 +92,17 @@ def dense_jacobian(problem, params):
     return jax.jacfwd(f)(flat(params))
 
 
+def moved_bal(data, offset):
+    """BAL data with the world moved by `offset`: points and camera centres shifted, so every
+    pixel is unchanged (``t' = t - R offset``)."""
+    offset = np.asarray(offset, dtype=np.float64)
+    cameras = data.cameras.copy()
+    cameras[:, 3:6] -= np.asarray(jax.vmap(jaxba.angle_axis_rotate, in_axes=(0, None))(
+        jnp.asarray(cameras[:, :3]), jnp.asarray(offset)))
+    return jaxba.bal.BALData(data.camera_index, data.point_index, data.observations, cameras,
+                             data.points + offset)
+
+
 def write_bal_text(path, cam_idx, pt_idx, obs, cameras, points):
     with open(path, "w") as f:
         f.write(f"{cameras.shape[0]} {points.shape[0]} {obs.shape[0]}\n")

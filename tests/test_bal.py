@@ -9,7 +9,7 @@ import pytest
 import jaxba
 from jaxba import bal
 from conftest import SHIPPED_BAL
-from helpers import synthetic_bal, write_bal_text
+from helpers import moved_bal, synthetic_bal, write_bal_text
 
 GOOD = """2 3 4
 0 0 1.5 -2.5
@@ -137,6 +137,10 @@ def test_normalize_keeps_the_cost_and_scales_the_points(tmp_path):
     np.testing.assert_allclose(mad, 100.0, rtol=1e-9)
     cost = lambda d: float(jaxba.cost(*bal.to_problem(d)))
     np.testing.assert_allclose(cost(normalized), cost(data), rtol=1e-9)
+    back = bal.denormalize(normalized, data)
+    np.testing.assert_allclose(back.points, data.points, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(back.cameras, data.cameras, rtol=1e-12, atol=1e-12)
+    assert 0 < bal.offset_ratio(data) < 100 < bal.offset_ratio(moved_bal(data, [1e5, 0, 0]))
 
 
 def test_perturb_is_seeded_and_moves_what_it_is_asked_to():

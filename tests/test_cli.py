@@ -6,10 +6,11 @@ import sys
 import numpy as np
 import pytest
 
+import jaxba
 from jaxba import bal, ply
 from jaxba._cli import main
 from conftest import ROOT, SHIPPED_BAL
-from helpers import synthetic_bal, write_bal_text
+from helpers import moved_bal, synthetic_bal, write_bal_text
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +45,34 @@ def test_json_summary_and_output_files(small_file, tmp_path, capsys):
     # A second run into the same directory refuses to overwrite the earlier results.
     assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--output", str(out_dir)]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_normalize_solves_a_far_scene_and_writes_it_back_in_its_own_frame(small_file, tmp_path, capsys):
+    near = bal.read(small_file)
+    offset = np.array([1e6, -5e5, 2.5e5])  # georeferenced-like coordinates, identical pixels
+    far_file = tmp_path / "far.txt"
+    bal.write(far_file, moved_bal(near, offset))
+    before = far_file.read_bytes()
+
+    def run(path, out, *extra):
+        assert main(["solve", "--no-compilation-cache", str(path), "--json", "--quiet",
+                     "--output", str(tmp_path / out), *extra]) == 0
+        captured = capsys.readouterr()
+        return json.loads(captured.out), captured.err
+
+    _, err = run(far_file, "plain")
+    assert "--normalize" in err  # the far scene is pointed out
+    summary, err = run(far_file, "far", "--normalize")
+    assert "--normalize" not in err and summary["normalized"]
+    far = bal.read(summary["output_bal"])
+    # Written back in the input's frame: the cost of the written file is the reported one.
+    np.testing.assert_allclose(float(jaxba.cost(*bal.to_problem(far))), summary["final_cost"], rtol=1e-6)
+    near_summary, _ = run(small_file, "near", "--normalize")
+    refined_near = bal.read(near_summary["output_bal"])
+    np.testing.assert_allclose(summary["final_cost"], near_summary["final_cost"], rtol=1e-8)
+    np.testing.assert_allclose(far.points - offset, refined_near.points, atol=1e-6)
+    np.testing.assert_allclose(far.cameras[:, 6:], refined_near.cameras[:, 6:], rtol=1e-8)
+    assert far_file.read_bytes() == before
 
 
 def test_progress_lines_and_summary(small_file, capsys):
