@@ -1,3 +1,4 @@
+import hashlib
 import os
 from pathlib import Path
 
@@ -11,8 +12,26 @@ if os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
         filter(None, [os.environ.get("XLA_FLAGS"), "--xla_cpu_use_fusion_emitters=false"]))
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_BAL = ROOT / "data" / "problem-49-7776-pre.txt.bz2"
+INPUT_DATA = (ROOT / "data", ROOT.parent / "shared" / "data")
+
+
+def _digests(roots):
+    return {path: hashlib.sha256(path.read_bytes()).hexdigest()
+            for root in roots if root.is_dir() for path in sorted(root.rglob("*")) if path.is_file()}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def input_files_are_never_changed():
+    """No run may change a file it was given: every file of the shipped and the shared data
+    (about 20 MB) hashes the same after the suite as before it, and none appears or goes."""
+    before = _digests(INPUT_DATA)
+    yield
+    after = _digests(INPUT_DATA)
+    changed = sorted(str(p) for p in before.keys() | after.keys() if before.get(p) != after.get(p))
+    assert not changed, f"the suite changed, added or removed input files: {changed}"
