@@ -336,7 +336,7 @@ def _solve(args) -> int:
         "parameters": int(sum(x.size for x in jax.tree_util.tree_leaves(user_params))),
         "residuals": residual_count,
         "size_class": capacity,
-        "normalized": bool(getattr(args, "normalize", False)),
+        "normalized": args.normalize,
         "linear_solver": type(sol.stats.linear_solver).__name__,
         "dtype": dtype,
         "initial_cost": float(sol.initial_cost),

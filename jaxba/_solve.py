@@ -395,11 +395,11 @@ def _norm(tree) -> Float[Array, ""]:
 def _free_norm(ctx: "_Context", params: BAParams) -> Float[Array, ""]:
     """``‖x‖`` over the free parameters only, the scale of the parameter tolerance.
 
-    Fixed values do not move, so they say nothing about how small a step is: with them, a
-    motion-only solve against a large fixed map, or a size-class solve (whose padded rows are
-    fixed copies of a real row), stopped on a step that the same free unknowns alone would not
-    call small. A row stored in more numbers than its tangent (a quaternion) counts whole when
-    any of its coordinates is free."""
+    Fixed values do not move, so they say nothing about how small a step is. Counted, they let
+    a size-class solve (whose padded rows are fixed copies of a real row) stop an iteration
+    before the plain one (tests/test_batch.py), and a large fixed map would loosen the test of
+    a motion-only solve the same way. A row stored in more numbers than its tangent (a
+    quaternion) counts whole when any of its coordinates is free."""
     kinds = zip(block_values(params, ctx.structure) + (params.points,),
                 ctx.masks.reduced + (ctx.masks.points,))
     total = jnp.zeros((), params.points.dtype)
