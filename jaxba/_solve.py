@@ -491,7 +491,7 @@ def solve(
         # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
         # otherwise run after the limit is lifted.
         solution = jax.block_until_ready(_solve(problem, params, solver, adjoint, False))
-    if isinstance(solution.result._value, jax.core.Tracer):
+    if not is_concrete(solution.result):
         # Concrete inputs closed over by an outer jax.jit: the solve was staged into that trace,
         # so its failure can only be reported at run time.
         return RESULTS.non_finite_initial_cost.error_if(solution, solution.failed) if throw else solution
