@@ -72,7 +72,8 @@ def _parser():
                         "chosen by size (default)")
     p.add_argument("--max-iterations", type=int, default=50)
     p.add_argument("--function-tolerance", type=float, default=1e-6)
-    p.add_argument("--eta", type=float, default=0.1, help="PCG forcing tolerance")
+    p.add_argument("--eta", type=float, default=None,
+                   help="PCG forcing tolerance (default 0.1 in float64, 0.01 in float32)")
     p.add_argument("--float32", action="store_true", help="solve in float32 instead of float64")
     p.add_argument("--json", action="store_true",
                    help="print one JSON summary on standard output (progress goes to stderr)")
@@ -280,8 +281,8 @@ def _solve(args) -> int:
     t0 = time.perf_counter()
     problem, params, counts, write = _load(args)
     load_seconds = time.perf_counter() - t0
-    linear_solver = {"auto": None, "dense": jaxba.DenseSchur(),
-                     "pcg": jaxba.SchurPCG(eta=args.eta)}[args.linear_solver]
+    pcg = jaxba.SchurPCG(eta=args.eta)  # eta None: the default for the solve's dtype
+    linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": pcg}[args.linear_solver]
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     capacity = jaxba.capacity_of(problem) if args.size_class else None
     user_params, residual_count = params, int(problem.observations.size)
@@ -289,7 +290,7 @@ def _solve(args) -> int:
         problem, params = jaxba.pad(problem, params, **capacity)
     structure = problem.structure  # the loaders record the dimensions
     if linear_solver is None and isinstance(structure.automatic_linear_solver(params.points.dtype), jaxba.SchurPCG):
-        linear_solver = jaxba.SchurPCG(eta=args.eta)
+        linear_solver = pcg
     monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet)
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,

@@ -8,7 +8,7 @@ multi-device PCG) is one more final subclass of `AbstractReducedSolver`; nothing
 """
 
 import abc
-from typing import ClassVar
+from typing import ClassVar, Optional
 
 import equinox as eqx
 import jax
@@ -17,6 +17,9 @@ import lineax as lx
 
 from . import _blocks as blocks
 from ._static import require_python_numbers
+
+FLOAT64_ETA = 0.1
+FLOAT32_ETA = 0.01
 
 
 class AbstractReducedSolver(eqx.Module):
@@ -48,18 +51,29 @@ class SchurPCG(AbstractReducedSolver):
     per camera and per parameter-group row (`ReducedSystem.diagonal_blocks`).
     The iteration stops, as Ceres' does inside Levenberg-Marquardt, when the quadratic model
     ``Q(x) = ½xᵀSx - bᵀx`` stalls: ``i·(Q_i - Q_{i-1})/Q_i < eta`` (Nash and Sofer's forcing
-    test), or after `max_iterations`. ``eta = 0.1`` is Ceres' default; Ceres' BAL example uses
-    1e-2, which costs about twice the PCG iterations for the same final cost on Ladybug-49.
+    test), or after `max_iterations`.
+
+    `eta` defaults to ``None``: 0.1 (Ceres' default) for float64 systems and 0.01 (the value of
+    Ceres' BAL example) for float32 ones. In float64, 0.01 costs about twice the PCG iterations
+    for the same final cost on Ladybug-49; in float32, 0.1 stopped problem-73 0.33 % above the
+    float64 cost, 0.01 within 0.001 % (docs/solvers.md, float32).
     """
 
-    eta: float = eqx.field(static=True, default=1e-1)
+    eta: Optional[float] = eqx.field(static=True, default=None)
     max_iterations: int = eqx.field(static=True, default=500)
     min_iterations: int = eqx.field(static=True, default=1)
 
     def __check_init__(self):
         require_python_numbers(self, {"max_iterations": int, "min_iterations": int}, ("eta",))
 
+    def forcing_tolerance(self, dtype) -> float:
+        """`eta`, or its default for systems of `dtype`."""
+        if self.eta is not None:
+            return self.eta
+        return FLOAT32_ETA if jnp.dtype(dtype) == jnp.float32 else FLOAT64_ETA
+
     def solve(self, system) -> tuple:
+        eta = self.forcing_tolerance(system.b[0].dtype)
         P_inv = tuple(jnp.linalg.inv(D) for D in system.diagonal_blocks())
         b = system.b
 
@@ -87,7 +101,7 @@ class SchurPCG(AbstractReducedSolver):
             i = i + 1
             Q = -0.5 * (dot(b, x) + dot(r, x))
             zeta = i * (Q - Q_prev) / jnp.where(Q == 0, 1.0, Q)
-            converged = (zeta < self.eta) & (i >= self.min_iterations)
+            converged = (zeta < eta) & (i >= self.min_iterations)
             z = precondition(r)
             rz_new = dot(r, z)
             beta = rz_new / jnp.where(rz == 0, 1.0, rz)

@@ -97,7 +97,8 @@ class LevenbergMarquardt(eqx.Module):
       Cholesky when the problem has camera-pair lists, at most ``DENSE_SCHUR_MAX_SIZE`` (5000)
       reduced unknowns and float64 parameters, else PCG (always PCG in float32).
     - `max_iterations`: iterations, accepted and rejected together (Ceres counts both).
-    - `function_tolerance`: stop when ``|Δcost| ≤ function_tolerance · cost`` on a step.
+    - `function_tolerance`: stop when a trial step, accepted or not, changes the cost by
+      ``|Δcost| ≤ function_tolerance · cost`` (Ceres' test).
     - `gradient_tolerance`: stop when ``max|Jᵀr| ≤ gradient_tolerance``.
     - `parameter_tolerance`: stop when ``‖δ‖ ≤ parameter_tolerance · (‖x‖ + parameter_tolerance)``,
       with ``‖x‖`` over the free parameters only (fixed ones do not move).
@@ -226,7 +227,11 @@ class LevenbergMarquardt(eqx.Module):
         decrease_factor = jnp.where(moved, 2.0, 2.0 * state.decrease_factor)
         iteration = state.iteration + jnp.where(first, 0, 1).astype(state.iteration.dtype)
 
-        function_converged = accepted & (jnp.abs(cost_change) <= self.function_tolerance * state.cost)
+        # Tested on every finite trial, accepted or not, as Ceres does: near the minimum a
+        # float32 cost is only resolved to about 1e-6 of itself, so steps there fail the ratio
+        # test at random, and waiting for an accepted one cost problem-16 six iterations.
+        function_converged = (~first & step_valid & jnp.isfinite(trial_cost)
+                              & (jnp.abs(cost_change) <= self.function_tolerance * state.cost))
         # The first condition that holds wins, in this order.
         stops = [
             (first & ~jnp.isfinite(new_cost), RESULTS.non_finite_initial_cost),

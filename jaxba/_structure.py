@@ -93,8 +93,9 @@ class Structure(eqx.Module):
 
     def automatic_linear_solver(self, dtype) -> AbstractReducedSolver:
         """`DenseSchur` where it fits (`dense_schur_fits`) and the problem is float64, else
-        `SchurPCG`. In float32 the explicit reduced matrix loses definiteness: dense steps were
-        NaN on 6 of the 8 shared BAL problems (docs/solvers.md, float32), where PCG converges."""
+        `SchurPCG` (whose forcing tolerance follows the dtype). In float32 the explicit reduced
+        matrix loses definiteness: dense steps were NaN on 6 of the 8 shared BAL problems
+        (docs/solvers.md, float32), where PCG converges."""
         if self.dense_schur_fits and jnp.dtype(dtype) != jnp.float32:
             return DenseSchur()
         return SchurPCG()

@@ -8,7 +8,7 @@ import pytest
 
 import jaxba
 from jaxba import RESULTS
-from conftest import SHIPPED_BAL
+from conftest import ROOT, SHIPPED_BAL
 from helpers import perturbed, similarity_align, synthetic_problem
 
 # One problem shape and a few solver settings for the whole module, so that each compiles once.
@@ -252,3 +252,37 @@ def test_the_step_from_the_state_before_the_first_pass_is_zero_and_finite(scene,
     assert float(step_norm) == 0.0 and float(model_decrease) == 0.0 and np.isfinite(float(trial_cost))
     for got, want in zip(jax.tree_util.tree_leaves(trial), jax.tree_util.tree_leaves(start)):
         np.testing.assert_array_equal(got, want)
+
+
+SHARED_BAL = ROOT.parent / "shared" / "data" / "bal"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,float64_iterations,float64_cost", [
+    # jaxba's float64 solve with the default solver (DenseSchur); Ceres' SPARSE_SCHUR reaches
+    # 18033.904 in 7 and 17099.488 in 10 (REFERENCE.md).
+    ("problem-16-22106-pre.txt.bz2", 7, 18033.903),
+    ("problem-73-11032-pre.txt.bz2", 10, 17099.477),
+], ids=["problem-16", "problem-73"])
+def test_float32_converges_like_float64(name, float64_iterations, float64_cost):
+    """The default solver in float32 takes no non-finite step and ends within 0.1 % of the
+    float64 cost in at most 1.5 times its iterations. Before the forcing tolerance followed the
+    dtype and the function tolerance was tested on rejected trials too, problem-16 took 14
+    iterations and problem-73 stopped 0.33 % above."""
+    path = SHARED_BAL / name
+    if not path.exists():
+        pytest.skip(f"{path} is absent (the shared BAL data is not part of a clone)")
+    problem, params = jaxba.bal.load(path, dtype=np.float32)
+    sol = jax.jit(jaxba.solve)(problem, params)
+    n = int(sol.iterations)
+    assert sol.params.points.dtype == jnp.float32 and isinstance(sol.linear_solver, jaxba.SchurPCG)
+    assert np.all(np.isfinite(np.asarray(sol.history.step_norm[1:n + 1])))
+    assert bool(sol.converged), sol.message
+    assert n <= 1.5 * float64_iterations, n
+    assert abs(float(sol.final_cost) - float64_cost) <= 1e-3 * float64_cost, float(sol.final_cost)
+
+
+def test_pcg_forcing_tolerance_follows_the_dtype():
+    assert jaxba.SchurPCG().forcing_tolerance(jnp.float64) == 0.1
+    assert jaxba.SchurPCG().forcing_tolerance(jnp.float32) == 0.01
+    assert jaxba.SchurPCG(eta=0.5).forcing_tolerance(jnp.float32) == 0.5
