@@ -62,7 +62,10 @@ class _Monitor(Monitor):
 
 
 def _parser():
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="jaxba", description="Bundle adjustment in JAX.")
+    parser.add_argument("--version", action="version", version=f"jaxba {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("solve", help="refine a BAL problem or a COLMAP model by Levenberg-Marquardt")
     p.add_argument("file", help="a BAL file (plain, .bz2 or .gz), or a COLMAP model directory "
