@@ -15,7 +15,10 @@ from ._solve import Monitor, result_name
 
 
 class _Monitor(Monitor):
-    """Prints one line per iteration and times the phases of each iteration."""
+    """Prints one line per iteration, the start first as iteration 0 (as Ceres does), and
+    times the phases of each iteration."""
+
+    hears_start = True
 
     header = (f"{'iter':>4} {'cost':>14} {'cost_change':>11} {'|gradient|':>10} {'|step|':>10} "
               f"{'tr_ratio':>9} {'tr_radius':>9} {'ls_iter':>7} {'time_s':>8}")
@@ -73,8 +76,30 @@ def _parser():
     p.add_argument("--linear-solver", choices=["auto", "pcg", "dense"], default="auto",
                    help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, or "
                         "chosen by size (default)")
-    p.add_argument("--max-iterations", type=int, default=50)
-    p.add_argument("--function-tolerance", type=float, default=1e-6)
+    p.add_argument("--max-iterations", type=int, default=50, metavar="N",
+                   help="Levenberg-Marquardt iterations, accepted and rejected together, as Ceres "
+                        "counts them (default 50)")
+    p.add_argument("--function-tolerance", type=float, default=1e-6, metavar="X",
+                   help="stop when a step changes the cost by at most X times the cost (default 1e-6)")
+    p.add_argument("--gradient-tolerance", type=float, default=1e-10, metavar="X",
+                   help="stop when the largest gradient entry is at most X (default 1e-10)")
+    p.add_argument("--parameter-tolerance", type=float, default=1e-8, metavar="X",
+                   help="stop when the step is at most X times the free parameters' norm "
+                        "(default 1e-8)")
+    p.add_argument("--loss", type=_loss, default=None, metavar="NAME[:SCALE]",
+                   help="robust loss on each observation's squared pixel error: "
+                        + ", ".join(_LOSSES) + " (SCALE in pixels, default 1; Ceres' "
+                        "bundle_adjuster --robustify is huber:1); default: plain least squares")
+    p.add_argument("--pose", choices=["angle-axis", "se3"], default="angle-axis",
+                   help="BAL: keep the cameras' angle-axis rotations and update them by addition, "
+                        "as Ceres' BAL example does, or store quaternions and retract on SE(3) "
+                        "(default angle-axis)")
+    for name, what in (("rotation", "each camera's angle-axis rotation, in radians"),
+                       ("translation", "each camera centre"), ("points", "each point")):
+        p.add_argument(f"--perturb-{name}", type=_non_negative, default=0.0, metavar="SIGMA",
+                       help=f"BAL: add Gaussian noise of standard deviation SIGMA to {what} "
+                            f"before the solve, as Ceres' bundle_adjuster does (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --perturb-* noise (default 0)")
     p.add_argument("--eta", type=float, default=None,
                    help="PCG forcing tolerance (default 0.1 in float64, 0.01 in float32)")
     p.add_argument("--float32", action="store_true", help="solve in float32 instead of float64")
@@ -137,6 +162,42 @@ def _default_cache_dir():
         return explicit
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "jaxba", "xla")
+
+
+_LOSSES = ("huber", "soft-l1", "cauchy", "arctan", "tukey")
+
+
+def _loss(text):
+    """``NAME[:SCALE]`` as ``(name, scale)``, checked; the loss object is made after jax's
+    precision is set."""
+    name, _, scale = text.partition(":")
+    if name not in _LOSSES:
+        raise argparse.ArgumentTypeError(f"unknown loss {name!r}; choose one of {', '.join(_LOSSES)}")
+    try:
+        value = float(scale) if scale else 1.0
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the scale in {text!r} is not a number") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"the scale in {text!r} must be a positive number")
+    return name, value
+
+
+def _loss_object(spec):
+    import jaxba
+
+    if spec is None:
+        return None
+    name, scale = spec
+    kinds = {"huber": jaxba.HuberLoss, "soft-l1": jaxba.SoftL1Loss, "cauchy": jaxba.CauchyLoss,
+             "arctan": jaxba.ArctanLoss, "tukey": jaxba.TukeyLoss}
+    return kinds[name](scale)
+
+
+def _non_negative(text):
+    value = float(text)
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
+    return value
 
 
 def _positive_int(text):
@@ -215,13 +276,20 @@ def _load(args):
     dtype = np.float32 if args.float32 else np.float64
     path = Path(args.file)
     if path.is_dir():
-        if args.normalize:
-            raise ValueError("--normalize applies to BAL files; recentre a COLMAP model before solving it.")
+        bal_only = [flag for flag, given in (
+            ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
+            ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
+            ("--perturb-points", args.perturb_points)) if given]
+        if bal_only:
+            raise ValueError(f"{', '.join(bal_only)}: BAL files only; a COLMAP model's images are "
+                             f"SE(3) poses already (recentre or perturb the model before solving it).")
         rec = colmap.read(path)
         binary = (path / "images.bin").exists()
         problem, params, index = colmap.to_problem(
-            rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs, dtype=dtype)
-        counts = dict(cameras=len(rec.images), points=len(rec.points3D), observations=rec.num_observations)
+            rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs, dtype=dtype,
+            loss=_loss_object(args.loss))
+        counts = dict(images=len(rec.images), cameras=len(rec.cameras), points=len(rec.points3D),
+                      observations=rec.num_observations)
 
         def write(outputs, solution_params):
             out_dir, model_dir, ply_path, cameras_path = outputs
@@ -245,7 +313,12 @@ def _load(args):
               "1e4 away stopped 1.3% above its optimum): --normalize solves it recentred.",
               file=sys.stderr, flush=True)
     solved = bal.normalize(data) if args.normalize else data
-    problem, params = bal.to_problem(solved, camera_pairs=pairs, dtype=dtype)
+    if args.perturb_rotation or args.perturb_translation or args.perturb_points:
+        # After normalising, as Ceres' bundle_adjuster does, so that the sigmas are in its units.
+        solved = bal.perturb(solved, args.seed, rotation_sigma=args.perturb_rotation,
+                             translation_sigma=args.perturb_translation, point_sigma=args.perturb_points)
+    problem, params = bal.to_problem(solved, pose=args.pose.replace("-", "_"), camera_pairs=pairs,
+                                     dtype=dtype, loss=_loss_object(args.loss))
     counts = dict(cameras=data.num_cameras, points=data.num_points, observations=data.num_observations)
 
     def write(outputs, solution_params):
@@ -271,6 +344,7 @@ def _solve(args) -> int:
         # JAX skips caching compilations under a second by default; ours take 2-5 s, the
         # lowering that still runs on a hit about 0.5 s.
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    import jax.numpy as jnp
     import numpy as np
 
     import jaxba
@@ -288,7 +362,7 @@ def _solve(args) -> int:
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": pcg}[args.linear_solver]
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     capacity = jaxba.capacity_of(problem) if args.size_class else None
-    user_params, residual_count = params, int(problem.observations.size)
+    user_problem, user_params, residual_count = problem, params, int(problem.observations.size)
     if capacity is not None:
         problem, params = jaxba.pad(problem, params, **capacity)
     structure = problem.structure  # the loaders record the dimensions
@@ -298,12 +372,17 @@ def _solve(args) -> int:
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
+                                      gradient_tolerance=args.gradient_tolerance,
+                                      parameter_tolerance=args.parameter_tolerance,
                                       callback=None if args.compilation_cache else monitor)
     chosen = type(structure.resolve_linear_solver(linear_solver, params.points.dtype)).__name__
     dtype = "float32" if args.float32 else "float64"
-    print(f"jaxba {jaxba.__version__}: {args.file}: {counts['cameras']} cameras, {counts['points']} "
-          f"points, {counts['observations']} observations; {chosen}, {dtype}. "
-          f"Costs are 0.5*sum(residual^2), as Ceres reports them.", file=log, flush=True)
+    device = jax.devices()[0]
+    device_name = device.platform if device.device_kind.lower() == device.platform else (
+        f"{device.platform} ({device.device_kind})")
+    convention = "0.5*sum(residual^2)" if args.loss is None else "0.5*sum(rho(|residual|^2))"
+    print(f"jaxba {jaxba.__version__}: {args.file}: {_count_words(counts)}; {chosen}, {dtype}, "
+          f"on {device_name}. Costs are {convention}, as Ceres reports them.", file=log, flush=True)
 
     return_freed_host_memory()  # the parser's and Problem.build's temporaries
     print("compiling the solver" + (f" (cache {args.compilation_cache})" if args.compilation_cache else "")
@@ -329,6 +408,10 @@ def _solve(args) -> int:
         jaxba.check(problem, params, residuals_too=True)  # names the first bad observation
         raise ValueError(sol.message)
     refined = jaxba.unpad(sol.value, user_params)
+    # Pixels, whatever the loss: the length of each observation's residual, on the problem as
+    # loaded (not padded).
+    pixel_errors = jax.jit(lambda p, x: jnp.sqrt(jnp.sum(jaxba.residuals(p, x) ** 2, axis=-1)))
+    before, after = (np.asarray(pixel_errors(user_problem, x), dtype=np.float64) for x in (user_params, refined))
     iterations = int(sol.stats.iterations)
     if args.compilation_cache and not args.quiet:
         _print_history(monitor, sol.stats.history, iterations)
@@ -343,6 +426,12 @@ def _solve(args) -> int:
         "normalized": args.normalize,
         "linear_solver": type(sol.stats.linear_solver).__name__,
         "dtype": dtype,
+        "device": device_name,
+        "loss": None if args.loss is None else f"{args.loss[0]}:{args.loss[1]:g}",
+        "pose": None if Path(args.file).is_dir() else args.pose,
+        "perturbation": ({"rotation": args.perturb_rotation, "translation": args.perturb_translation,
+                          "points": args.perturb_points, "seed": args.seed}
+                         if args.perturb_rotation or args.perturb_translation or args.perturb_points else None),
         "initial_cost": float(sol.initial_cost),
         "final_cost": float(sol.final_cost),
         "iterations": iterations,
@@ -352,6 +441,8 @@ def _solve(args) -> int:
         "termination": result_name(sol.result).upper(),
         "termination_message": sol.message,
         "converged": bool(sol.converged),
+        "initial_reprojection_error_px": {"mean": float(before.mean()), "median": float(np.median(before))},
+        "final_reprojection_error_px": {"mean": float(after.mean()), "median": float(np.median(after))},
         "load_seconds": load_seconds,
         "compile_seconds": compile_seconds,
         "solve_seconds": solve_seconds,
@@ -359,7 +450,8 @@ def _solve(args) -> int:
         "evaluation_seconds": None if args.compilation_cache else monitor.evaluation_seconds,
         "compilation_cache": args.compilation_cache,
         "blas_threads": blas_threads,
-        "cost_convention": "0.5*sum(residual^2)",
+        "cost_convention": convention,
+        "history": _history_rows(sol.stats.history, iterations),
     }
     if outputs is not None:
         # All of --output or none of it: a failure of the last file removes the first ones, and
@@ -377,23 +469,48 @@ def _solve(args) -> int:
 
     if args.json:
         # Strict JSON: a non-finite number (a diverged cost) is null, never NaN or Infinity.
-        print(json.dumps({k: _finite_or_none(v) for k, v in summary.items()}, allow_nan=False))
+        print(json.dumps(_finite_or_none(summary), allow_nan=False))
     else:
         _print_summary(summary)
     return 0
 
 
 def _finite_or_none(value):
+    """`value` with every non-finite float (at any depth) replaced by None."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
 
 
+def _history_rows(history, iterations):
+    """The `IterationInfo` history as one dict per iteration, the start (0) first."""
+    import numpy as np
+
+    columns = {name: np.asarray(getattr(history, name))[:iterations + 1] for name in (
+        "iteration", "cost", "cost_change", "gradient_max_norm", "step_norm", "relative_decrease",
+        "radius", "accepted", "linear_iterations")}
+    return [{name: column[i].item() for name, column in columns.items()} for i in range(iterations + 1)]
+
+
+def _count_words(counts):
+    """The sizes as the input's format names them: COLMAP models have images (the problem's
+    camera rows) and cameras (intrinsics); BAL files have cameras."""
+    if "images" in counts:
+        return (f"{counts['images']} images, {counts['cameras']} cameras, {counts['points']} points, "
+                f"{counts['observations']} observations")
+    return f"{counts['cameras']} cameras, {counts['points']} points, {counts['observations']} observations"
+
+
 def _print_history(monitor, history, iterations):
-    """The iteration lines of a solve run without callbacks, from its history (no times)."""
+    """The iteration lines of a solve run without callbacks, from its history (no times),
+    iteration 0 (the start) first."""
     import jax
 
-    for i in range(1, iterations + 1):
+    for i in range(iterations + 1):
         monitor.line(jax.tree_util.tree_map(lambda x: x[i], history), timed=False)
 
 
@@ -404,6 +521,7 @@ def _print_summary(s):
         ("", ""),
         ("Solver Summary (jaxba)", ""),
         ("", ""),
+        *([("Images", s["images"])] if "images" in s else []),
         ("Cameras", s["cameras"]),
         ("Points", s["points"]),
         ("Observations", s["observations"]),
@@ -411,10 +529,16 @@ def _print_summary(s):
         ("Residuals", s["residuals"]),
         ("Linear solver", s["linear_solver"]),
         ("Precision", s["dtype"]),
+        ("Device", s["device"]),
+        ("Loss", s["loss"] or "none (least squares)"),
+        *([("Pose", s["pose"])] if s["pose"] else []),
         ("", ""),
         ("Initial cost", f"{s['initial_cost']:.6e}"),
         ("Final cost", f"{s['final_cost']:.6e}"),
         ("Change", f"{s['initial_cost'] - s['final_cost']:.6e}"),
+        ("Reprojection error (px)", "mean {mean:.4g}, median {median:.4g} (initial)".format(
+            **s["initial_reprojection_error_px"])),
+        ("", "mean {mean:.4g}, median {median:.4g} (final)".format(**s["final_reprojection_error_px"])),
         ("", ""),
         ("Iterations", s["iterations"]),
         ("Accepted iterations", s["accepted_iterations"]),
@@ -431,7 +555,7 @@ def _print_summary(s):
         ("  Solve total", f"{s['solve_seconds']:.3f}"),
         ("", ""),
         ("Termination", f"{s['termination']} ({s['termination_message']})"),
-        ("Costs are", "0.5*sum(residual^2), as Ceres reports them"),
+        ("Costs are", f"{s['cost_convention']}, as Ceres reports them"),
     ]
     for name, value in rows:
         print(f"{name:<30}{value}" if name or value else "")

@@ -8,7 +8,7 @@ predicted decrease exceeds `min_relative_decrease`. On success the radius grows 
 shrinks by a factor that doubles with each consecutive failure, and the parameters stay put.
 """
 
-from typing import Callable, Optional
+from typing import Callable, ClassVar, Optional
 
 import equinox as eqx
 import jax
@@ -73,9 +73,13 @@ class Monitor:
 
     ``__call__(info)`` receives the `IterationInfo` after every iteration. Subclasses may also
     override `iteration_started` and `linear_solve_finished`, which are called at those two
-    points of every iteration, for timing the phases (the command line does). A plain function
-    ``callback(info)`` is also accepted, and gets only the per-iteration calls.
+    points of every iteration, for timing the phases (the command line does). A monitor whose
+    `hears_start` is true also receives the start (iteration 0: the initial cost and gradient,
+    no step), as Ceres prints it first. A plain function ``callback(info)`` is also accepted,
+    and gets only the per-iteration calls.
     """
+
+    hears_start: ClassVar[bool] = False
 
     def iteration_started(self) -> None:
         pass
@@ -252,10 +256,12 @@ class LevenbergMarquardt(eqx.Module):
         )
         history = jax.tree_util.tree_map(lambda h, x: h.at[iteration].set(x), state.history, info)
         if self.callback is not None:
-            # The first pass is the start, not an iteration: callbacks hear iterations only.
+            # The first pass is the start, not an iteration: callbacks hear iterations only,
+            # unless a monitor asks for the start too.
             callback = self.callback
+            report = ~first | (isinstance(callback, Monitor) and callback.hears_start)
             jax.debug.callback(lambda info, report: callback(info) if np.all(report) else None,
-                               info, ~first, ordered=True)
+                               info, report, ordered=True)
         return _State(
             params=new_params, lin=new_lin, cost=new_cost, diagonal=_marquardt_diagonal(new_lin, self),
             gradient_max_norm=new_g, radius=radius, decrease_factor=decrease_factor,

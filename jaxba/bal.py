@@ -180,7 +180,8 @@ def read(path) -> BALData:
     return BALData(camera_index, point_index, observations, cameras, points)
 
 
-def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dtype=None, fixed=None):
+def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dtype=None, fixed=None,
+               loss=None):
     """A `Problem` and initial `BAParams` from `BALData`.
 
     `pose="angle_axis"` keeps BAL's 9-number cameras, updated by addition (as Ceres' BAL
@@ -188,7 +189,8 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
     `dtype`: float64 by default (float32, with a warning, when JAX's x64 mode is off);
     ``numpy.float32`` chooses float32; float64 with x64 off raises `ValueError`. `fixed` is
     passed to `Problem.build` (for example ``{"cameras": [0]}`` to hold camera 0 as a gauge
-    anchor).
+    anchor), and so is `loss` (a robust loss such as ``jaxba.HuberLoss(1.0)`` on the squared
+    pixel error; plain least squares by default).
     """
     dtype = float_dtype(dtype, "jaxba.bal")
     if pose == "angle_axis":
@@ -210,6 +212,7 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
         camera_pairs=camera_pairs,
         params=params,
         fixed=fixed,
+        loss=loss,
     )
     return problem, params
 

@@ -6,6 +6,8 @@ import sys
 import numpy as np
 import pytest
 
+import jax
+
 import jaxba
 from jaxba import bal, ply
 from jaxba._cli import main
@@ -45,6 +47,54 @@ def test_json_summary_and_output_files(small_file, tmp_path, capsys):
     # A second run into the same directory refuses to overwrite the earlier results.
     assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--output", str(out_dir)]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_options_of_a_ba_user_reach_the_solve_and_the_json(small_file, capsys):
+    """Loss, SE(3) poses, seeded perturbation and the three tolerances reach the solve; the JSON
+    has the device, the history from iteration 0 and the reprojection errors in pixels."""
+    assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--max-iterations", "6",
+                 "--loss", "cauchy:2", "--pose", "se3", "--perturb-points", "0.05", "--seed", "1",
+                 "--gradient-tolerance", "1e-12", "--parameter-tolerance", "1e-9",
+                 "--function-tolerance", "1e-9"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert (summary["loss"], summary["pose"], summary["device"]) == ("cauchy:2", "se3", "cpu")
+    assert summary["perturbation"] == {"rotation": 0.0, "translation": 0.0, "points": 0.05, "seed": 1}
+    assert summary["cost_convention"] == "0.5*sum(rho(|residual|^2))"
+    # The initial cost is that of the file perturbed with seed 1, under the Cauchy loss, in SE(3).
+    problem, params = bal.to_problem(bal.perturb(bal.read(small_file), 1, point_sigma=0.05), pose="se3",
+                                     loss=jaxba.CauchyLoss(2.0))
+    np.testing.assert_allclose(summary["initial_cost"], float(jax.jit(jaxba.cost)(problem, params)), rtol=1e-12)
+    history = summary["history"]
+    assert [row["iteration"] for row in history] == list(range(summary["iterations"] + 1))
+    assert history[0]["cost"] == summary["initial_cost"] and history[0]["step_norm"] == 0.0
+    assert history[-1]["cost"] == summary["final_cost"]
+    before, after = summary["initial_reprojection_error_px"], summary["final_reprojection_error_px"]
+    assert after["median"] < before["median"] and after["mean"] < before["mean"]
+    # The progress table starts with the start, as Ceres' does.
+    rows = [line.split() for line in captured.err.splitlines() if line.split()[:1] in (["0"], ["1"])]
+    assert [row[0] for row in rows[:2]] == ["0", "1"] and float(rows[0][1]) == pytest.approx(summary["initial_cost"], rel=1e-6)
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--loss", "l2"], "unknown loss 'l2'"),
+    (["--loss", "huber:-1"], "must be a positive number"),
+    (["--perturb-points", "-0.1"], "must be a number >= 0"),
+])
+def test_bad_option_values_are_refused_by_name(small_file, capsys, argv, message):
+    with pytest.raises(SystemExit) as exit:
+        main(["solve", str(small_file), *argv])
+    assert exit.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_bal_only_options_are_refused_for_colmap_models(tmp_path, capsys):
+    model = tmp_path / "model"
+    model.mkdir()
+    for name in ("cameras.txt", "images.txt", "points3D.txt"):
+        (model / name).write_text("")
+    assert main(["solve", str(model), "--pose", "se3", "--perturb-points", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--pose se3, --perturb-points: BAL files only" in err and "Traceback" not in err
 
 
 def test_normalize_solves_a_far_scene_and_writes_it_back_in_its_own_frame(small_file, tmp_path, capsys):

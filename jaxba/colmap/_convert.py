@@ -110,7 +110,8 @@ class ProblemIndex:
         return getattr(self, key)
 
 
-def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pairs="auto", dtype=None):
+def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pairs="auto", dtype=None,
+               loss=None):
     """A bundle-adjustment problem of a COLMAP model: ``(problem, params, index)``.
 
     One camera row per image, ``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` on SE(3)
@@ -120,7 +121,8 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
     is ``images[image_id].xys[point2D_idx]``. All cameras must have one model. With
     ``refine_intrinsics=False`` the intrinsics are held fixed. `index` is a `ProblemIndex`.
     `dtype` as for `jaxba.bal.to_problem` (float64 by default; float32 with a warning when
-    JAX's x64 mode is off).
+    JAX's x64 mode is off). `loss`: a robust loss on the squared pixel error (plain least
+    squares by default), as for `Problem.build`.
     """
     check(rec)
     image_ids = np.array(sorted(rec.images), dtype=np.int64)
@@ -173,6 +175,7 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
         params=params,
         groups={"intrinsics": ParameterGroup(intrinsics_index, per="camera")},
         fixed=None if refine_intrinsics else {"intrinsics": True},
+        loss=loss,
     )
     index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1), model)
     return problem, params, index
