@@ -242,6 +242,8 @@ def _output_paths(args):
     stem = source.name
     for suffix in (".bz2", ".gz", ".txt"):
         stem = stem.removesuffix(suffix)
+    if source.is_dir() and stem.isdigit():
+        stem = f"{source.parent.name}-{stem}"  # COLMAP's sparse/0: sparse-0-refined, not 0-refined
     refined = out_dir / (f"{stem}-refined" if source.is_dir() else f"{stem}-refined.txt")
     ply_path = out_dir / f"{stem}-points.ply"
     cameras_path = out_dir / f"{stem}-cameras.ply"
@@ -258,6 +260,24 @@ def _output_paths(args):
         raise ValueError(f"--output {out_dir}: cannot be created or written ({existing} is not a "
                          f"writable directory).")
     return out_dir, refined, ply_path, cameras_path
+
+
+def _model_directory(file):
+    """`file`, or for a directory that holds no COLMAP model but exactly one folder that does
+    (COLMAP's ``sparse/`` above ``sparse/0``), that folder, with a note."""
+    path = Path(file)
+    if not path.is_dir() or any((path / f"{kind}{suffix}").exists()
+                                for kind in ("cameras", "images", "points3D") for suffix in (".bin", ".txt")):
+        return file
+    models = sorted(p for p in path.iterdir() if p.is_dir() and any(
+        (p / f"cameras{suffix}").exists() for suffix in (".bin", ".txt")))
+    if len(models) == 1:
+        print(f"note: {path} holds no model; solving the one below it, {models[0]}.", file=sys.stderr, flush=True)
+        return str(models[0])
+    if models:
+        raise ValueError(f"{path}: holds {len(models)} COLMAP models ({', '.join(p.name for p in models)}); "
+                         f"give one of them.")
+    return file
 
 
 # bal.offset_ratio above which the command line suggests --normalize: the shared BAL problems
@@ -352,6 +372,7 @@ def _solve(args) -> int:
 
     if args.max_iterations < 0:
         raise ValueError(f"--max-iterations must be >= 0, got {args.max_iterations}.")
+    args.file = _model_directory(args.file)
     outputs = _output_paths(args)
     log = sys.stderr if args.json else sys.stdout
 

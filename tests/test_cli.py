@@ -250,3 +250,26 @@ def test_ply_cameras_and_coloured_points_round_trip(tmp_path):
         ply.write_cameras(tmp_path / "d.ply", points[:, :2])
     with pytest.raises(FileExistsError):
         ply.write_cameras(tmp_path / "c.ply", points[:2])
+
+
+def test_a_colmap_sparse_folder_is_descended_into_and_names_the_outputs(tmp_path, capsys):
+    """``jaxba solve sparse/`` solves the one model below it (sparse/0), with a note, and names
+    the outputs sparse-0-*; with two models below it, it asks for one."""
+    if not COLMAP_MOUSE.is_dir():
+        pytest.skip(f"{COLMAP_MOUSE} is absent (the shared COLMAP data is not part of a clone)")
+    from jaxba import colmap
+
+    sparse = tmp_path / "sparse"
+    colmap.write_binary(sparse / "0", colmap.read(COLMAP_MOUSE))
+    out_dir = tmp_path / "out"
+    assert main(["solve", "--no-compilation-cache", str(sparse), "--max-iterations", "1", "--json", "--quiet",
+                 "--output", str(out_dir)]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert f"solving the one below it, {sparse / '0'}" in captured.err
+    assert summary["file"] == str(sparse / "0") and (summary["images"], summary["cameras"]) == (56, 56)
+    assert sorted(p.name for p in out_dir.iterdir()) == ["sparse-0-cameras.ply", "sparse-0-points.ply", "sparse-0-refined"]
+    (sparse / "1").mkdir()
+    (sparse / "1" / "cameras.bin").write_bytes((sparse / "0" / "cameras.bin").read_bytes())
+    assert main(["solve", str(sparse)]) == 2
+    assert "holds 2 COLMAP models (0, 1); give one of them" in capsys.readouterr().err
