@@ -77,6 +77,11 @@ from ._structure import (
     Tangent as Tangent,
     structure_of as structure_of,
 )
+from ._report import (
+    ProgressPrinter as ProgressPrinter,
+    full_report as full_report,
+    print_history as print_history,
+)
 from ._solve import (
     IterationInfo as IterationInfo,
     LevenbergMarquardt as LevenbergMarquardt,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ._files import transaction
 from ._memory import return_freed_host_memory
+from ._report import HEADER, iteration_line
 from ._solve import Monitor, result_name
 
 
@@ -20,8 +21,7 @@ class _Monitor(Monitor):
 
     hears_start = True
 
-    header = (f"{'iter':>4} {'cost':>14} {'cost_change':>11} {'|gradient|':>10} {'|step|':>10} "
-              f"{'tr_ratio':>9} {'tr_radius':>9} {'ls_iter':>7} {'time_s':>8}")
+    header = HEADER
 
     def __init__(self, stream, start_time, quiet=False):
         self.stream = stream
@@ -50,11 +50,8 @@ class _Monitor(Monitor):
         printed after a solve, from its history)."""
         if self.quiet:
             return
-        elapsed = f"{time.perf_counter() - self.start_time:8.3f}" if timed else " " * 8
-        print(f"{int(info.iteration):4d} {float(info.cost):14.6e} {float(info.cost_change):11.3e} "
-              f"{float(info.gradient_max_norm):10.3e} {float(info.step_norm):10.3e} "
-              f"{float(info.relative_decrease):9.2e} {float(info.radius):9.2e} "
-              f"{int(info.linear_iterations):7d} {elapsed}", file=self.stream, flush=True)
+        elapsed = time.perf_counter() - self.start_time if timed else None
+        print(iteration_line(info, elapsed), file=self.stream, flush=True)
 
     def __call__(self, info):
         now = time.perf_counter()

@@ -286,3 +286,30 @@ def test_pcg_forcing_tolerance_follows_the_dtype():
     assert jaxba.SchurPCG().forcing_tolerance(jnp.float64) == 0.1
     assert jaxba.SchurPCG().forcing_tolerance(jnp.float32) == 0.01
     assert jaxba.SchurPCG(eta=0.5).forcing_tolerance(jnp.float32) == 0.5
+
+
+def test_progress_printer_history_and_full_report(scene):
+    """The public progress table starts at iteration 0 (the start) and has one row per
+    iteration; the table printed afterwards from the history has the same rows without times;
+    the full report names the sizes, costs, iterations and termination."""
+    import io
+
+    problem, truth, start = scene
+    stream = io.StringIO()
+    solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), max_iterations=4,
+                                      callback=jaxba.ProgressPrinter(stream))
+    sol = jax.jit(jaxba.solve, static_argnames="solver")(problem, start, solver=solver)
+    live = stream.getvalue().splitlines()
+    n = int(sol.iterations)
+    assert live[0].split()[:3] == ["iter", "cost", "cost_change"] and len(live) == n + 2
+    assert [int(line.split()[0]) for line in live[1:]] == list(range(n + 1))
+    assert float(live[1].split()[1]) == pytest.approx(float(sol.initial_cost), rel=1e-6)
+    after = io.StringIO()
+    jaxba.print_history(sol, after)
+    afterwards = after.getvalue().splitlines()
+    assert [line.split()[:-1] for line in live[1:]] == [line.split() for line in afterwards[1:]]
+    report = jaxba.full_report(sol)
+    for text in ("Cameras                       6", "Points                        50",
+                 "Linear solver                 SchurPCG", f"Iterations                    {n}",
+                 f"Final cost                    {float(sol.final_cost):.6e}", "Termination"):
+        assert text in report, report
