@@ -225,7 +225,8 @@ def worker_jaxba(data, cfg, variant):
     n = int(sol.iterations)
     name = type(linear_solver).__name__
     if isinstance(linear_solver, jaxba.SchurPCG):
-        name += f"(eta={linear_solver.eta}, max {linear_solver.max_iterations} CG it)"
+        eta = linear_solver.forcing_tolerance(params.points.dtype)
+        name += f"(eta={eta}, max {linear_solver.max_iterations} CG it)"
     meta = dict(
         version=f"jaxba {jaxba.__version__}, jax {jax.__version__}",
         linear_solver=name, threads=f"XLA CPU, {os.cpu_count()} cores",

@@ -85,7 +85,7 @@ def _parser():
                         "(default 1e-8)")
     p.add_argument("--loss", type=_loss, default=None, metavar="NAME[:SCALE]",
                    help="robust loss on each observation's squared pixel error: "
-                        + ", ".join(_LOSSES) + " (SCALE in pixels, default 1; Ceres' "
+                        + ", ".join(_LOSSES) + " (SCALE in pixels, squared pixels for arctan as in Ceres; default 1; Ceres' "
                         "bundle_adjuster --robustify is huber:1); default: plain least squares")
     p.add_argument("--pose", choices=["angle-axis", "se3"], default="angle-axis",
                    help="BAL: keep the cameras' angle-axis rotations and update them by addition, "
@@ -305,7 +305,8 @@ def _load(args):
         problem, params, index = colmap.to_problem(
             rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs, dtype=dtype,
             loss=_loss_object(args.loss))
-        counts = dict(images=len(rec.images), cameras=len(rec.cameras), points=len(rec.points3D),
+        used_cameras = {image.camera_id for image in rec.images.values()}
+        counts = dict(images=len(rec.images), cameras=len(used_cameras), points=len(rec.points3D),
                       observations=rec.num_observations)
 
         def write(outputs, solution_params):

@@ -31,8 +31,9 @@ class ProgressPrinter(Monitor):
 
     `stream`: where to print (standard output by default). The time column counts from the
     start row. The printer is a static setting of the solver: keep one and reuse it, since a
-    new printer compiles a new solver. Under `jax.vmap` each problem's rows are printed in
-    turn, as they arrive. Solves whose executables must hold no host callback (JAX's
+    new printer compiles a new solver. Under `jax.vmap` the problems' rows interleave (each
+    problem's start row comes with a header of its own, and the times count from the last
+    start), and a problem that has stopped prints no more rows. Solves whose executables must hold no host callback (JAX's
     persistent compilation cache keeps none) can print the same table afterwards with
     `print_history`.
     """

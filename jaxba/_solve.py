@@ -233,7 +233,7 @@ class LevenbergMarquardt(eqx.Module):
 
         # Tested on every finite trial, accepted or not, as Ceres does: near the minimum a
         # float32 cost is only resolved to about 1e-6 of itself, so steps there fail the ratio
-        # test at random, and waiting for an accepted one cost problem-16 six iterations.
+        # test at random, and waiting for an accepted one cost problem-16 four or five iterations.
         function_converged = (~first & step_valid & jnp.isfinite(trial_cost)
                               & (jnp.abs(cost_change) <= self.function_tolerance * state.cost))
         # The first condition that holds wins, in this order.
@@ -257,9 +257,11 @@ class LevenbergMarquardt(eqx.Module):
         history = jax.tree_util.tree_map(lambda h, x: h.at[iteration].set(x), state.history, info)
         if self.callback is not None:
             # The first pass is the start, not an iteration: callbacks hear iterations only,
-            # unless a monitor asks for the start too.
+            # unless a monitor asks for the start too. Under vmap the loop body also runs for
+            # problems that have already stopped (until all have); those are not reported.
             callback = self.callback
-            report = ~first | (isinstance(callback, Monitor) and callback.hears_start)
+            report = ((~first | (isinstance(callback, Monitor) and callback.hears_start))
+                      & (state.result == RESULTS.running))
             jax.debug.callback(lambda info, report: callback(info) if np.all(report) else None,
                                info, report, ordered=True)
         return _State(

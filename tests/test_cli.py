@@ -61,6 +61,7 @@ def test_options_of_a_ba_user_reach_the_solve_and_the_json(small_file, capsys):
     assert (summary["loss"], summary["pose"], summary["device"]) == ("cauchy:2", "se3", "cpu")
     assert summary["perturbation"] == {"rotation": 0.0, "translation": 0.0, "points": 0.05, "seed": 1}
     assert summary["cost_convention"] == "0.5*sum(rho(|residual|^2))"
+    assert summary["parameters"] == 10 * 4 + 3 * 25  # quaternion cameras: the pose reached the problem
     # The initial cost is that of the file perturbed with seed 1, under the Cauchy loss, in SE(3).
     problem, params = bal.to_problem(bal.perturb(bal.read(small_file), 1, point_sigma=0.05), pose="se3",
                                      loss=jaxba.CauchyLoss(2.0))
@@ -74,6 +75,14 @@ def test_options_of_a_ba_user_reach_the_solve_and_the_json(small_file, capsys):
     # The progress table starts with the start, as Ceres' does.
     rows = [line.split() for line in captured.err.splitlines() if line.split()[:1] in (["0"], ["1"])]
     assert [row[0] for row in rows[:2]] == ["0", "1"] and float(rows[0][1]) == pytest.approx(summary["initial_cost"], rel=1e-6)
+
+
+@pytest.mark.parametrize("flag,termination", [("--gradient-tolerance", "GRADIENT_TOLERANCE"),
+                                               ("--parameter-tolerance", "PARAMETER_TOLERANCE")])
+def test_gradient_and_parameter_tolerances_reach_the_solve(small_file, capsys, flag, termination):
+    assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--quiet",
+                 "--max-iterations", "3", flag, "1e30"]) == 0
+    assert json.loads(capsys.readouterr().out)["termination"] == termination
 
 
 @pytest.mark.parametrize("argv,message", [

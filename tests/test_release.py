@@ -11,7 +11,6 @@ import tomllib
 import zipfile
 
 import pytest
-from packaging.requirements import Requirement
 
 from conftest import ROOT, SHIPPED_BAL
 
@@ -25,10 +24,13 @@ def _run(cmd, **kwargs):
 @pytest.mark.slow
 def test_wheel_installs_into_a_fresh_venv_and_its_command_line_solves(tmp_path):
     pytest.importorskip("build", reason="the 'build' package (in the test extra) builds the release")
+    from packaging.requirements import Requirement  # a dependency of pytest and build
+
     dist = tmp_path / "dist"
-    # The default build: the sdist, then the wheel from the unpacked sdist (so the sdist is
-    # complete, and nothing is written into this checkout but the egg-info).
-    _run([sys.executable, "-m", "build", "--outdir", dist, ROOT])
+    # The sdist, then the wheel from the unpacked sdist (so the sdist is complete, and nothing
+    # is written into this checkout but the egg-info), with the setuptools of this environment
+    # (the test extra asks for >= 77), so that the build needs no network.
+    _run([sys.executable, "-m", "build", "--no-isolation", "--outdir", dist, ROOT])
     wheels, sdists = sorted(dist.glob("jaxba-*.whl")), sorted(dist.glob("jaxba-*.tar.gz"))
     assert len(wheels) == 1 and len(sdists) == 1, sorted(p.name for p in dist.iterdir())
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]

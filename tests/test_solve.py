@@ -162,6 +162,20 @@ def test_termination_reasons(scene, settings, reason):
         np.testing.assert_array_equal(sol.params.points, start.points)
 
 
+def test_function_tolerance_is_tested_on_a_rejected_trial(scene):
+    """As in Ceres, a trial step that changes the cost by at most function_tolerance·cost stops
+    the solve even when it is rejected (here every step is: no ratio exceeds
+    min_relative_decrease), and the parameters stay where they were."""
+    problem, truth, start = scene
+    solver = jaxba.LevenbergMarquardt(linear_solver=jaxba.SchurPCG(), function_tolerance=1.0,
+                                      min_relative_decrease=1.0 - 1e-12, max_iterations=10)
+    sol = jax.jit(jaxba.solve, static_argnames="solver")(problem, start, solver=solver)
+    assert sol.result_name == "function_tolerance" and int(sol.iterations) == 1
+    assert not bool(sol.history.accepted[1])
+    np.testing.assert_array_equal(sol.params.points, start.points)
+    assert float(sol.final_cost) == float(sol.initial_cost)
+
+
 def _nan_at_first_observation(problem):
     marker = problem.observations[0]
 
