@@ -21,8 +21,6 @@ class _Monitor(Monitor):
 
     hears_start = True
 
-    header = HEADER
-
     def __init__(self, stream, start_time, quiet=False):
         self.stream = stream
         self.start_time = start_time
@@ -45,20 +43,13 @@ class _Monitor(Monitor):
             self.linear_solve_seconds += now - self._last
         self._last = now
 
-    def line(self, info, timed=True):
-        """The line of one `IterationInfo`; ``timed=False`` leaves the time column blank (lines
-        printed after a solve, from its history)."""
-        if self.quiet:
-            return
-        elapsed = time.perf_counter() - self.start_time if timed else None
-        print(iteration_line(info, elapsed), file=self.stream, flush=True)
-
     def __call__(self, info):
         now = time.perf_counter()
         if self._last is not None:
             self.evaluation_seconds += now - self._last
         self._last = None
-        self.line(info)
+        if not self.quiet:
+            print(iteration_line(info, now - self.start_time), file=self.stream, flush=True)
 
 
 def _parser():
@@ -413,8 +404,8 @@ def _solve(args) -> int:
         problem, params, solver=solver, throw=False).compile()
     compile_seconds = time.perf_counter() - t0
     print(f" {compile_seconds:.2f} s", file=log, flush=True)
-    if not args.quiet:
-        print(_Monitor.header, file=log, flush=True)
+    if not args.quiet and not args.compilation_cache:
+        print(HEADER, file=log, flush=True)  # the rows follow live, from the monitor
     # The compiled function runs outside jaxba.solve's own BLAS limit (see jaxba/_blas.py).
     with jaxba.limit_blas_threads(args.blas_threads):
         blas_threads = blas_thread_counts()
@@ -433,7 +424,8 @@ def _solve(args) -> int:
     before, after = (np.asarray(pixel_errors(user_problem, x), dtype=np.float64) for x in (user_params, refined))
     iterations = int(sol.stats.iterations)
     if args.compilation_cache and not args.quiet:
-        _print_history(monitor, sol.stats.history, iterations)
+        # No callbacks in a cached executable: the table comes from the history, after the solve.
+        jaxba.print_history(sol, log)
     accepted = int(sol.stats.accepted_iterations)
     linear_iterations = int(sol.stats.linear_iterations)
     summary = {
@@ -522,15 +514,6 @@ def _count_words(counts):
         return (f"{counts['images']} images, {counts['cameras']} cameras, {counts['points']} points, "
                 f"{counts['observations']} observations")
     return f"{counts['cameras']} cameras, {counts['points']} points, {counts['observations']} observations"
-
-
-def _print_history(monitor, history, iterations):
-    """The iteration lines of a solve run without callbacks, from its history (no times),
-    iteration 0 (the start) first."""
-    import jax
-
-    for i in range(iterations + 1):
-        monitor.line(jax.tree_util.tree_map(lambda x: x[i], history), timed=False)
 
 
 def _print_summary(s):
