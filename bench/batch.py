@@ -31,7 +31,8 @@ from helpers import perturbed, synthetic_bal
 def scene(seed, n_cam, n_pt, pad):
     if pad:
         n_pt = n_pt - seed % 7
-    ci, pi, obs, cams, pts = synthetic_bal(seed, n_cam=n_cam, n_pt=n_pt, obs_fraction=0.7, pixel_noise=0.5)
+    ci, pi, obs, cams, pts = synthetic_bal(seed, num_cameras=n_cam, num_points=n_pt, obs_fraction=0.7,
+                                           pixel_noise=0.5)
     problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), ci, pi, obs, camera_pairs=True,
                                   fixed={"cameras": [0]})
     return problem, perturbed(jaxba.BAParams(jnp.asarray(cams), jnp.asarray(pts)), seed=seed + 1000)
