@@ -250,15 +250,22 @@ def _output_paths(args):
     return out_dir, refined, ply_path, cameras_path
 
 
+def _perturbation(args):
+    """The --perturb-* sigmas and --seed as a dict, or None when no noise is asked for."""
+    sigmas = {"rotation": args.perturb_rotation, "translation": args.perturb_translation,
+              "points": args.perturb_points}
+    return {**sigmas, "seed": args.seed} if any(sigmas.values()) else None
+
+
 def _model_directory(file):
     """`file`, or for a directory that holds no COLMAP model but exactly one folder that does
     (COLMAP's ``sparse/`` above ``sparse/0``), that folder, with a note."""
+    from .colmap._io import holds_model_files
+
     path = Path(file)
-    if not path.is_dir() or any((path / f"{kind}{suffix}").exists()
-                                for kind in ("cameras", "images", "points3D") for suffix in (".bin", ".txt")):
+    if not path.is_dir() or holds_model_files(path):
         return file
-    models = sorted(p for p in path.iterdir() if p.is_dir() and any(
-        (p / f"cameras{suffix}").exists() for suffix in (".bin", ".txt")))
+    models = sorted(p for p in path.iterdir() if p.is_dir() and holds_model_files(p))
     if len(models) == 1:
         print(f"note: {path} holds no model; solving the one below it, {models[0]}.", file=sys.stderr, flush=True)
         return str(models[0])
@@ -322,7 +329,7 @@ def _load(args):
               "1e4 away stopped 1.3% above its optimum): --normalize solves it recentred.",
               file=sys.stderr, flush=True)
     solved = bal.normalize(data) if args.normalize else data
-    if args.perturb_rotation or args.perturb_translation or args.perturb_points:
+    if _perturbation(args):
         # After normalising, as Ceres' bundle_adjuster does, so that the sigmas are in its units.
         solved = bal.perturb(solved, args.seed, rotation_sigma=args.perturb_rotation,
                              translation_sigma=args.perturb_translation, point_sigma=args.perturb_points)
@@ -440,9 +447,7 @@ def _solve(args) -> int:
         "device": device_name,
         "loss": None if args.loss is None else f"{args.loss[0]}:{args.loss[1]:g}",
         "pose": None if Path(args.file).is_dir() else args.pose,
-        "perturbation": ({"rotation": args.perturb_rotation, "translation": args.perturb_translation,
-                          "points": args.perturb_points, "seed": args.seed}
-                         if args.perturb_rotation or args.perturb_translation or args.perturb_points else None),
+        "perturbation": _perturbation(args),
         "initial_cost": float(sol.initial_cost),
         "final_cost": float(sol.final_cost),
         "iterations": iterations,
@@ -498,12 +503,14 @@ def _finite_or_none(value):
 
 
 def _history_rows(history, iterations):
-    """The `IterationInfo` history as one dict per iteration, the start (0) first."""
+    """The `IterationInfo` history as one dict per iteration, the start (0) first: every field
+    but `result` (the last row's is the solve's termination)."""
+    import dataclasses
+
     import numpy as np
 
-    columns = {name: np.asarray(getattr(history, name))[:iterations + 1] for name in (
-        "iteration", "cost", "cost_change", "gradient_max_norm", "step_norm", "relative_decrease",
-        "radius", "accepted", "linear_iterations")}
+    columns = {field.name: np.asarray(getattr(history, field.name))[:iterations + 1]
+               for field in dataclasses.fields(history) if field.name != "result"}
     return [{name: column[i].item() for name, column in columns.items()} for i in range(iterations + 1)]
 
 

@@ -14,6 +14,12 @@ def _paths(directory: Path, suffix: str) -> dict:
     return {kind: directory / f"{kind}{suffix}" for kind in KINDS}
 
 
+def holds_model_files(directory) -> bool:
+    """Whether `directory` holds any of a model's files (``cameras``, ``images``,
+    ``points3D`` as ``.bin`` or ``.txt``); `read` says which are missing."""
+    return any(p.exists() for suffix in (".bin", ".txt") for p in _paths(Path(directory), suffix).values())
+
+
 def read(path, format: Optional[str] = None) -> Reconstruction:
     """Read a COLMAP model from a directory holding ``cameras``, ``images`` and ``points3D``
     as ``.bin`` or ``.txt``. `format` is ``"binary"``, ``"text"`` or ``None`` (detect; binary
