@@ -272,13 +272,9 @@ SHARED_BAL = ROOT.parent / "shared" / "data" / "bal"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,float64_iterations,float64_cost", [
-    # jaxba's float64 solve with the default solver (DenseSchur); Ceres' SPARSE_SCHUR reaches
-    # 18033.904 in 7 and 17099.488 in 10 (REFERENCE.md).
-    ("problem-16-22106-pre.txt.bz2", 7, 18033.903),
-    ("problem-73-11032-pre.txt.bz2", 10, 17099.477),
-], ids=["problem-16", "problem-73"])
-def test_float32_converges_like_float64(name, float64_iterations, float64_cost):
+@pytest.mark.parametrize("name", ["problem-16-22106-pre.txt.bz2", "problem-73-11032-pre.txt.bz2"],
+                         ids=["problem-16", "problem-73"])
+def test_float32_converges_like_float64(name):
     """The default solver in float32 takes no non-finite step and ends within 0.1 % of the
     float64 cost in at most 1.5 times its iterations. Before the forcing tolerance followed the
     dtype and the function tolerance was tested on rejected trials too, problem-16 took 14
@@ -286,7 +282,11 @@ def test_float32_converges_like_float64(name, float64_iterations, float64_cost):
     path = SHARED_BAL / name
     if not path.exists():
         pytest.skip(f"{path} is absent (the shared BAL data is not part of a clone)")
-    problem, params = jaxba.bal.load(path, dtype=np.float32)
+    data = jaxba.bal.read(path)
+    reference = jax.jit(jaxba.solve)(*jaxba.bal.to_problem(data, dtype=np.float64))
+    assert bool(reference.converged), reference.message
+    float64_iterations, float64_cost = int(reference.iterations), float(reference.final_cost)
+    problem, params = jaxba.bal.to_problem(data, dtype=np.float32)
     sol = jax.jit(jaxba.solve)(problem, params)
     n = int(sol.iterations)
     assert sol.params.points.dtype == jnp.float32 and isinstance(sol.linear_solver, jaxba.SchurPCG)
