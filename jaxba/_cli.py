@@ -21,18 +21,18 @@ class _Monitor(Monitor):
 
     hears_start = True
 
-    def __init__(self, stream, start_time, quiet=False):
+    def __init__(self, stream, start_time, quiet=False, verbose=False):
         self.stream = stream
         self.start_time = start_time
         self.quiet = quiet
-        self.linear_solve_seconds = 0.0
-        self.evaluation_seconds = 0.0
-        self._last = None
+        self.verbose = verbose  # two more columns: this iteration's linear solve and evaluation
+        self.reset(start_time)
 
     def reset(self, start_time):
         self.start_time = start_time
         self.linear_solve_seconds = self.evaluation_seconds = 0.0
         self._last = None
+        self._iteration_phases = (0.0, 0.0)
 
     def iteration_started(self):
         self._last = time.perf_counter()
@@ -41,15 +41,21 @@ class _Monitor(Monitor):
         now = time.perf_counter()
         if self._last is not None:
             self.linear_solve_seconds += now - self._last
+            self._iteration_phases = (now - self._last, 0.0)
         self._last = now
 
     def __call__(self, info):
         now = time.perf_counter()
         if self._last is not None:
             self.evaluation_seconds += now - self._last
+            self._iteration_phases = (self._iteration_phases[0], now - self._last)
         self._last = None
         if not self.quiet:
-            print(iteration_line(info, now - self.start_time), file=self.stream, flush=True)
+            line = iteration_line(info, now - self.start_time)
+            if self.verbose:
+                line += " {:8.3f} {:8.3f}".format(*self._iteration_phases)
+            print(line, file=self.stream, flush=True)
+        self._iteration_phases = (0.0, 0.0)
 
 
 def _parser():
@@ -104,7 +110,18 @@ def _parser():
                         "(median point at the origin, points' median absolute deviation 100) and map "
                         "the result back; for large (e.g. georeferenced) coordinates, where the plain "
                         "solve stalls")
-    p.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    p.add_argument("--time-limit", type=_non_negative, default=None, metavar="SECONDS",
+                   help="stop once SECONDS of solving have passed (compilation not counted), after "
+                        "the iteration under way, with termination TIME_LIMIT (Ceres' "
+                        "--max_solver_time_in_seconds); the clock is read through a host callback, "
+                        "so this solver is compiled afresh, not kept in the compilation cache "
+                        "(default: no limit)")
+    talk = p.add_mutually_exclusive_group()
+    talk.add_argument("--quiet", action="store_true", help="no per-iteration lines")
+    talk.add_argument("--verbose", action="store_true",
+                      help="also print the solver's settings and the reduced system's size before "
+                           "the solve, each iteration's linear-solve and evaluation seconds "
+                           "(lin_s, eval_s; when the lines are live), and the BLAS threads")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--compilation-cache", metavar="DIR", default=_default_cache_dir(),
                        help="keep compiled solvers in DIR (JAX's persistent compilation cache), so "
@@ -355,8 +372,11 @@ def _solve(args) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", not args.float32)
-    if args.compilation_cache:
-        jax.config.update("jax_compilation_cache_dir", str(Path(args.compilation_cache).expanduser()))
+    # A time limit reads the host clock through a callback, and JAX's persistent cache keeps no
+    # executable that has one: such a solve is compiled afresh, with live progress.
+    cache = args.compilation_cache if args.time_limit is None else None
+    if cache:
+        jax.config.update("jax_compilation_cache_dir", str(Path(cache).expanduser()))
         # JAX skips caching compilations under a second by default; ours take 2-5 s, the
         # lowering that still runs on a hit about 0.5 s.
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -385,13 +405,14 @@ def _solve(args) -> int:
     structure = problem.structure  # the loaders record the dimensions
     if linear_solver is None and isinstance(structure.automatic_linear_solver(params.points.dtype), jaxba.SchurPCG):
         linear_solver = pcg
-    monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet)
+    monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet, verbose=args.verbose)
     solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
                                       max_iterations=args.max_iterations,
                                       function_tolerance=args.function_tolerance,
                                       gradient_tolerance=args.gradient_tolerance,
                                       parameter_tolerance=args.parameter_tolerance,
-                                      callback=None if args.compilation_cache else monitor)
+                                      time_limit=args.time_limit,
+                                      callback=None if cache else monitor)
     chosen = type(structure.resolve_linear_solver(linear_solver, params.points.dtype)).__name__
     dtype = "float32" if args.float32 else "float64"
     device = jax.devices()[0]
@@ -401,8 +422,14 @@ def _solve(args) -> int:
     print(f"jaxba {jaxba.__version__}: {args.file}: {_count_words(counts)}; {chosen}, {dtype}, "
           f"on {device_name}. Costs are {convention}, as Ceres reports them.", file=log, flush=True)
 
+    resolved = structure.resolve_linear_solver(linear_solver, params.points.dtype)
+    if args.verbose:
+        for line in _settings_lines(solver, resolved, structure, problem, params.points.dtype):
+            print(line, file=log, flush=True)
+
     return_freed_host_memory()  # the parser's and Problem.build's temporaries
-    print("compiling the solver" + (f" (cache {args.compilation_cache})" if args.compilation_cache else "")
+    not_cached = " (not cached: --time-limit)" if args.compilation_cache and not cache else ""
+    print("compiling the solver" + (f" (cache {cache})" if cache else not_cached)
           + " ...", end="", file=log, flush=True)
     t0 = time.perf_counter()
     # throw=False: a failed solve is explained below; eqx.error_if's host callback would also
@@ -411,11 +438,16 @@ def _solve(args) -> int:
         problem, params, solver=solver, throw=False).compile()
     compile_seconds = time.perf_counter() - t0
     print(f" {compile_seconds:.2f} s", file=log, flush=True)
-    if not args.quiet and not args.compilation_cache:
-        print(HEADER, file=log, flush=True)  # the rows follow live, from the monitor
     # The compiled function runs outside jaxba.solve's own BLAS limit (see jaxba/_blas.py).
     with jaxba.limit_blas_threads(args.blas_threads):
         blas_threads = blas_thread_counts()
+        if args.verbose:
+            print("BLAS threads during the solve: " + ", ".join(
+                f"{count} ({Path(library).name})" for library, count in blas_threads.items()),
+                  file=log, flush=True)
+        if not args.quiet and not cache:
+            # The rows follow live, from the monitor.
+            print(HEADER + (f" {'lin_s':>8} {'eval_s':>8}" if args.verbose else ""), file=log, flush=True)
         monitor.reset(time.perf_counter())
         t0 = time.perf_counter()
         sol = jax.block_until_ready(compiled(problem, params))
@@ -430,7 +462,7 @@ def _solve(args) -> int:
     pixel_errors = jax.jit(lambda p, x: jnp.sqrt(jnp.sum(jaxba.residuals(p, x) ** 2, axis=-1)))
     before, after = (np.asarray(pixel_errors(user_problem, x), dtype=np.float64) for x in (user_params, refined))
     iterations = int(sol.stats.iterations)
-    if args.compilation_cache and not args.quiet:
+    if cache and not args.quiet:
         # No callbacks in a cached executable: the table comes from the history, after the solve.
         jaxba.print_history(sol, log)
     accepted = int(sol.stats.accepted_iterations)
@@ -454,6 +486,7 @@ def _solve(args) -> int:
         "accepted_iterations": accepted,
         "rejected_iterations": iterations - accepted,
         "linear_solver_iterations": linear_iterations,
+        "time_limit_seconds": args.time_limit,
         "termination": result_name(sol.result).upper(),
         "termination_message": sol.message,
         "converged": bool(sol.converged),
@@ -462,9 +495,9 @@ def _solve(args) -> int:
         "load_seconds": load_seconds,
         "compile_seconds": compile_seconds,
         "solve_seconds": solve_seconds,
-        "linear_solve_seconds": None if args.compilation_cache else monitor.linear_solve_seconds,
-        "evaluation_seconds": None if args.compilation_cache else monitor.evaluation_seconds,
-        "compilation_cache": args.compilation_cache,
+        "linear_solve_seconds": None if cache else monitor.linear_solve_seconds,
+        "evaluation_seconds": None if cache else monitor.evaluation_seconds,
+        "compilation_cache": cache,
         "blas_threads": blas_threads,
         "cost_convention": convention,
         "history": _history_rows(sol.stats.history, iterations),
@@ -489,6 +522,31 @@ def _solve(args) -> int:
     else:
         _print_summary(summary)
     return 0
+
+
+def _settings_lines(solver, linear_solver, structure, problem, dtype):
+    """What --verbose prints before the solve: every setting of the solve as it will run
+    (defaults included, the forcing tolerance resolved for the dtype) and the reduced system's
+    size."""
+    import dataclasses
+
+    def fields(module, skip=()):
+        return ", ".join(f"{f.name}={getattr(module, f.name)!r}" for f in dataclasses.fields(module)
+                         if f.name not in skip)
+
+    linear = fields(linear_solver)
+    if hasattr(linear_solver, "forcing_tolerance"):
+        linear = linear.replace("eta=None", f"eta=None (so {linear_solver.forcing_tolerance(dtype):g})")
+    blocks = " + ".join(f"{block.rows} {block.name} x {block.dim}" for block in structure.blocks)
+    pairs = problem.camera_pairs
+    pair_count = ("none" if pairs is None else
+                  f"{pairs.observation_a.size} observation pairs in {pairs.num_blocks} camera blocks")
+    return [
+        f"  LevenbergMarquardt: {fields(solver, skip=('linear_solver', 'callback'))}",
+        f"  {type(linear_solver).__name__}: {linear or 'no settings'}",
+        f"  reduced system: {structure.reduced_size} unknowns ({blocks}); points eliminated: "
+        f"{structure.num_points} x {structure.point_dim}; pair lists: {pair_count}",
+    ]
 
 
 def _finite_or_none(value):
@@ -550,6 +608,7 @@ def _print_summary(s):
         ("", "mean {mean:.4g}, median {median:.4g} (final)".format(**s["final_reprojection_error_px"])),
         ("", ""),
         ("Iterations", s["iterations"]),
+        *([("Time limit (s)", f"{s['time_limit_seconds']:g}")] if s["time_limit_seconds"] is not None else []),
         ("Accepted iterations", s["accepted_iterations"]),
         ("Rejected iterations", s["rejected_iterations"]),
         ("Linear solver iterations", s["linear_solver_iterations"]),

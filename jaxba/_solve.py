@@ -8,12 +8,14 @@ predicted decrease exceeds `min_relative_decrease`. On success the radius grows 
 shrinks by a factor that doubles with each consecutive failure, and the parameters stay put.
 """
 
+import time
 from typing import Callable, ClassVar, Optional
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import io_callback
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batch import capacity_of, is_concrete, pad, unpad
@@ -39,6 +41,7 @@ class RESULTS(eqx.Enumeration):
     parameter_tolerance = "converged: relative step size below parameter_tolerance"
     max_iterations = "stopped: maximum number of iterations reached"
     min_radius = "stopped: trust-region radius fell below min_radius"
+    time_limit = "stopped: time_limit seconds of solving elapsed"
     non_finite_initial_cost = (
         "failed: the initial cost is not finite (a residual, a parameter or an observation is "
         "NaN or infinite at the start)"
@@ -47,7 +50,7 @@ class RESULTS(eqx.Enumeration):
 
 # In the order RESULTS declares them, so that a name can be found for an item on the host.
 RESULT_NAMES = ("running", "function_tolerance", "gradient_tolerance", "parameter_tolerance",
-                "max_iterations", "min_radius", "non_finite_initial_cost")
+                "max_iterations", "min_radius", "time_limit", "non_finite_initial_cost")
 _CONVERGED = ("function_tolerance", "gradient_tolerance", "parameter_tolerance")
 _FAILED = ("non_finite_initial_cost",)
 
@@ -109,6 +112,12 @@ class LevenbergMarquardt(eqx.Module):
     - `initial_radius`, `max_radius`, `min_radius`: the trust region; damping is ``1/radius``.
     - `min_diagonal`, `max_diagonal`: the clamp of Marquardt's ``diag(JᵀJ)``.
     - `min_relative_decrease`: the smallest ``ρ`` that accepts a step.
+    - `time_limit`: stop, with ``RESULTS.time_limit``, once this many seconds of wall time have
+      passed since the solve started running (compilation not counted; Ceres'
+      ``max_solver_time_in_seconds``). Checked after the start's linearisation and after every
+      iteration, so an iteration under way is finished. ``None`` (default): no limit. The clock
+      is read through a host callback (`jax.experimental.io_callback`), which JAX's persistent
+      compilation cache does not keep: a solver with a time limit compiles in every process.
     - `callback`: an optional `Monitor`, or a host function called with the `IterationInfo`
       of every iteration (through `jax.debug.callback`); used by the command line for progress.
 
@@ -127,6 +136,7 @@ class LevenbergMarquardt(eqx.Module):
     min_diagonal: float = eqx.field(static=True, default=1e-6)
     max_diagonal: float = eqx.field(static=True, default=1e32)
     min_relative_decrease: float = eqx.field(static=True, default=1e-3)
+    time_limit: Optional[float] = eqx.field(static=True, default=None)
     callback: Optional[Callable] = eqx.field(static=True, default=None)
 
     def __check_init__(self):
@@ -135,9 +145,13 @@ class LevenbergMarquardt(eqx.Module):
         # process ("static arguments should be comparable using __eq__").
         require_python_numbers(self, {"max_iterations": int}, (
             "function_tolerance", "gradient_tolerance", "parameter_tolerance", "initial_radius",
-            "max_radius", "min_radius", "min_diagonal", "max_diagonal", "min_relative_decrease"))
+            "max_radius", "min_radius", "min_diagonal", "max_diagonal", "min_relative_decrease",
+            "time_limit"))
         if self.max_iterations < 0:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}.")
+        if self.time_limit is not None:
+            if not self.time_limit >= 0:
+                raise ValueError(f"time_limit must be None or >= 0 seconds, got {self.time_limit}.")
         if not 0 < self.initial_radius <= self.max_radius:
             raise ValueError(
                 f"need 0 < initial_radius <= max_radius, got {self.initial_radius} and "
@@ -166,6 +180,8 @@ class LevenbergMarquardt(eqx.Module):
             gradient_max_norm=zero, radius=first.radius, decrease_factor=jnp.asarray(2.0, dtype),
             iteration=first.iteration, result=RESULTS.running, history=history,
             linearized=jnp.asarray(False),
+            start_time=(_clock(first.iteration) if self.time_limit is not None
+                        else jnp.zeros((), _clock_dtype())),
         )
 
     def terminate(self, state: "_State") -> Bool[Array, ""]:
@@ -236,6 +252,12 @@ class LevenbergMarquardt(eqx.Module):
         # test at random, and waiting for an accepted one cost problem-16 four or five iterations.
         function_converged = (~first & step_valid & jnp.isfinite(trial_cost)
                               & (jnp.abs(cost_change) <= self.function_tolerance * state.cost))
+        if self.time_limit is not None:
+            # The clock is read after this pass's work: its argument depends on the new cost.
+            elapsed = _clock(iteration, new_cost) - state.start_time
+            out_of_time = elapsed >= self.time_limit
+        else:
+            out_of_time = jnp.asarray(False)
         # The first condition that holds wins, in this order.
         stops = [
             (first & ~jnp.isfinite(new_cost), RESULTS.non_finite_initial_cost),
@@ -244,6 +266,7 @@ class LevenbergMarquardt(eqx.Module):
             (moved & (new_g <= self.gradient_tolerance), RESULTS.gradient_tolerance),
             (~moved & (radius < self.min_radius), RESULTS.min_radius),
             (iteration >= self.max_iterations, RESULTS.max_iterations),
+            (out_of_time, RESULTS.time_limit),
         ]
         result = RESULTS.running
         for condition, reason in reversed(stops):
@@ -268,6 +291,7 @@ class LevenbergMarquardt(eqx.Module):
             params=new_params, lin=new_lin, cost=new_cost, diagonal=_marquardt_diagonal(new_lin, self),
             gradient_max_norm=new_g, radius=radius, decrease_factor=decrease_factor,
             iteration=iteration, result=result, history=history, linearized=jnp.asarray(True),
+            start_time=state.start_time,
         )
 
     def postprocess(self, ctx: "_Context", initial: "_State", final: "_State") -> "Solution":
@@ -377,6 +401,7 @@ class _State(eqx.Module):
     result: RESULTS
     history: IterationInfo
     linearized: Bool[Array, ""]  # False until the first pass has linearised the start
+    start_time: Float[Array, ""]  # host clock at the start (zero without a time limit)
 
 
 class _Context(eqx.Module):
@@ -390,6 +415,24 @@ class _Context(eqx.Module):
 
     def linearize(self, params: BAParams) -> Linearization:
         return linearize(self.problem, params, self.structure, self.masks)
+
+
+_CLOCK_EPOCH = time.perf_counter()
+
+
+def _clock_dtype():
+    return jnp.result_type(float)  # float64 with x64 enabled, else float32
+
+
+def _clock(*after) -> Float[Array, ""]:
+    """The host's monotonic clock in seconds since jaxba was imported (small numbers, so that
+    float32 resolves milliseconds for days), read when the arrays `after` are computed:
+    an `io_callback`, so XLA neither drops nor merges two reads. Its arguments carry no
+    tangent into it (stop_gradient), so solves with a time limit can still be differentiated."""
+    dtype = _clock_dtype()
+    after = [jax.lax.stop_gradient(a) for a in after]
+    return io_callback(lambda *_: np.asarray(time.perf_counter() - _CLOCK_EPOCH, dtype),
+                       jax.ShapeDtypeStruct((), dtype), *after)
 
 
 def _gradient_max_norm(lin: Linearization):

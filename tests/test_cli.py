@@ -85,10 +85,31 @@ def test_gradient_and_parameter_tolerances_reach_the_solve(small_file, capsys, f
     assert json.loads(capsys.readouterr().out)["termination"] == termination
 
 
+def test_time_limit_and_verbose_reach_the_solve(small_file, tmp_path, capsys):
+    """--time-limit 0 stops after the start with TIME_LIMIT (no iteration), compiled outside the
+    cache, with live rows; --verbose prints every setting, the reduced system and the BLAS
+    threads, and the per-iteration phase columns."""
+    cache = tmp_path / "cache"
+    assert main(["solve", "--compilation-cache", str(cache), str(small_file), "--json", "--verbose",
+                 "--time-limit", "0"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert (summary["termination"], summary["iterations"], summary["time_limit_seconds"]) == ("TIME_LIMIT", 0, 0.0)
+    assert summary["final_cost"] == summary["initial_cost"] and not summary["converged"]
+    for text in ("LevenbergMarquardt: max_iterations=50, function_tolerance=1e-06", "time_limit=0.0",
+                 "reduced system: 36 unknowns (4 cameras x 9); points eliminated: 25 x 3",
+                 "(not cached: --time-limit)", "lin_s", "BLAS threads during the solve: 1"):
+        assert text in captured.err, captured.err
+    assert summary["linear_solve_seconds"] is not None  # live monitor: phases timed
+    assert not cache.exists() or not any(cache.iterdir())
+
+
 @pytest.mark.parametrize("argv,message", [
     (["--loss", "l2"], "unknown loss 'l2'"),
     (["--loss", "huber:-1"], "must be a positive number"),
     (["--perturb-points", "-0.1"], "must be a number >= 0"),
+    (["--time-limit", "-1"], "must be a number >= 0"),
+    (["--quiet", "--verbose"], "not allowed with argument"),
 ])
 def test_bad_option_values_are_refused_by_name(small_file, capsys, argv, message):
     with pytest.raises(SystemExit) as exit:

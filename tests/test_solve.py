@@ -327,3 +327,30 @@ def test_progress_printer_history_and_full_report(scene):
                  "Linear solver                 SchurPCG", f"Iterations                    {n}",
                  f"Final cost                    {float(sol.final_cost):.6e}", "Termination"):
         assert text in report, report
+
+
+def test_time_limit_stops_the_solve_cleanly(scene):
+    """A solve stops with RESULTS.time_limit once time_limit seconds have passed, finishing the
+    iteration under way; its parameters are the last accepted ones, its history ends there, and
+    the implicit gradient of a time-limited solve is still defined. A callback that sleeps makes
+    each iteration last at least 0.2 s, so the limit of 0.3 s falls within the solve."""
+    import time
+
+    problem, truth, start = scene
+    solver = dataclasses.replace(PCG, time_limit=0.3, callback=lambda info: time.sleep(0.2))
+    t0 = time.perf_counter()
+    sol = jax.jit(jaxba.solve, static_argnames="solver")(problem, start, solver=solver)
+    elapsed = time.perf_counter() - t0
+    assert sol.result_name == "time_limit" and not bool(sol.converged) and not bool(sol.failed)
+    n = int(sol.iterations)
+    assert 1 <= n <= 3 and elapsed >= 0.3, (n, elapsed)
+    last = jax.tree_util.tree_map(lambda column: column[n], sol.history)
+    assert bool(last.result == RESULTS.time_limit)
+    assert float(sol.final_cost) < float(sol.initial_cost)
+
+    quick = dataclasses.replace(solver, callback=None)
+    grad = jax.jit(jax.grad(lambda obs: jaxba.solve(eqx.tree_at(lambda p: p.observations, problem, obs),
+                                                    start, quick).final_cost))(problem.observations)
+    assert np.all(np.isfinite(np.asarray(grad)))
+    with pytest.raises(ValueError, match="time_limit must be None or >= 0"):
+        jaxba.LevenbergMarquardt(time_limit=-1.0)
