@@ -132,3 +132,26 @@ def test_api_reference_signatures_match_the_code():
         if documented != actual:
             wrong.append(f"{name}: docs say {documented}, the code has {actual}")
     assert not wrong, "\n".join(wrong)
+
+
+@pytest.mark.slow
+def test_docs_site_builds_with_every_page_and_the_notebooks_plots(tmp_path):
+    """The Sphinx site (docs/conf.py) builds with warnings as errors, so a broken link or an
+    unreadable page fails here; every page and notebook is in it, and the notebooks' stored
+    plots are shown."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("sphinx")
+    pytest.importorskip("myst_nb")
+    out = tmp_path / "html"
+    done = subprocess.run([sys.executable, "-m", "sphinx", "-W", "--keep-going", "-q", "-b", "html",
+                           "-c", "docs", ".", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert 'url=docs/index.html' in (out / "index.html").read_text()
+    index = (out / "docs" / "index.html").read_text()
+    for page in sorted(EXPECTED - {"index"}):
+        assert (out / "docs" / f"{page}.html").is_file() and f'href="{page}.html' in index, page
+    for notebook in sorted((ROOT / "notebooks").glob("*.ipynb")):
+        html = (out / "notebooks" / f"{notebook.stem}.html").read_text()
+        assert "<img" in html and "_images/" in html, f"{notebook.name}: no plot on the site"
