@@ -77,6 +77,11 @@ from ._structure import (
     Tangent as Tangent,
     structure_of as structure_of,
 )
+from ._terms import (
+    CameraCentrePrior as CameraCentrePrior,
+    CameraTerm as CameraTerm,
+    camera_centre as camera_centre,
+)
 from ._report import (
     ProgressPrinter as ProgressPrinter,
     full_report as full_report,

@@ -98,13 +98,15 @@ def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observ
 
 def pad(problem: Problem, params: BAParams, *, num_observations: int, num_cameras: Optional[int] = None,
         num_points: Optional[int] = None, group_rows: Optional[dict] = None,
-        num_pairs: Optional[int] = None, num_pair_blocks: Optional[int] = None):
+        num_pairs: Optional[int] = None, num_pair_blocks: Optional[int] = None,
+        term_rows: Optional[dict] = None):
     """Grow `problem` and `params` to the given sizes without changing the solution.
 
     Returns ``(problem, params)``. Padding adds weights (ones) to a problem without them; the
     padded observations have weight zero, so they need a loss that is zero at weight zero (all
     of jaxba's are). The first ``num_cameras``/``num_points`` rows of the solution are those of
-    the unpadded problem (see `unpad`).
+    the unpadded problem (see `unpad`). `term_rows` (``{term name: rows}``) pads camera-only
+    terms the same way: copies of their last row, of weight zero.
     """
     n_obs = problem.num_observations
     num_cameras = problem.num_cameras if num_cameras is None else num_cameras
@@ -146,6 +148,8 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         num_points=num_points,
         group_rows=tuple((name, group_rows[name]) for name, _ in problem.group_rows),
         stored_dims=problem.stored_dims,
+        terms=tuple(_pad_term(term, (term_rows or {}).get(term.name, term.num_rows), dtype)
+                    for term in problem.terms),
     )
     padded_params = BAParams(
         cameras=_pad_rows(params.cameras, num_cameras),
@@ -153,6 +157,18 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         groups={name: _pad_rows(x, group_rows[name]) for name, x in params.groups.items()},
     )
     return padded, padded_params
+
+
+def _pad_term(term, rows: int, dtype):
+    extra = rows - term.num_rows
+    if extra == 0:
+        return term
+    weights = np.ones((term.num_rows,), dtype) if term.weights is None else term.weights
+    return eqx.tree_at(
+        lambda t: (t.camera_index, t.data, t.weights), term,
+        (_pad_rows(term.camera_index, rows), jax.tree_util.tree_map(lambda x: _pad_rows(x, rows), term.data),
+         _concatenate([weights, np.zeros((extra,), dtype)])),
+        is_leaf=lambda x: x is None)
 
 
 def unpad(params: BAParams, like: BAParams) -> BAParams:
@@ -185,6 +201,8 @@ def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
         num_points=size_class(problem.num_points, growth),
         group_rows={name: size_class(rows, growth) for name, rows in problem.group_rows},
     )
+    if problem.terms:
+        sizes["term_rows"] = {term.name: size_class(term.num_rows, growth) for term in problem.terms}
     pairs = problem.camera_pairs
     if pairs is not None:
         # A padded pair points at a padded observation, so there must be one.
@@ -212,6 +230,12 @@ def stack(problems: Sequence[Problem], params: Sequence[BAParams]):
     if len(names) != 1:
         raise ValueError(f"the problems of a batch must have the same parameter groups, got {sorted(names)}.")
     sizes["group_rows"] = {name: max(dict(p.group_rows)[name] for p in problems) for name in problems[0].group_names}
+    term_names = {tuple(t.name for t in p.terms) for p in problems}
+    if len(term_names) != 1:
+        raise ValueError(f"the problems of a batch must have the same terms, got {sorted(term_names)}.")
+    if problems[0].terms:
+        sizes["term_rows"] = {name: max(t.num_rows for p in problems for t in p.terms if t.name == name)
+                              for name in term_names.pop()}
     with_pairs = {p.camera_pairs is not None for p in problems}
     if len(with_pairs) != 1:
         raise ValueError("either every problem of a batch has camera-pair lists or none has.")

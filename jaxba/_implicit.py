@@ -25,6 +25,7 @@ from ._problem import BAParams, Problem, cost, is_plain_least_squares, retract
 from ._schur import schur_solve
 from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, Tangent, block_manifolds, fixed_masks
+from ._terms import exact_term_hessian
 
 
 class ImplicitAdjoint(eqx.Module):
@@ -143,7 +144,10 @@ def exact_hessian_blocks(problem: Problem, structure: Structure, x: BAParams,
                 else 1 - masks.points[problem.point_index])
     free = jnp.concatenate(free, axis=1)
     H = H * free[:, :, None] * free[:, None, :]
-    return NormalBlocks.exact(H, incidence, dims)
+    cameras = structure.blocks[0]
+    terms = tuple(exact_term_hessian(term, block_manifolds(problem, structure)[0], cameras.dim, x.cameras,
+                                     cameras.rows, masks.reduced[0]) for term in problem.terms)
+    return NormalBlocks.exact(H, incidence, dims, terms)
 
 
 def normal_matvec(normal: NormalBlocks, v: Tangent, masks: FixedMasks) -> Tangent:
@@ -220,6 +224,12 @@ def implicit_solution(problem: Problem, structure: Structure, params0: BAParams,
             return tangent_gradient(problem, structure, _with_fixed_from(structure, x_star, params0, fixed), masks)
 
         _, G_dot = jax.jvp(G, (diff,), (diff_dot,))
+        # Reverse mode transposes custom_linear_solve, which needs its right-hand side linear
+        # in the tangents throughout; a block of G that no differentiated input reaches (the
+        # points' when only a camera prior's data is differentiated) comes out of jvp as a
+        # constant zero. Adding zero times a sum of the tangents makes it linear.
+        anchor = 0.0 * sum(jnp.sum(t) for t in jax.tree_util.tree_leaves(diff_dot))
+        G_dot = jax.tree_util.tree_map(lambda g: g + anchor.astype(g.dtype), G_dot)
         if adjoint.hessian == "exact":
             normal = exact_hessian_blocks(problem, structure, x_star, masks)
         else:

@@ -30,6 +30,7 @@ from jaxtyping import Array, Float
 from . import _blocks as blocks
 from ._loss import robustify
 from ._problem import BAParams, Problem, _check_groups, is_plain_least_squares
+from ._terms import linearize_term, zero_term_linearization
 from ._structure import (
     FixedMasks,
     Structure,
@@ -126,10 +127,14 @@ class NormalBlocks(eqx.Module):
     jacobian: Optional[BlockJacobian] = None
     W: Optional[tuple] = None
     cross: Optional[dict] = None
+    # The blocks of the problem's camera-only terms (`_terms.TermBlocks`), kept apart from `U`
+    # (which holds the reprojections' alone) and added wherever the cameras' blocks are used.
+    terms: tuple = ()
 
     @staticmethod
-    def gauss_newton(jacobian: BlockJacobian) -> "NormalBlocks":
-        """``JᵀJ``: the diagonal blocks summed, the rest applied through `jacobian`."""
+    def gauss_newton(jacobian: BlockJacobian, terms: tuple = ()) -> "NormalBlocks":
+        """``JᵀJ``: the diagonal blocks summed, the rest applied through `jacobian`; `terms`
+        are the camera-only terms' `TermBlocks`."""
         incidence = jacobian.incidence
         U = tuple(
             incidence.sum_block_products(b, lambda k, J=J: blocks.matmul_at(J[k], J[k]))
@@ -137,10 +142,11 @@ class NormalBlocks(eqx.Module):
         )
         J_pt = jacobian.points
         V = incidence.sum_point_products(lambda k: blocks.matmul_at(J_pt[k], J_pt[k]))
-        return NormalBlocks(U, V, incidence, jacobian=jacobian)
+        return NormalBlocks(U, V, incidence, jacobian=jacobian, terms=tuple(terms))
 
     @staticmethod
-    def exact(H: Float[Array, "n_obs n n"], incidence: Incidence, dims: tuple) -> "NormalBlocks":
+    def exact(H: Float[Array, "n_obs n n"], incidence: Incidence, dims: tuple,
+              terms: tuple = ()) -> "NormalBlocks":
         """From per-observation matrices `H` over ``(reduced blocks in order, point)``, each
         block `dims[b]` wide: the diagonal blocks summed, the off-diagonal ones stored."""
         starts = np.concatenate([[0], np.cumsum(dims)]).astype(int)
@@ -150,7 +156,19 @@ class NormalBlocks(eqx.Module):
         cross = {(b, c): H[:, part[b], part[c]]
                  for b in range(len(dims)) for c in range(b + 1, len(dims))}
         return NormalBlocks(U, incidence.sum_points(H[:, p, p]), incidence,
-                            W=tuple(H[:, s, p] for s in part), cross=cross)
+                            W=tuple(H[:, s, p] for s in part), cross=cross, terms=tuple(terms))
+
+    def reduced_diagonal_blocks(self, b: int):
+        """The summed diagonal blocks of reduced block `b`, ``(rows_b, d_b, d_b)``: `U[b]`, plus
+        the camera-only terms' for the cameras."""
+        if b != 0 or not self.terms:
+            return self.U[b]
+        return self.U[0] + sum(term.diagonal_blocks() for term in self.terms)
+
+    def _with_terms(self, reduced: tuple, x_cameras) -> tuple:
+        if not self.terms:
+            return reduced
+        return (reduced[0] + sum(term.times(x_cameras) for term in self.terms),) + tuple(reduced[1:])
 
     def point_coupling(self, y: tuple) -> Float[Array, "n_obs 3"]:
         """``Σ_b W_bᵀ y_b`` per observation, for per-observation reduced values `y`."""
@@ -165,7 +183,8 @@ class NormalBlocks(eqx.Module):
         y = incidence.gather(x_reduced)
         if self.jacobian is not None:
             u = self.jacobian.reduced_mv(y) + blocks.matvec(self.jacobian.points, z)
-            return incidence.sum_reduced(tuple(blocks.rmatvec(J_b, u) for J_b in self.jacobian.reduced))
+            return self._with_terms(
+                incidence.sum_reduced(tuple(blocks.rmatvec(J_b, u) for J_b in self.jacobian.reduced)), x_reduced[0])
         per_observation = []
         for b, W_b in enumerate(self.W):
             out = blocks.matvec(W_b, z)
@@ -174,7 +193,8 @@ class NormalBlocks(eqx.Module):
                     out = out + blocks.matvec(self.cross_block(b, c), y[c])
             per_observation.append(out)
         summed = incidence.sum_reduced(tuple(per_observation))
-        return tuple(s + blocks.matvec(U_b, x_b) for s, U_b, x_b in zip(summed, self.U, x_reduced))
+        return self._with_terms(
+            tuple(s + blocks.matvec(U_b, x_b) for s, U_b, x_b in zip(summed, self.U, x_reduced)), x_reduced[0])
 
     def reduced_from_points(self, z: Float[Array, "n_obs 3"]) -> tuple:
         """``H_rp z`` summed into the reduced rows, for a point vector given per observation."""
@@ -224,7 +244,7 @@ class NormalBlocks(eqx.Module):
     def diagonal(self) -> Tangent:
         """The diagonal of ``H``, in the shapes of a tangent vector."""
         diag = lambda A: jnp.diagonal(A, axis1=1, axis2=2)
-        return Tangent(tuple(diag(U_b) for U_b in self.U), diag(self.V))
+        return Tangent(tuple(diag(self.reduced_diagonal_blocks(b)) for b in range(len(self.U))), diag(self.V))
 
 
 class Linearization(eqx.Module):
@@ -241,10 +261,22 @@ class Linearization(eqx.Module):
     U: tuple  # NormalBlocks.U
     V: Float[Array, "n_pt 3 3"]
     gradient: Tangent
+    terms: tuple = ()  # one `_terms.TermLinearization` per camera-only term of the problem
 
     @property
     def normal(self) -> NormalBlocks:
-        return NormalBlocks(self.U, self.V, self.jacobian.incidence, jacobian=self.jacobian)
+        return NormalBlocks(self.U, self.V, self.jacobian.incidence, jacobian=self.jacobian,
+                            terms=tuple(term.gauss_newton() for term in self.terms))
+
+    def model_decrease(self, delta: Tangent) -> Float[Array, ""]:
+        """The decrease of the Gauss-Newton model ``½‖r + Jδ‖²`` from ``½‖r‖²`` for the step
+        `delta`, over the reprojections and every camera-only term."""
+        Jd = self.jacobian.mv(delta)
+        total = -jnp.sum(self.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
+        for term in self.terms:
+            Jd = term.mv(delta.reduced[0])
+            total = total - jnp.sum(term.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
+        return total
 
 
 def observation_function(problem: Problem, structure: Structure, value_of_residual):
@@ -311,10 +343,13 @@ def zero_linearization(problem: Problem, structure: Structure, dtype) -> Lineari
     identity = lambda rows, dim: jnp.broadcast_to(jnp.eye(dim, dtype=dtype), (rows, dim, dim))
     jacobian = BlockJacobian(tuple(zeros(n_obs, r_dim, b.dim) for b in structure.blocks),
                              zeros(n_obs, r_dim, 3), Incidence.of(problem, structure))
+    cameras = structure.blocks[0]
     return Linearization(
         cost=zeros(), residuals=zeros(n_obs, r_dim), jacobian=jacobian,
         U=tuple(identity(b.rows, b.dim) for b in structure.blocks),
         V=identity(structure.num_points, 3), gradient=Tangent.zeros(structure, dtype),
+        terms=tuple(zero_term_linearization(term, cameras.dim, cameras.stored_dim, cameras.rows, dtype)
+                    for term in problem.terms),
     )
 
 
@@ -338,7 +373,21 @@ def linearize(problem: Problem, params: BAParams, structure: Optional[Structure]
         J = BlockJacobian(tuple(J_reduced), J_pt, J.incidence)
         total = jnp.sum(per_observation)
     normal = NormalBlocks.gauss_newton(J)
-    return Linearization(cost=total, residuals=r, jacobian=J, U=normal.U, V=normal.V, gradient=J.rmv(r))
+    gradient = J.rmv(r)
+    term_linearizations = []
+    if problem.terms:
+        manifold = block_manifolds(problem, structure)[0]
+        cameras = structure.blocks[0]
+        camera_gradient = gradient.reduced[0]
+        for term in problem.terms:
+            term_cost, term_lin = linearize_term(term, manifold, cameras.dim, params.cameras,
+                                                 cameras.rows, masks.reduced[0])
+            total = total + term_cost
+            camera_gradient = camera_gradient + term_lin.rmv(term_lin.residuals)
+            term_linearizations.append(term_lin)
+        gradient = Tangent((camera_gradient,) + tuple(gradient.reduced[1:]), gradient.points)
+    return Linearization(cost=total, residuals=r, jacobian=J, U=normal.U, V=normal.V, gradient=gradient,
+                         terms=tuple(term_linearizations))
 
 
 # ---------------------------------------------------------------------------------------
@@ -371,7 +420,8 @@ def _column_offsets(incidence: Incidence, dims: tuple):
 
 
 def jacobian_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
-    """The Jacobian ``J`` (rows: observations × r; columns: cameras, points, groups)."""
+    """The Jacobian ``J`` (rows: observations × r, then the rows of each camera-only term;
+    columns: cameras, points, groups)."""
     J = lin.jacobian
     incidence = J.incidence
     n_obs, r_dim, _ = J.points.shape
@@ -381,9 +431,20 @@ def jacobian_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
     index = [_block_coordinates(obs, np.asarray(incidence.point_index), r_dim, 3, col_offset=point_offset)]
     index += [_block_coordinates(obs, np.asarray(idx), r_dim, d, col_offset=off)
               for idx, d, off in zip(incidence.reduced_index, dims, offsets)]
-    data = jnp.concatenate([J.points.reshape(-1)] + [block.reshape(-1) for block in J.reduced])
+    data = [J.points.reshape(-1)] + [block.reshape(-1) for block in J.reduced]
+    # The camera-only terms' rows follow the observations', term by term.
+    n_rows = n_obs * r_dim
+    for term in lin.terms:
+        rows, r_t, kd = term.J.shape
+        k = term.camera_index.shape[1]
+        d = kd // k
+        for s in range(k):
+            index.append(_block_coordinates(np.arange(rows), np.asarray(term.camera_index[:, s]), r_t, d,
+                                            row_offset=n_rows))
+            data.append(term.J[:, :, s * d:(s + 1) * d].reshape(-1))
+        n_rows += rows * r_t
     indices = jnp.asarray(np.concatenate(index).astype(np.int32))
-    return sparse.BCOO((data, indices), shape=(n_obs * r_dim, n_cols))
+    return sparse.BCOO((jnp.concatenate(data), indices), shape=(n_rows, n_cols))
 
 
 def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
@@ -410,6 +471,13 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
             index += [_block_coordinates(own, other, d, dims[c], off, offsets[c]),
                       _block_coordinates(other, own, dims[c], d, offsets[c], off)]
             data += [H.reshape(-1), jnp.swapaxes(H, 1, 2).reshape(-1)]
+    for term in normal.terms:
+        k = term.camera_index.shape[1]
+        for s in range(k):
+            for t in range(k):
+                index.append(_block_coordinates(np.asarray(term.camera_index[:, s]),
+                                                np.asarray(term.camera_index[:, t]), dims[0], dims[0]))
+                data.append(term.block(s, t).reshape(-1))
     index = np.concatenate(index)
     matrix = sparse.BCOO((jnp.concatenate(data), jnp.asarray(index.astype(np.int32))), shape=(n, n))
     return matrix.sum_duplicates(nse=int(index.shape[0]))

@@ -17,6 +17,7 @@ from jaxtyping import Array, Float, Int
 
 from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
+from ._terms import CameraTerm
 from ._structure import (
     FixedMasks,
     Structure,
@@ -190,6 +191,8 @@ class Problem(eqx.Module):
     group_rows: tuple = eqx.field(static=True, default=())
     # (camera_dim, ((group name, dim), ...)): stored dimensions, when Problem.build knew them.
     stored_dims: Optional[tuple] = eqx.field(static=True, default=None)
+    # Further residual terms over cameras alone (priors, relative poses): `CameraTerm`s.
+    terms: tuple = ()
 
     @property
     def num_observations(self) -> int:
@@ -229,6 +232,7 @@ class Problem(eqx.Module):
         weights=None,
         groups: Optional[dict] = None,
         fixed: Optional[dict] = None,
+        terms: tuple = (),
     ) -> "Problem":
         """Check the inputs, sort the observations by point and build the problem.
 
@@ -262,6 +266,9 @@ class Problem(eqx.Module):
           are not updated, are removed from the linear system (their Jacobian columns are
           zeroed and their rows replaced by the identity, so their step is exactly zero), and
           remain differentiable inputs of the solution.
+        - `terms`: further residual terms over cameras alone, `CameraTerm`s (priors on camera
+          centres, relative poses), each with its own residual, loss and weights; their cost is
+          added to the reprojections'. A camera used by a term row counts as used.
 
         **Returns:** a `Problem` whose observations are sorted by point (stable);
         `observation_order[k]` is the position of its observation ``k`` in the input.
@@ -292,7 +299,16 @@ class Problem(eqx.Module):
             num_points = int(point_index.max()) + 1
         _check_range(camera_index, num_cameras, "camera")
         _check_range(point_index, num_points, "point")
-        _check_all_used(camera_index, num_cameras, "camera")
+        terms = tuple(terms)
+        for term in terms:
+            if not isinstance(term, CameraTerm):
+                raise TypeError(f"terms must hold jaxba.CameraTerm objects, got {type(term).__name__}.")
+            term.check_indices(num_cameras)
+        names = [term.name for term in terms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"terms need distinct names, got {names}.")
+        _check_all_used(np.concatenate([camera_index] + [np.asarray(t.camera_index).ravel() for t in terms]),
+                        num_cameras, "camera")
         _check_all_used(point_index, num_points, "point")
         for leaf in obs_leaves:
             k = _first_non_finite(leaf) if np.issubdtype(leaf.dtype, np.inexact) else None
@@ -326,6 +342,8 @@ class Problem(eqx.Module):
             camera_manifold = getattr(residual, "camera_manifold", Euclidean())
         stored_dims = _stored_dims(residual, params, camera_dim, group_dims, tuple(group_rows))
         _check_residual_shapes(residual, observations, stored_dims)
+        for term in terms:
+            _check_term_shapes(term, stored_dims)
         auto_pairs = camera_pairs == "auto"
         if auto_pairs:
             if stored_dims is None:
@@ -379,6 +397,7 @@ class Problem(eqx.Module):
             num_points=int(num_points),
             group_rows=tuple(group_rows),
             stored_dims=stored_dims,
+            terms=terms,
         )
         return problem
 
@@ -440,6 +459,26 @@ def _check_residual_shapes(residual, observations, stored_dims):
             f"the residual must return one vector per observation (shape (r,)), got "
             f"{getattr(out, 'shape', type(out).__name__)}."
         )
+
+
+def _check_term_shapes(term: CameraTerm, stored_dims):
+    """The term's residual evaluated abstractly on one row, as `_check_residual_shapes` does."""
+    if stored_dims is None:
+        return
+    dtype = jax.dtypes.canonicalize_dtype(np.float64)
+    camera = jax.ShapeDtypeStruct((stored_dims[0],), dtype)
+    data = jax.tree_util.tree_map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape[1:], leaf.dtype), term.data)
+    try:
+        out = jax.eval_shape(lambda *args: term.residual(*args), *([camera] * term.arity), data)
+    except Exception as e:
+        raise ValueError(
+            f"the residual of term {term.name!r} fails on one row with {term.arity} camera row(s) of "
+            f"width {stored_dims[0]} and data of shape {jax.tree_util.tree_map(lambda x: x.shape, data)}: "
+            f"{type(e).__name__}: {e}"
+        ) from e
+    if not hasattr(out, "shape") or len(out.shape) != 1:
+        raise ValueError(f"the residual of term {term.name!r} must return one vector per row (shape (r,)), "
+                         f"got {getattr(out, 'shape', type(out).__name__)}.")
 
 
 def _group_index(name, group, camera_index, num_cameras):
@@ -619,6 +658,8 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
         if k is not None:
             raise ValueError(f"problem.{name}[{k}] is {int(index[k])}, outside 0..{size - 1} "
                              f"(observation {int(problem.observation_order[k])} of the input).")
+    for term in problem.terms:
+        term.check_indices(problem.num_cameras, where="problem: ")
     k = _first(np.diff(point_index) < 0)
     if k is not None:
         k += 1
@@ -674,14 +715,19 @@ def is_plain_least_squares(problem: Problem) -> bool:
 
 
 def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
-    """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports."""
+    """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports.
+    The costs of the problem's further `terms` are added."""
     r = residuals(problem, params)
     r = r.reshape(r.shape[0], -1)
     if is_plain_least_squares(problem):
-        return 0.5 * jnp.sum(r * r)
-    rho, _, _ = problem.loss(jnp.sum(r * r, axis=-1))
-    w = 1.0 if problem.weights is None else problem.weights
-    return 0.5 * jnp.sum(w * rho)
+        total = 0.5 * jnp.sum(r * r)
+    else:
+        rho, _, _ = problem.loss(jnp.sum(r * r, axis=-1))
+        w = 1.0 if problem.weights is None else problem.weights
+        total = 0.5 * jnp.sum(w * rho)
+    for term in problem.terms:
+        total = total + term.cost(params.cameras)
+    return total
 
 
 def _retract_rows(manifold, rows, delta, fixed_rows):

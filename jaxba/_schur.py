@@ -128,7 +128,7 @@ class ReducedSystem(eqx.Module):
         positive definite (``J_pt,k V*⁻¹ J_pt,kᵀ ≤ I``)."""
         normal = self.normal
         return tuple(
-            _add_to_diagonal(normal.U[b], self.damping[b]) - normal.incidence.sum_block_products(
+            _add_to_diagonal(normal.reduced_diagonal_blocks(b), self.damping[b]) - normal.incidence.sum_block_products(
                 b, lambda k, b=b: _pair_products(self, b, b, k, k))
             for b in range(len(self.blocks))
         )
@@ -140,7 +140,8 @@ class ReducedSystem(eqx.Module):
 
 def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks):
     """The explicit camera block of ``S`` as an ``(n_cam·dc, n_cam·dc)`` matrix, from the
-    camera-pair lists and the cameras' `diagonal_blocks`."""
+    camera-pair lists, the cameras' `diagonal_blocks` and the off-diagonal blocks of the
+    camera-only terms."""
     pairs = system.camera_pairs
     n_cam, dc = system.blocks[0].rows, system.blocks[0].dim
     # One dc×dc product per pair a < b of observations of the same point, summed per camera
@@ -153,6 +154,10 @@ def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks):
     X = X.at[pairs.block_row, pairs.block_col].add(summed)
     S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
     S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(diagonal_blocks)
+    # Camera-only terms (relative poses) couple their cameras directly, not through a point.
+    for term in system.normal.terms:
+        for block, row, col in term.off_diagonal():
+            S = S.at[row, col].add(block)
     return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
 
 

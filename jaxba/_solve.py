@@ -198,9 +198,7 @@ class LevenbergMarquardt(eqx.Module):
         step_norm = _norm(step.delta)
         if monitor is not None:
             jax.debug.callback(lambda _: monitor.linear_solve_finished(), step_norm, ordered=True)
-        # Predicted decrease of ½‖r + Jδ‖² from ½‖r‖².
-        Jd = lin.jacobian.mv(step.delta)
-        model_decrease = -jnp.sum(lin.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
+        model_decrease = lin.model_decrease(step.delta)
         trial = retract(ctx.problem, ctx.structure, state.params, step.delta, ctx.masks)
         return trial, cost(ctx.problem, trial), step_norm, model_decrease, step.linear_iterations
 
@@ -629,6 +627,14 @@ def _error_if_out_of_range(problem: Problem) -> Problem:
         bad = jnp.any((index < 0) | (index >= size))
         index = eqx.error_if(index, bad, f"jaxba.solve: problem.{name} holds an index outside 0..{size - 1}.")
         problem = eqx.tree_at(lambda p: getattr(p, name), problem, index)
+    terms = []
+    for term in problem.terms:
+        bad = jnp.any((term.camera_index < 0) | (term.camera_index >= problem.num_cameras))
+        terms.append(eqx.tree_at(lambda t: t.camera_index, term, eqx.error_if(
+            term.camera_index, bad,
+            f"jaxba.solve: term {term.name!r} names a camera outside 0..{problem.num_cameras - 1}.")))
+    if terms:
+        problem = eqx.tree_at(lambda p: p.terms, problem, tuple(terms))
     return problem
 
 
