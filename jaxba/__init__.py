@@ -2,6 +2,7 @@
 
 from . import bal as bal
 from . import colmap as colmap
+from . import g2o as g2o
 from . import ply as ply
 from . import synthetic as synthetic
 from ._blas import limit_blas_threads as limit_blas_threads
@@ -23,6 +24,11 @@ from ._camera import (
 from ._geometry import (
     angle_axis_rotate as angle_axis_rotate,
     angle_axis_to_matrix as angle_axis_to_matrix,
+    se2_compose as se2_compose,
+    se2_exp as se2_exp,
+    se2_inverse as se2_inverse,
+    se2_log as se2_log,
+    se2_retract as se2_retract,
     se3_act as se3_act,
     se3_compose as se3_compose,
     se3_exp as se3_exp,
@@ -56,7 +62,13 @@ from ._loss import (
     TrivialLoss as TrivialLoss,
     TukeyLoss as TukeyLoss,
 )
-from ._manifold import AbstractManifold as AbstractManifold, Euclidean as Euclidean, SE3Prefix as SE3Prefix
+from ._manifold import (
+    SE2 as SE2,
+    AbstractManifold as AbstractManifold,
+    Euclidean as Euclidean,
+    SE3Prefix as SE3Prefix,
+)
+from ._pose_graph import BetweenSE2 as BetweenSE2, BetweenSE3 as BetweenSE3, pose_graph_problem as pose_graph_problem
 from ._problem import (
     BAParams as BAParams,
     Fix as Fix,
@@ -69,6 +81,7 @@ from ._problem import (
 from ._linear_solvers import (
     AbstractReducedSolver as AbstractReducedSolver,
     DenseSchur as DenseSchur,
+    SparseSchur as SparseSchur,
     SchurPCG as SchurPCG,
 )
 from ._structure import (

@@ -123,6 +123,10 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
             raise ValueError("padding camera pairs needs at least one padded observation to point at.")
         pairs = _pad_pairs(pairs, num_pairs, num_pair_blocks, num_observations - 1)
     dtype = params.points.dtype
+    unknown = sorted(set(term_rows or {}) - {term.name for term in problem.terms})
+    if unknown:
+        raise ValueError(f"term_rows names {unknown}, which are not terms of the problem "
+                         f"({sorted(term.name for term in problem.terms)}).")
     weights = np.ones((n_obs,), dtype) if problem.weights is None else problem.weights
     weights = _concatenate([weights, np.zeros((extra,), dtype)])
     order = _concatenate([problem.observation_order, np.arange(n_obs, num_observations, dtype=np.int32)])
@@ -161,8 +165,9 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
 
 def _pad_term(term, rows: int, dtype):
     extra = rows - term.num_rows
-    if extra == 0:
-        return term
+    if extra < 0:
+        raise ValueError(f"cannot pad term {term.name!r} from {term.num_rows} rows down to {rows}.")
+    # Weights always, even when nothing is added: the problems of a batch must share one pytree.
     weights = np.ones((term.num_rows,), dtype) if term.weights is None else term.weights
     return eqx.tree_at(
         lambda t: (t.camera_index, t.data, t.weights), term,

@@ -64,9 +64,11 @@ def _parser():
     parser = argparse.ArgumentParser(prog="jaxba", description="Bundle adjustment in JAX.")
     parser.add_argument("--version", action="version", version=f"jaxba {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("solve", help="refine a BAL problem or a COLMAP model by Levenberg-Marquardt")
-    p.add_argument("file", help="a BAL file (plain, .bz2 or .gz), or a COLMAP model directory "
-                                "(cameras/images/points3D, .bin or .txt)")
+    p = sub.add_parser("solve", help="refine a BAL problem, a COLMAP model or a g2o pose graph by "
+                                     "Levenberg-Marquardt")
+    p.add_argument("file", help="a BAL file (plain, .bz2 or .gz), a COLMAP model directory "
+                                "(cameras/images/points3D, .bin or .txt), or a g2o pose graph "
+                                "(.g2o, .g2o.bz2, .g2o.gz: SE(3) or SE(2) poses and edges)")
     p.add_argument("--linear-solver", choices=["auto", "pcg", "dense"], default="auto",
                    help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, or "
                         "chosen by size (default)")
@@ -245,14 +247,17 @@ def _output_paths(args):
         raise ValueError(f"--output {out_dir}: exists and is not a directory.")
     source = Path(args.file).resolve()
     stem = source.name
-    for suffix in (".bz2", ".gz", ".txt"):
+    for suffix in (".bz2", ".gz", ".txt", ".g2o"):
         stem = stem.removesuffix(suffix)
     if source.is_dir() and stem.isdigit():
         stem = f"{source.parent.name}-{stem}"  # COLMAP's sparse/0: sparse-0-refined, not 0-refined
-    refined = out_dir / (f"{stem}-refined" if source.is_dir() else f"{stem}-refined.txt")
-    ply_path = out_dir / f"{stem}-points.ply"
-    cameras_path = out_dir / f"{stem}-cameras.ply"
-    for path in (refined, ply_path, cameras_path):
+    pose_graph = _is_g2o(source)
+    refined = out_dir / (f"{stem}-refined" if source.is_dir() else
+                         f"{stem}-refined.g2o" if pose_graph else f"{stem}-refined.txt")
+    # A pose graph has no points: its poses' positions go to the cameras' PLY.
+    ply_path = None if pose_graph else out_dir / f"{stem}-points.ply"
+    cameras_path = out_dir / (f"{stem}-poses.ply" if pose_graph else f"{stem}-cameras.ply")
+    for path in (p for p in (refined, ply_path, cameras_path) if p is not None):
         if path.resolve() == source:
             raise ValueError(f"--output would overwrite the input {source}.")
         if os.path.lexists(path):
@@ -265,6 +270,11 @@ def _output_paths(args):
         raise ValueError(f"--output {out_dir}: cannot be created or written ({existing} is not a "
                          f"writable directory).")
     return out_dir, refined, ply_path, cameras_path
+
+
+def _is_g2o(path) -> bool:
+    name = Path(path).name.lower()
+    return any(name.endswith(suffix) for suffix in (".g2o", ".g2o.bz2", ".g2o.gz"))
 
 
 def _perturbation(args):
@@ -307,6 +317,8 @@ def _load(args):
     pairs = {"auto": "auto", "dense": True, "pcg": False}[args.linear_solver]
     dtype = np.float32 if args.float32 else np.float64
     path = Path(args.file)
+    if _is_g2o(path) and not path.is_dir():
+        return _load_g2o(args, path, dtype)
     if path.is_dir():
         bal_only = [flag for flag, given in (
             ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
@@ -368,6 +380,36 @@ def _load(args):
     return problem, params, counts, write
 
 
+def _load_g2o(args, path, dtype):
+    """`_load` for a g2o pose graph: the poses are the problem's cameras, its edges one term."""
+    import numpy as np
+
+    from jaxba import g2o, ply
+
+    not_here = [flag for flag, given in (
+        ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
+        ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
+        ("--perturb-points", args.perturb_points), ("--fix-intrinsics", args.fix_intrinsics),
+        ("--loss", args.loss is not None)) if given]
+    if not_here:
+        raise ValueError(f"{', '.join(not_here)}: not for g2o pose graphs.")
+    graph = g2o.read(path)
+    problem, params = g2o.to_problem(graph, dtype=dtype)
+    d = 6 if graph.kind == "se3" else 3
+    counts = dict(vertices=graph.num_vertices, edges=graph.num_edges, pose_graph=graph.kind.upper(),
+                  residuals=graph.num_edges * d)
+
+    def write(outputs, solution_params):
+        out_dir, g2o_path, _, poses_path = outputs
+        poses = np.asarray(solution_params.cameras, dtype=np.float64)
+        g2o.write(g2o_path, graph, poses)
+        positions = poses[:, 4:7] if graph.kind == "se3" else np.c_[poses[:, :2], np.zeros(len(poses))]
+        ply.write_cameras(poses_path, positions)
+        return {"output_g2o": str(g2o_path), "output_cameras_ply": str(poses_path)}
+
+    return problem, params, counts, write
+
+
 def _solve(args) -> int:
     import jax
 
@@ -399,7 +441,8 @@ def _solve(args) -> int:
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": pcg}[args.linear_solver]
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     capacity = jaxba.capacity_of(problem) if args.size_class else None
-    user_problem, user_params, residual_count = problem, params, int(problem.observations.size)
+    user_problem, user_params = problem, params
+    residual_count = counts.pop("residuals", int(problem.observations.size))
     if capacity is not None:
         problem, params = jaxba.pad(problem, params, **capacity)
     structure = problem.structure  # the loaders record the dimensions
@@ -418,9 +461,11 @@ def _solve(args) -> int:
     device = jax.devices()[0]
     device_name = device.platform if device.device_kind.lower() == device.platform else (
         f"{device.platform} ({device.device_kind})")
-    convention = "0.5*sum(residual^2)" if args.loss is None else "0.5*sum(rho(|residual|^2))"
+    convention = ("0.5*sum(r^T Omega r)" if "vertices" in counts else
+                  "0.5*sum(residual^2)" if args.loss is None else "0.5*sum(rho(|residual|^2))")
+    reporter = "GTSAM's graph.error" if "vertices" in counts else "Ceres"
     print(f"jaxba {jaxba.__version__}: {args.file}: {_count_words(counts)}; {chosen}, {dtype}, "
-          f"on {device_name}. Costs are {convention}, as Ceres reports them.", file=log, flush=True)
+          f"on {device_name}. Costs are {convention}, as {reporter} reports them.", file=log, flush=True)
 
     resolved = structure.resolve_linear_solver(linear_solver, params.points.dtype)
     if args.verbose:
@@ -460,7 +505,12 @@ def _solve(args) -> int:
     # Pixels, whatever the loss: the length of each observation's residual, on the problem as
     # loaded (not padded).
     pixel_errors = jax.jit(lambda p, x: jnp.sqrt(jnp.sum(jaxba.residuals(p, x) ** 2, axis=-1)))
-    before, after = (np.asarray(pixel_errors(user_problem, x), dtype=np.float64) for x in (user_params, refined))
+
+    def reprojection(x):  # a pose graph has no reprojections
+        if user_problem.num_observations == 0:
+            return None
+        errors = np.asarray(pixel_errors(user_problem, x), dtype=np.float64)
+        return {"mean": float(errors.mean()), "median": float(np.median(errors))}
     iterations = int(sol.stats.iterations)
     if cache and not args.quiet:
         # No callbacks in a cached executable: the table comes from the history, after the solve.
@@ -478,7 +528,7 @@ def _solve(args) -> int:
         "dtype": dtype,
         "device": device_name,
         "loss": None if args.loss is None else f"{args.loss[0]}:{args.loss[1]:g}",
-        "pose": None if Path(args.file).is_dir() else args.pose,
+        "pose": None if Path(args.file).is_dir() or "pose_graph" in counts else args.pose,
         "perturbation": _perturbation(args),
         "initial_cost": float(sol.initial_cost),
         "final_cost": float(sol.final_cost),
@@ -490,8 +540,8 @@ def _solve(args) -> int:
         "termination": result_name(sol.result).upper(),
         "termination_message": sol.message,
         "converged": bool(sol.converged),
-        "initial_reprojection_error_px": {"mean": float(before.mean()), "median": float(np.median(before))},
-        "final_reprojection_error_px": {"mean": float(after.mean()), "median": float(np.median(after))},
+        "initial_reprojection_error_px": reprojection(user_params),
+        "final_reprojection_error_px": reprojection(refined),
         "load_seconds": load_seconds,
         "compile_seconds": compile_seconds,
         "solve_seconds": solve_seconds,
@@ -500,6 +550,7 @@ def _solve(args) -> int:
         "compilation_cache": cache,
         "blas_threads": blas_threads,
         "cost_convention": convention,
+        "cost_as_reported_by": reporter,
         "history": _history_rows(sol.stats.history, iterations),
     }
     if outputs is not None:
@@ -575,6 +626,8 @@ def _history_rows(history, iterations):
 def _count_words(counts):
     """The sizes as the input's format names them: COLMAP models have images (the problem's
     camera rows) and cameras (intrinsics); BAL files have cameras."""
+    if "vertices" in counts:
+        return f"{counts['pose_graph']} pose graph of {counts['vertices']} poses and {counts['edges']} edges"
     if "images" in counts:
         return (f"{counts['images']} images, {counts['cameras']} cameras, {counts['points']} points, "
                 f"{counts['observations']} observations")
@@ -588,10 +641,12 @@ def _print_summary(s):
         ("", ""),
         ("Solver Summary (jaxba)", ""),
         ("", ""),
-        *([("Images", s["images"])] if "images" in s else []),
-        ("Cameras", s["cameras"]),
-        ("Points", s["points"]),
-        ("Observations", s["observations"]),
+        *([("Pose graph", s["pose_graph"]), ("Poses", s["vertices"]), ("Edges", s["edges"])]
+          if "vertices" in s else [
+            *([("Images", s["images"])] if "images" in s else []),
+            ("Cameras", s["cameras"]),
+            ("Points", s["points"]),
+            ("Observations", s["observations"])]),
         ("Parameters", s["parameters"]),
         ("Residuals", s["residuals"]),
         ("Linear solver", s["linear_solver"]),
@@ -603,9 +658,10 @@ def _print_summary(s):
         ("Initial cost", f"{s['initial_cost']:.6e}"),
         ("Final cost", f"{s['final_cost']:.6e}"),
         ("Change", f"{s['initial_cost'] - s['final_cost']:.6e}"),
-        ("Reprojection error (px)", "mean {mean:.4g}, median {median:.4g} (initial)".format(
+        *([("Reprojection error (px)", "mean {mean:.4g}, median {median:.4g} (initial)".format(
             **s["initial_reprojection_error_px"])),
-        ("", "mean {mean:.4g}, median {median:.4g} (final)".format(**s["final_reprojection_error_px"])),
+           ("", "mean {mean:.4g}, median {median:.4g} (final)".format(**s["final_reprojection_error_px"]))]
+          if s["initial_reprojection_error_px"] is not None else []),
         ("", ""),
         ("Iterations", s["iterations"]),
         *([("Time limit (s)", f"{s['time_limit_seconds']:g}")] if s["time_limit_seconds"] is not None else []),
@@ -623,10 +679,10 @@ def _print_summary(s):
         ("  Solve total", f"{s['solve_seconds']:.3f}"),
         ("", ""),
         ("Termination", f"{s['termination']} ({s['termination_message']})"),
-        ("Costs are", f"{s['cost_convention']}, as Ceres reports them"),
+        ("Costs are", f"{s['cost_convention']}, as {s['cost_as_reported_by']} reports them"),
     ]
     for name, value in rows:
         print(f"{name:<30}{value}" if name or value else "")
-    for key in ("output_bal", "output_model", "output_ply", "output_cameras_ply"):
+    for key in ("output_bal", "output_model", "output_g2o", "output_ply", "output_cameras_ply"):
         if key in s:
             print(f"{'Wrote':<30}{s[key]}")

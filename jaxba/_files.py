@@ -11,12 +11,15 @@ written through. A target that is a symbolic link or a directory is refused befo
 written. On any failure, ``KeyboardInterrupt`` included, the temporaries are removed.
 """
 
+import bz2
 import contextlib
 import errno
+import gzip
 import os
 import threading
 import secrets
 import stat
+import zlib
 from pathlib import Path
 
 # The temporary: created here or not at all, and never opened through a symbolic link.
@@ -209,3 +212,29 @@ def _remove(path: Path) -> None:
         os.unlink(path)
     except FileNotFoundError:
         pass
+
+
+def read_text(path: Path, what: str = "file") -> str:
+    """The text of `path`, plain, bzip2 or gzip (sniffed from the bytes, read once, so that a
+    pipe works); `FileNotFoundError` or `ValueError` saying which `what` could not be read."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such {what}.")
+    if path.is_dir():
+        raise ValueError(f"{path}: is a directory, not a {what}.")
+    # One read from one handle: a pipe or FIFO (`jaxba solve <(bzcat f)`) can be read only once,
+    # so the compression is sniffed from the bytes already read, not by opening the file again.
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read: {e.strerror or e}.") from e
+    try:
+        if raw[:3] == b"BZh":
+            raw = bz2.decompress(raw)
+        elif raw[:2] == b"\x1f\x8b":
+            raw = gzip.decompress(raw)
+        return raw.decode("ascii")
+    except (OSError, EOFError, ValueError, zlib.error) as e:
+        # zlib.error is no OSError: a damaged .gz body would otherwise escape as an internal error.
+        raise ValueError(f"{path}: cannot be read as a (possibly compressed) text file: {e}") from e

@@ -1,4 +1,4 @@
-"""Rotations and rigid motions: angle-axis, SO(3) and SE(3) on quaternion storage.
+"""Rotations and rigid motions: angle-axis, SO(3) and SE(3) on quaternion storage, and SE(2).
 
 Conventions (one place, so that every caller agrees):
 
@@ -7,7 +7,8 @@ Conventions (one place, so that every caller agrees):
 - an SE(3) element is stored as 7 numbers, ``(qw, qx, qy, qz, tx, ty, tz)``, and acts as
   ``p -> R(q) p + t``;
 - tangent vectors of SE(3) are ``(rho, phi)`` = (translational, rotational) parts, 6 numbers;
-- ``retract(x, delta) = x * exp(delta)`` (a right perturbation), the same for SO(3) and SE(3).
+- ``retract(x, delta) = x * exp(delta)`` (a right perturbation), the same for SO(3) and SE(3);
+- a planar pose (SE(2)) is ``(x, y, θ)``, its tangent ``(v_x, v_y, ω)`` (GTSAM's ``Pose2``).
 
 Every function here handles one element; ``jax.vmap`` batches them. Small-angle branches use
 Taylor expansions behind a ``jnp.where`` whose untaken side is evaluated at a safe argument, so
@@ -225,3 +226,49 @@ def angle_axis_to_quaternion(angle_axis: Float[Array, "3"]) -> Float[Array, "4"]
 
 def quaternion_to_angle_axis(q: Float[Array, "4"]) -> Float[Array, "3"]:
     return so3_log(q)
+
+
+# ---------------------------------------------------------------------------------------
+# SE(2) on (x, y, theta)
+# ---------------------------------------------------------------------------------------
+
+
+def _se2_v_coefficients(theta):
+    """``(sin θ/θ, (1 - cos θ)/θ)``, the entries of SE(2)'s ``V(θ)``, smooth at zero."""
+    theta2 = theta * theta
+    small = theta2 < _small_angle_threshold(theta.dtype)
+    safe = jnp.where(small, jnp.ones_like(theta), theta)
+    a = jnp.where(small, 1.0 - theta2 / 6.0, jnp.sin(safe) / safe)
+    b = jnp.where(small, theta / 2.0 - theta * theta2 / 24.0, (1.0 - jnp.cos(safe)) / safe)
+    return a, b
+
+
+def se2_compose(T1: Float[Array, "3"], T2: Float[Array, "3"]) -> Float[Array, "3"]:
+    """``T1 ∘ T2`` for poses ``(x, y, θ)``: apply ``T2`` first."""
+    c, s = jnp.cos(T1[2]), jnp.sin(T1[2])
+    return jnp.stack([T1[0] + c * T2[0] - s * T2[1], T1[1] + s * T2[0] + c * T2[1], T1[2] + T2[2]])
+
+
+def se2_inverse(T: Float[Array, "3"]) -> Float[Array, "3"]:
+    c, s = jnp.cos(T[2]), jnp.sin(T[2])
+    return jnp.stack([-c * T[0] - s * T[1], s * T[0] - c * T[1], -T[2]])
+
+
+def se2_exp(xi: Float[Array, "3"]) -> Float[Array, "3"]:
+    """The pose of the tangent vector ``xi = (v_x, v_y, ω)``: ``t = V(ω)·v``, ``θ = ω``."""
+    a, b = _se2_v_coefficients(xi[2])
+    return jnp.stack([a * xi[0] - b * xi[1], b * xi[0] + a * xi[1], xi[2]])
+
+
+def se2_log(T: Float[Array, "3"]) -> Float[Array, "3"]:
+    """The tangent vector ``(v_x, v_y, ω)`` of a pose, ``ω`` wrapped into ``(-π, π]`` and
+    ``v = V(ω)⁻¹·t`` (GTSAM's ``Pose2::Logmap``)."""
+    theta = jnp.arctan2(jnp.sin(T[2]), jnp.cos(T[2]))
+    a, b = _se2_v_coefficients(theta)
+    det = a * a + b * b
+    return jnp.stack([(a * T[0] + b * T[1]) / det, (-b * T[0] + a * T[1]) / det, theta])
+
+
+def se2_retract(T: Float[Array, "3"], delta: Float[Array, "3"]) -> Float[Array, "3"]:
+    """``T ∘ exp(delta)``."""
+    return se2_compose(T, se2_exp(delta))

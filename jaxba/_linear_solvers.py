@@ -135,3 +135,46 @@ class DenseSchur(AbstractReducedSolver):
             parts.append(x[start:start + b_block.size].reshape(b_block.shape))
             start += b_block.size
         return tuple(parts), jnp.asarray(1, jnp.int32)
+
+
+class SparseSchur(AbstractReducedSolver):
+    """Forms the reduced camera matrix ``S`` as a sparse matrix (only its nonzero camera blocks)
+    and factorises it on the host with SciPy's SuperLU, through `jax.pure_callback`.
+
+    For reduced systems too large for `DenseSchur` whose sparsity `SchurPCG`'s block-Jacobi
+    preconditioner handles poorly: pose graphs, whose long chains of poses PCG converges on
+    slowly. SciPy is already a dependency, its SuperLU is a well-kept sparse direct solver with
+    a fill-reducing ordering, and the callback lets the solve run inside `jax.jit` (under
+    `jax.vmap` one problem at a time). Needs the camera-pair lists, and no parameter groups.
+    The factorisation runs on the CPU whatever the device, and the step is not differentiated
+    through (the implicit adjoint only solves with it).
+    """
+
+    needs_camera_pairs: ClassVar[bool] = True
+
+    def solve(self, system) -> tuple:
+        values, rows, cols = system.sparse_entries()
+        b = system.b[0]
+        x = jax.pure_callback(_sparse_solve, jax.ShapeDtypeStruct(b.shape, b.dtype), values, rows, cols, b,
+                              vmap_method="sequential")
+        return (x,), jnp.asarray(1, jnp.int32)
+
+
+def _sparse_solve(values, rows, cols, b):
+    """``S⁻¹ b`` on the host, `S` given by summed coordinate entries; NaN when it is singular."""
+    import numpy as np
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    values, b = np.asarray(values), np.asarray(b)
+    n = b.size
+    matrix = scipy.sparse.csc_matrix((values, (np.asarray(rows), np.asarray(cols))), shape=(n, n))
+    try:
+        # S is symmetric positive definite: an ordering of S + Sᵀ, and pivots taken on the
+        # diagonal (symmetric mode), keep the factors' fill that of a Cholesky factorisation;
+        # partial pivoting broke the ordering: manhattan.g2o took 26.5 s instead of 2.7 s, sphere2500 265 s instead of 3.6 s.
+        x = scipy.sparse.linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                     options={"SymmetricMode": True}).solve(b.reshape(-1).astype(np.float64))
+    except RuntimeError:  # "Factor is exactly singular"
+        x = np.full(n, np.nan)
+    return x.reshape(b.shape).astype(b.dtype)

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._geometry import se3_retract
+from ._geometry import se2_retract, se3_retract
 
 
 class AbstractManifold(eqx.Module):
@@ -62,3 +62,16 @@ class SE3Prefix(AbstractManifold):
                 f"got {ambient_dim}."
             )
         return ambient_dim - 1
+
+
+class SE2(AbstractManifold):
+    """A planar pose stored as ``(x, y, θ)``, retracted by ``T ∘ exp(delta)`` with ``delta =
+    (v_x, v_y, ω)`` (GTSAM's ``Pose2`` update); θ is not wrapped in storage."""
+
+    def retract(self, x, delta):
+        return se2_retract(x, delta)
+
+    def tangent_dim(self, ambient_dim: int) -> int:
+        if ambient_dim != 3:
+            raise ValueError(f"SE2 stores a planar pose in 3 numbers (x, y, θ), got {ambient_dim}.")
+        return 3

@@ -294,7 +294,9 @@ class Problem(eqx.Module):
                     f"shape {leaf.shape}."
                 )
         if num_cameras is None:
-            num_cameras = int(camera_index.max()) + 1
+            # A camera may be named by a term row only.
+            num_cameras = max([int(camera_index.max())] + [int(np.max(t.camera_index)) for t in terms
+                                                           if isinstance(t, CameraTerm)]) + 1
         if num_points is None:
             num_points = int(point_index.max()) + 1
         _check_range(camera_index, num_cameras, "camera")
@@ -308,7 +310,7 @@ class Problem(eqx.Module):
         if len(set(names)) != len(names):
             raise ValueError(f"terms need distinct names, got {names}.")
         _check_all_used(np.concatenate([camera_index] + [np.asarray(t.camera_index).ravel() for t in terms]),
-                        num_cameras, "camera")
+                        num_cameras, "camera", "observation" + (" or term row" if terms else ""))
         _check_all_used(point_index, num_points, "point")
         for leaf in obs_leaves:
             k = _first_non_finite(leaf) if np.issubdtype(leaf.dtype, np.inexact) else None
@@ -401,9 +403,52 @@ class Problem(eqx.Module):
         )
         return problem
 
+    @classmethod
+    def build_without_points(cls, terms, *, num_cameras: int, camera_manifold: AbstractManifold,
+                             camera_dim: int, fixed: Optional[dict] = None) -> "Problem":
+        """A problem of cameras (poses) and camera-only `terms` alone, with no points and no
+        observations: a pose graph (see `jaxba.g2o`). Every camera must be used by a term
+        row; `fixed` may name ``"cameras"`` only. Its (empty) camera-pair lists let
+        `DenseSchur` solve it; the reduced system is then the whole normal equations."""
+        terms = tuple(terms)
+        if not terms:
+            raise ValueError("a problem without points needs at least one term.")
+        for term in terms:
+            if not isinstance(term, CameraTerm):
+                raise TypeError(f"terms must hold jaxba.CameraTerm objects, got {type(term).__name__}.")
+            term.check_indices(num_cameras)
+        names = [term.name for term in terms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"terms need distinct names, got {names}.")
+        _check_all_used(np.concatenate([np.asarray(t.camera_index).ravel() for t in terms]), num_cameras,
+                        "camera", "term row")
+        if set(fixed or {}) - {"cameras"}:
+            raise ValueError(f"a problem without points can fix 'cameras' only, got {sorted(fixed)}.")
+        fixed = {name: _as_fix(name, spec, {"cameras": num_cameras}) for name, spec in (fixed or {}).items()}
+        stored_dims = (int(camera_dim), ())
+        for term in terms:
+            _check_term_shapes(term, stored_dims)
+        dtype = jax.tree_util.tree_leaves(terms[0].data)[0].dtype
+        empty = np.zeros((0,), np.int32)
+        return cls(
+            residual=FunctionResidual(_no_residual),
+            camera_index=jnp.asarray(empty), point_index=jnp.asarray(empty),
+            observations=jnp.zeros((0, 1), dtype), observation_order=jnp.asarray(empty),
+            camera_manifold=camera_manifold,
+            camera_pairs=build_camera_pairs(empty, empty, num_cameras, 0),
+            loss=TrivialLoss(), weights=None, group_index={}, group_manifolds={}, fixed=fixed,
+            num_cameras=int(num_cameras), num_points=0, group_rows=(), stored_dims=stored_dims,
+            terms=terms,
+        )
+
     @property
     def group_names(self) -> tuple:
         return tuple(name for name, _ in self.group_rows)
+
+
+def _no_residual(camera, point, observation):
+    """The residual of the (empty) observations of a problem without points."""
+    return jnp.zeros((1,), observation.dtype)
 
 
 def _stored_dims(residual, params, camera_dim, group_dims, group_rows):
@@ -566,7 +611,7 @@ def _first(bad) -> Optional[int]:
 def _first_non_finite(rows) -> Optional[int]:
     """The first row (leading axis) of `rows` with a non-finite entry, or ``None``."""
     rows = np.asarray(rows)
-    return _first(~np.isfinite(rows.reshape(rows.shape[0], -1)).all(axis=1))
+    return _first(~np.isfinite(rows.reshape(rows.shape[0], int(np.prod(rows.shape[1:])))).all(axis=1))
 
 
 def _first_bad_weight(weights) -> Optional[int]:
@@ -581,13 +626,13 @@ def _check_range(index, size, what):
         )
 
 
-def _check_all_used(index, size, what):
+def _check_all_used(index, size, what, by="observation"):
     used = np.zeros(size, dtype=bool)
     used[index] = True
     if not used.all():
         missing = np.flatnonzero(~used)
         raise ValueError(
-            f"{what} {int(missing[0])} is used by no observation ({missing.size} {what}s "
+            f"{what} {int(missing[0])} is used by no {by} ({missing.size} {what}s "
             f"unused); an unobserved {what} has no defined solution."
         )
 
@@ -660,6 +705,7 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
                              f"(observation {int(problem.observation_order[k])} of the input).")
     for term in problem.terms:
         term.check_indices(problem.num_cameras, where="problem: ")
+        term.check_values(params.cameras if residuals_too else None, where="problem: ")
     k = _first(np.diff(point_index) < 0)
     if k is not None:
         k += 1
@@ -684,7 +730,8 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
         if k is not None:
             raise ValueError(f"params.{name}[{k}] is not finite: {np.asarray(x)[k]}.")
     if residuals_too:
-        r = np.asarray(_residuals_jit(problem, params)).reshape(problem.num_observations, -1)
+        r = np.asarray(_residuals_jit(problem, params))
+        r = r.reshape(problem.num_observations, int(np.prod(r.shape[1:])))
         k = _first_non_finite(r)
         if k is not None:
             raise ValueError(
@@ -718,7 +765,7 @@ def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
     """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports.
     The costs of the problem's further `terms` are added."""
     r = residuals(problem, params)
-    r = r.reshape(r.shape[0], -1)
+    r = r.reshape(r.shape[0], int(np.prod(r.shape[1:])))  # not -1: a problem may have no observations
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)
     else:

@@ -137,6 +137,34 @@ class ReducedSystem(eqx.Module):
         """The explicit reduced matrix (see `reduced_matrix`)."""
         return reduced_matrix(self)
 
+    def sparse_entries(self):
+        """The camera block of ``S`` as coordinate entries ``(values, rows, cols)`` (flat,
+        duplicates to be summed), for problems whose only reduced block is the cameras: their
+        diagonal blocks, the pair blocks ``(a, b)`` and ``(b, a)``, and the camera-only terms'
+        off-diagonal blocks. Never forms the dense matrix."""
+        if len(self.blocks) != 1:
+            raise ValueError("SparseSchur handles problems whose only reduced unknowns are the cameras; "
+                             "this one has parameter groups (use DenseSchur or SchurPCG).")
+        n_cam, dc = self.blocks[0].rows, self.blocks[0].dim
+        pairs = self.camera_pairs
+        summed = blocks.chunked_segment_sum(
+            lambda k: _pair_products(self, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
+            pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
+        )
+        cameras = jnp.arange(n_cam, dtype=jnp.int32)
+        pieces = [(self.diagonal_blocks()[0], cameras, cameras),
+                  (-summed, pairs.block_row, pairs.block_col),
+                  (-jnp.swapaxes(summed, 1, 2), pairs.block_col, pairs.block_row)]
+        for term in self.normal.terms:
+            pieces += term.off_diagonal()
+        i = jnp.arange(dc, dtype=jnp.int32)
+        values, rows, cols = [], [], []
+        for block, row, col in pieces:
+            values.append(block.reshape(-1))
+            rows.append((row[:, None, None] * dc + i[None, :, None] + 0 * i[None, None, :]).reshape(-1))
+            cols.append((col[:, None, None] * dc + i[None, None, :] + 0 * i[None, :, None]).reshape(-1))
+        return jnp.concatenate(values), jnp.concatenate(rows), jnp.concatenate(cols)
+
 
 def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks):
     """The explicit camera block of ``S`` as an ``(n_cam·dc, n_cam·dc)`` matrix, from the

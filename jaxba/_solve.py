@@ -434,7 +434,8 @@ def _clock(*after) -> Float[Array, ""]:
 
 
 def _gradient_max_norm(lin: Linearization):
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in jax.tree_util.tree_leaves(lin.gradient)]))
+    # Empty leaves (the points of a pose graph) have no maximum.
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in jax.tree_util.tree_leaves(lin.gradient) if g.size]))
 
 
 def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt) -> Tangent:
@@ -648,6 +649,14 @@ def _check_shapes(problem: Problem, params: BAParams):
             f"the observations are {sorted(map(str, dtypes))} but the parameters "
             f"{params.points.dtype}; use one floating-point dtype for both."
         )
+    for term in problem.terms:
+        term_dtypes = {leaf.dtype for leaf in jax.tree_util.tree_leaves((term.data, term.weights))
+                       if jnp.issubdtype(leaf.dtype, jnp.inexact)}
+        if term_dtypes - {params.points.dtype}:
+            raise ValueError(
+                f"term {term.name!r} holds {sorted(map(str, term_dtypes))} data or weights but the "
+                f"parameters are {params.points.dtype}; build it with arrays of the parameters' dtype."
+            )
     if params.cameras.ndim != 2 or params.cameras.shape[0] != problem.num_cameras:
         raise ValueError(
             f"params.cameras must have shape ({problem.num_cameras}, dc) for this problem, got "

@@ -20,7 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ._linear_solvers import AbstractReducedSolver, DenseSchur, SchurPCG
+from ._linear_solvers import AbstractReducedSolver, DenseSchur, SchurPCG, SparseSchur
 
 # Reduced systems up to this size are solved by dense Cholesky when the solver is chosen
 # automatically (and the pair lists exist). Past ~5000 unknowns the O(n³) factorisation and the
@@ -92,10 +92,16 @@ class Structure(eqx.Module):
         return self.automatic_linear_solver(jnp.float64)
 
     def automatic_linear_solver(self, dtype) -> AbstractReducedSolver:
-        """`DenseSchur` where it fits (`dense_schur_fits`) and the problem is float64, else
-        `SchurPCG` (whose forcing tolerance follows the dtype). In float32 the explicit reduced
+        """`SparseSchur` for a problem without points (a pose graph); else `DenseSchur` where it
+        fits (`dense_schur_fits`) and the problem is float64, else `SchurPCG` (whose forcing
+        tolerance follows the dtype). In float32 the explicit reduced
         matrix loses definiteness: dense steps were NaN on 6 of the 8 shared BAL problems
         (docs/solvers.md, float32), where PCG converges."""
+        if self.num_points == 0 and self.has_camera_pairs and len(self.blocks) == 1:
+            # A pose graph: block-Jacobi PCG crawls along its chains (input_M3500: 100 iterations
+            # and 4.8x the optimal cost), dense Cholesky is cubic (intel: 17 s), SuperLU
+            # reaches GTSAM's optimum on every dependable shared file (bench/pose_graph.py).
+            return SparseSchur()
         if self.dense_schur_fits and jnp.dtype(dtype) != jnp.float32:
             return DenseSchur()
         return SchurPCG()

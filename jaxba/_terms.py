@@ -121,6 +121,30 @@ class CameraTerm(eqx.Module):
         w = 1.0 if self.weights is None else self.weights
         return 0.5 * jnp.sum(w * self.loss(s)[0])
 
+    def check_values(self, cameras=None, where: str = "") -> None:
+        """Raise `ValueError` naming the first row whose data or weight is not finite (or
+        negative), or, given the `cameras`, whose residual is not finite there."""
+        rows = self.num_rows
+        for leaf in jax.tree_util.tree_leaves(self.data):
+            leaf = np.asarray(leaf)
+            if np.issubdtype(leaf.dtype, np.inexact):
+                bad = ~np.isfinite(leaf.reshape(rows, int(np.prod(leaf.shape[1:])))).all(axis=1)
+                if bad.any():
+                    raise ValueError(f"{where}term {self.name!r}: data of row {int(np.flatnonzero(bad)[0])} is not finite.")
+        if self.weights is not None:
+            weights = np.asarray(self.weights)
+            bad = ~np.isfinite(weights) | (weights < 0)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"{where}term {self.name!r}: the weight of row {k} must be finite and >= 0, got {weights[k]}.")
+        if cameras is not None:
+            r = np.asarray(_term_residuals_jit(self, cameras))
+            bad = ~np.isfinite(r.reshape(rows, int(np.prod(r.shape[1:])))).all(axis=1)
+            if bad.any():
+                k = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"{where}term {self.name!r}: the residual of row {k} (cameras "
+                                 f"{np.asarray(self.camera_index[k]).tolist()}) is not finite at the initial parameters.")
+
     def check_indices(self, num_cameras: int, where: str = "") -> None:
         """Raise `ValueError` naming the first row whose camera lies outside ``0..num_cameras-1``."""
         index = np.asarray(self.camera_index)
@@ -129,6 +153,9 @@ class CameraTerm(eqx.Module):
             k, s = (int(v) for v in np.argwhere(bad)[0])
             raise ValueError(f"{where}term {self.name!r}: row {k} names camera {int(index[k, s])}, "
                              f"outside 0..{num_cameras - 1}.")
+
+
+_term_residuals_jit = eqx.filter_jit(lambda term, cameras: term.residuals(cameras))
 
 
 class TermBlocks(eqx.Module):

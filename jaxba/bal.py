@@ -9,9 +9,6 @@ Every malformed input raises `ValueError` naming the file, the line and what was
 nothing is silently dropped.
 """
 
-import bz2
-import gzip
-import zlib
 from pathlib import Path
 from typing import Optional
 
@@ -19,7 +16,7 @@ import jax
 import numpy as np
 
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
-from ._files import write_atomically
+from ._files import read_text, write_atomically
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem, float_dtype
 
@@ -51,26 +48,7 @@ class BALData:
 
 
 def _read_text(path: Path) -> str:
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such BAL file.")
-    if path.is_dir():
-        raise ValueError(f"{path}: is a directory, not a BAL file.")
-    # One read from one handle: a pipe or FIFO (`jaxba solve <(bzcat f)`) can be read only once,
-    # so the compression is sniffed from the bytes already read, not by opening the file again.
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except OSError as e:
-        raise ValueError(f"{path}: cannot be read: {e.strerror or e}.") from e
-    try:
-        if raw[:3] == b"BZh":
-            raw = bz2.decompress(raw)
-        elif raw[:2] == b"\x1f\x8b":
-            raw = gzip.decompress(raw)
-        return raw.decode("ascii")
-    except (OSError, EOFError, ValueError, zlib.error) as e:
-        # zlib.error is no OSError: a damaged .gz body would otherwise escape as an internal error.
-        raise ValueError(f"{path}: cannot be read as a (possibly compressed) text file: {e}") from e
+    return read_text(path, "BAL file")
 
 
 def read(path) -> BALData:

@@ -303,3 +303,28 @@ def test_a_colmap_sparse_folder_is_descended_into_and_names_the_outputs(tmp_path
     (sparse / "1" / "cameras.bin").write_bytes((sparse / "0" / "cameras.bin").read_bytes())
     assert main(["solve", str(sparse)]) == 2
     assert "holds 2 COLMAP models (0, 1); give one of them" in capsys.readouterr().err
+
+
+def test_cli_solves_a_g2o_pose_graph_and_writes_it(tmp_path, capsys):
+    """jaxba solve FILE.g2o: poses and edges counted, GTSAM's cost convention, no reprojection
+    errors, the refined graph written as g2o (the input untouched) and the positions as PLY."""
+    text = "".join(f"VERTEX_SE2 {k} {x} {y} {t}\n" for k, (x, y, t) in
+                   enumerate([(0, 0, 0), (1.1, 0.1, 1.5), (0.9, 1.2, 3.0), (-0.1, 0.9, -1.6)]))
+    text += "".join(f"EDGE_SE2 {i} {(i + 1) % 4} 1 0 1.5707963 100 0 0 100 0 400\n" for i in range(4))
+    path = tmp_path / "square.g2o"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert main(["solve", "--no-compilation-cache", str(path), "--json", "--output", str(out)]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert (summary["pose_graph"], summary["vertices"], summary["edges"], summary["residuals"]) == ("SE2", 4, 4, 12)
+    assert summary["cost_convention"] == "0.5*sum(r^T Omega r)" and summary["initial_reprojection_error_px"] is None
+    assert summary["converged"] and summary["final_cost"] < 1e-10 < summary["initial_cost"]
+    assert "SE2 pose graph of 4 poses and 4 edges" in captured.err
+    refined = jaxba.g2o.read(summary["output_g2o"])
+    np.testing.assert_allclose(refined.poses[1], [1, 0, np.pi / 2], atol=1e-6)
+    assert path.read_text() == text
+    assert ply.read_points(summary["output_cameras_ply"]).shape == (4, 3)
+    for flag in (["--loss", "huber"], ["--perturb-points", "1"]):
+        assert main(["solve", "--no-compilation-cache", str(path), *flag]) == 2
+        assert "not for g2o pose graphs" in capsys.readouterr().err

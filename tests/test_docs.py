@@ -12,7 +12,7 @@ import re
 import pytest
 
 import jaxba
-from jaxba import bal, colmap, ply, synthetic
+from jaxba import bal, colmap, g2o, ply, synthetic
 from conftest import ROOT
 
 DOCS = ROOT / "docs"
@@ -73,7 +73,7 @@ def test_page_python_blocks_run(page, monkeypatch):
 # The API reference
 # ---------------------------------------------------------------------------------------
 
-MODULES = {"jaxba": jaxba, "jaxba.bal": bal, "jaxba.colmap": colmap, "jaxba.ply": ply,
+MODULES = {"jaxba": jaxba, "jaxba.bal": bal, "jaxba.colmap": colmap, "jaxba.g2o": g2o, "jaxba.ply": ply,
            "jaxba.synthetic": synthetic}
 
 

@@ -110,7 +110,8 @@ def test_linearization_with_terms_equals_the_dense_oracle(scene):
 
 def test_reduced_system_with_terms_equals_the_dense_schur_complement(scene):
     """``S·x`` (PCG's operator), the explicit ``S`` (DenseSchur's) and the block-Jacobi blocks,
-    where the two-camera term adds blocks off the diagonal that no point makes."""
+    where the two-camera term adds blocks off the diagonal of ``S`` besides those of the shared
+    points."""
     problem, params, structure = scene
     J = _dense_jacobian(problem, params)
     nc = params.cameras.size
@@ -123,12 +124,16 @@ def test_reduced_system_with_terms_equals_the_dense_schur_complement(scene):
     @eqx.filter_jit
     def products(lin, x):
         system = ReducedSystem.build(structure, problem.camera_pairs, lin.normal, lin.gradient, diagonal, lam, FREE)
-        return system.S_times((x,)), system.matrix(), system.diagonal_blocks()
+        return system.S_times((x,)), system.matrix(), system.diagonal_blocks(), system.sparse_entries()
 
     x = np.random.default_rng(2).standard_normal(nc)
-    Sx, S_explicit, blocks = products(_linearize(problem, params), jnp.asarray(x).reshape(params.cameras.shape))
+    Sx, S_explicit, blocks, (values, rows, cols) = products(_linearize(problem, params),
+                                                           jnp.asarray(x).reshape(params.cameras.shape))
     np.testing.assert_allclose(np.asarray(Sx[0]).ravel(), S @ x, rtol=1e-8, atol=1e-9 * np.abs(S @ x).max())
     np.testing.assert_allclose(np.asarray(S_explicit), S, rtol=1e-8, atol=1e-9 * np.abs(S).max())
+    S_sparse = np.zeros_like(S)  # SparseSchur's coordinate entries, duplicates summed
+    np.add.at(S_sparse, (np.asarray(rows), np.asarray(cols)), np.asarray(values))
+    np.testing.assert_allclose(S_sparse, S, rtol=1e-8, atol=1e-9 * np.abs(S).max())
     dc = params.cameras.shape[1]
     for i in range(params.cameras.shape[0]):  # each camera sees a point once: S's own blocks
         np.testing.assert_allclose(np.asarray(blocks[0][i]), S[i * dc:(i + 1) * dc, i * dc:(i + 1) * dc], rtol=1e-8,
@@ -167,22 +172,23 @@ SOLVER = jaxba.LevenbergMarquardt(max_iterations=150, function_tolerance=1e-12)
 _solve = jax.jit(jaxba.solve, static_argnames="solver")
 
 
-@pytest.mark.parametrize("linear_solver", [jaxba.SchurPCG(eta=1e-4), jaxba.DenseSchur()], ids=["pcg", "dense"])
-def test_priors_hold_the_gauge_and_the_solve_converges(scene, linear_solver):
-    """No camera is held fixed: the centre priors and baselines fix the gauge. Both linear
-    solvers reach the same minimum, whose gradient vanishes."""
+def test_priors_hold_the_gauge_and_the_solve_converges(scene):
+    """No camera is held fixed: the centre priors and baselines fix the gauge. PCG and dense
+    Cholesky reach the same minimum, whose gradient vanishes; with camera 0 fixed too, it
+    stays exactly where it was. (SuperLU, the third, solves it too.)"""
     problem, params, structure = scene
-    sol = _solve(problem, params, solver=dataclasses.replace(SOLVER, linear_solver=linear_solver))
-    assert sol.converged and float(sol.final_cost) < 0.1 * float(sol.initial_cost)
-    grad = jax.jit(jax.grad(lambda x: jaxba.cost(problem, _unflat(params, x))))(_flat(sol.value))
-    assert float(jnp.max(jnp.abs(grad))) < 1e-4
-    test_priors_hold_the_gauge_and_the_solve_converges.costs[type(linear_solver).__name__] = float(sol.final_cost)
-    if len(test_priors_hold_the_gauge_and_the_solve_converges.costs) == 2:
-        pcg, dense = test_priors_hold_the_gauge_and_the_solve_converges.costs.values()
-        np.testing.assert_allclose(pcg, dense, rtol=1e-8)
-
-
-test_priors_hold_the_gauge_and_the_solve_converges.costs = {}
+    costs = []
+    for linear_solver in (jaxba.SchurPCG(eta=1e-4), jaxba.DenseSchur(), jaxba.SparseSchur()):
+        sol = _solve(problem, params, solver=dataclasses.replace(SOLVER, linear_solver=linear_solver))
+        assert sol.converged and float(sol.final_cost) < 0.1 * float(sol.initial_cost)
+        grad = jax.jit(jax.grad(lambda x: jaxba.cost(problem, _unflat(params, x))))(_flat(sol.value))
+        assert float(jnp.max(jnp.abs(grad))) < 1e-4
+        costs.append(float(sol.final_cost))
+    np.testing.assert_allclose(costs[0], costs[1:], rtol=1e-8)
+    held = eqx.tree_at(lambda p: p.fixed, problem, {"cameras": jaxba.Fix(rows=jnp.asarray([0], jnp.int32))})
+    sol = _solve(held, params, solver=dataclasses.replace(SOLVER, linear_solver=jaxba.DenseSchur()))
+    assert sol.converged
+    np.testing.assert_array_equal(np.asarray(sol.value.cameras[0]), np.asarray(params.cameras[0]))
 
 
 def test_gps_priors_place_the_cameras_within_their_noise():
@@ -229,8 +235,8 @@ def test_gradient_through_a_solve_with_terms_equals_finite_differences():
 
 
 def test_padding_a_problem_with_terms_changes_nothing(scene):
-    """Padded term rows copy the last row with weight zero: the size-class solve equals the
-    plain one."""
+    """Padded term rows copy the last row with weight zero: the padded problem's cost and
+    gradient are the plain one's, and problems whose terms differ in rows stack into a batch."""
     problem, params, structure = scene
     sizes = jaxba.capacity_of(problem)
     assert set(sizes["term_rows"]) == {"gps", "baseline"}
@@ -240,14 +246,25 @@ def test_padding_a_problem_with_terms_changes_nothing(scene):
     np.testing.assert_allclose(float(padded_lin.cost), float(lin.cost), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(padded_lin.gradient.reduced[0][:problem.num_cameras]),
                                np.asarray(lin.gradient.reduced[0]), rtol=1e-10, atol=1e-10)
+    # A batch of problems whose terms have different row counts (and no weights) stacks.
+    fewer = eqx.tree_at(lambda p: p.terms[1], problem, jaxba.CameraTerm.build(
+        baseline, BASELINES[:2], np.asarray(problem.terms[1].data[:2]), name="baseline"))
+    problems, starts = jaxba.stack([problem, fewer], [params, params])
+    costs = jax.jit(jax.vmap(jaxba.cost))(problems, starts)
+    np.testing.assert_allclose(np.asarray(costs), [float(jax.jit(jaxba.cost)(p, params)) for p in (problem, fewer)],
+                               rtol=1e-12)
 
 
 def test_bad_terms_are_refused_naming_the_row():
     cam_idx, pt_idx, obs, cameras, points = synthetic_bal(3, num_cameras=5, num_points=24)
-    build = lambda *terms: jaxba.Problem.build(jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, terms=terms)
+    build = lambda *terms: jaxba.Problem.build(jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, terms=terms,
+                                               num_cameras=5)
     centres = np.zeros((2, 3))
     with pytest.raises(ValueError, match=r"term 'gps': row 1 names camera 7, outside 0..4"):
         build(jaxba.CameraTerm.build(jaxba.CameraCentrePrior(), [0, 7], centres, name="gps"))
+    with pytest.raises(ValueError, match=r"camera 5 is used by no observation or term row"):
+        jaxba.Problem.build(jaxba.SnavelyReprojection(), cam_idx, pt_idx, obs, terms=[
+            jaxba.CameraTerm.build(jaxba.CameraCentrePrior(), [0, 7], centres, name="gps")])
     with pytest.raises(ValueError, match=r"row 0 relates camera 2 to itself"):
         jaxba.CameraTerm.build(baseline, [[2, 2]], np.ones((1, 1)))
     with pytest.raises(ValueError, match=r"weight of row 1 must be finite and >= 0"):
@@ -264,9 +281,17 @@ def test_bad_terms_are_refused_naming_the_row():
         build(prior, prior)
     with pytest.raises(TypeError, match="jaxba.CameraTerm"):
         build("gps")
-    # Edited out of range after build: named at solve entry.
+    # Edited out of range after build: named by jaxba.check (which solve runs on concrete
+    # inputs), and by a runtime error under jit.
     problem = build(prior)
     edited = eqx.tree_at(lambda p: p.terms[0].camera_index, problem, jnp.asarray([[0], [9]], jnp.int32))
     params = jaxba.BAParams(jnp.asarray(cameras), jnp.asarray(points))
     with pytest.raises(ValueError, match=r"term 'gps': row 1 names camera 9"):
         jaxba.check(edited, params)
+    with pytest.raises(Exception, match=r"term 'gps' names a camera outside 0..4"):
+        jax.block_until_ready(_solve(edited, params, solver=jaxba.LevenbergMarquardt(max_iterations=1)))
+    with pytest.raises(ValueError, match=r"term 'gps' holds \['float32'\] data"):
+        jaxba.solve(build(jaxba.CameraTerm.build(jaxba.CameraCentrePrior(), [0, 1], centres.astype(np.float32),
+                                                 name="gps")), params)
+    with pytest.raises(ValueError, match=r"term_rows names \['gpz'\]"):
+        jaxba.pad(problem, params, num_observations=problem.num_observations, term_rows={"gpz": 4})

@@ -1,0 +1,167 @@
+"""Pose graphs through the bundle-adjustment engine: SE(2) geometry, between residuals against a
+NumPy oracle, exact synthetic graphs solved to zero cost, the g2o reader's records and errors, the
+writer, and (with the shared data) GTSAM's converged costs on real g2o files."""
+
+import dataclasses
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from conftest import ROOT
+
+G2O = ROOT.parent / "shared" / "data" / "g2o"
+SOLVER = jaxba.LevenbergMarquardt(function_tolerance=1e-12, parameter_tolerance=1e-12, max_iterations=100)
+_solve = jax.jit(jaxba.solve, static_argnames="solver")
+
+
+def test_se2_exp_and_log_are_inverse_and_match_the_closed_form():
+    rng = np.random.default_rng(0)
+    xi = jnp.asarray(np.c_[rng.normal(size=(20, 2)), rng.uniform(-3, 3, 20)])
+    T = jax.vmap(jaxba.se2_exp)(xi)
+    np.testing.assert_allclose(np.asarray(jax.vmap(jaxba.se2_log)(T)), np.asarray(xi), rtol=1e-10, atol=1e-12)
+    # exp of (v, ω): t = V(ω)·v with V = [[sin ω, -(1 - cos ω)], [1 - cos ω, sin ω]] / ω.
+    v, w = np.asarray(xi[:, :2]), np.asarray(xi[:, 2])
+    t = np.c_[np.sin(w) * v[:, 0] - (1 - np.cos(w)) * v[:, 1], (1 - np.cos(w)) * v[:, 0] + np.sin(w) * v[:, 1]] / w[:, None]
+    np.testing.assert_allclose(np.asarray(T[:, :2]), t, rtol=1e-10)
+    a, b = T[0], T[1]
+    np.testing.assert_allclose(np.asarray(jaxba.se2_compose(jaxba.se2_inverse(a), jaxba.se2_compose(a, b))),
+                               np.asarray(b), atol=1e-12)
+    # Finite values and gradients at the zero rotation (the small-angle branch).
+    zero = jnp.zeros(3)
+    assert np.isfinite(np.asarray(jax.jacfwd(jaxba.se2_exp)(zero))).all()
+    assert np.isfinite(np.asarray(jax.jacfwd(jaxba.se2_log)(jaxba.se2_exp(zero)))).all()
+
+
+def _chain(kind, n=8, seed=0, noise=0.0):
+    """A loop of `n` poses with odometry edges and two loop closures; the measurements are the
+    true relative poses (plus `noise` in the tangent), and the start is the truth perturbed."""
+    rng = np.random.default_rng(seed)
+    d = 6 if kind == "se3" else 3
+    exp, log = (jaxba.se3_exp, jaxba.se3_log) if kind == "se3" else (jaxba.se2_exp, jaxba.se2_log)
+    compose, inverse = (jaxba.se3_compose, jaxba.se3_inverse) if kind == "se3" else (jaxba.se2_compose, jaxba.se2_inverse)
+    truth = [exp(jnp.zeros(d))]
+    for k in range(1, n):
+        truth.append(compose(truth[-1], exp(jnp.asarray(rng.normal(0, 0.3, d)))))
+    edges = [(k, k + 1) for k in range(n - 1)] + [(n - 1, 0), (2, n - 2)]
+    measurements = [compose(exp(jnp.asarray(noise * rng.normal(size=d))), compose(inverse(truth[i]), truth[j]))
+                    for i, j in edges]
+    A = rng.normal(size=(len(edges), d, d))
+    information = np.einsum("kij,klj->kil", A, A) + d * np.eye(d)
+    start = np.stack([np.asarray(compose(T, exp(jnp.asarray(rng.normal(0, 0.1, d))))) for T in truth])
+    start[0] = np.asarray(truth[0])
+    return np.stack([np.asarray(T) for T in truth]), np.array(edges), np.stack([np.asarray(z) for z in measurements]), information, start
+
+
+@pytest.mark.parametrize("kind", ["se3", "se2"])
+def test_between_residual_and_an_exact_graph_solved_to_zero_cost(kind):
+    """The cost is ½·Σ rᵀΩr with r = Log(Z⁻¹·T_i⁻¹·T_j) (a NumPy oracle of the whitening), and a
+    graph whose measurements are exact is solved back to the truth (pose 0 fixed), by dense
+    Cholesky, SuperLU and PCG alike."""
+    truth, edges, measurements, information, start = _chain(kind)
+    problem, params = jaxba.pose_graph_problem(start, edges, measurements, information)
+    log, compose, inverse = ((jaxba.se3_log, jaxba.se3_compose, jaxba.se3_inverse) if kind == "se3"
+                             else (jaxba.se2_log, jaxba.se2_compose, jaxba.se2_inverse))
+    r = [np.asarray(log(compose(inverse(jnp.asarray(z)), compose(inverse(jnp.asarray(start[i])), jnp.asarray(start[j])))))
+         for (i, j), z in zip(edges, measurements)]
+    expected = 0.5 * sum(rk @ omega @ rk for rk, omega in zip(r, information))
+    np.testing.assert_allclose(float(jax.jit(jaxba.cost)(problem, params)), expected, rtol=1e-10)
+    for linear_solver in (jaxba.SparseSchur(), jaxba.DenseSchur(), jaxba.SchurPCG(eta=1e-8)):
+        sol = _solve(problem, params, solver=dataclasses.replace(SOLVER, linear_solver=linear_solver))
+        assert sol.converged and float(sol.final_cost) < 1e-16, float(sol.final_cost)
+        np.testing.assert_allclose(np.asarray(sol.value.cameras), truth, atol=1e-7)
+
+
+def test_implicit_gradient_of_a_pose_graph_equals_finite_differences():
+    """d(final pose)/d(measurement) through the implicit adjoint, against re-solves."""
+    truth, edges, measurements, information, start = _chain("se2", noise=0.05, seed=3)
+
+    problem, params = jaxba.pose_graph_problem(start, edges, measurements, information)
+
+    def final_x(shift):
+        z = jnp.asarray(measurements).at[1, 0].add(shift)
+        moved = eqx.tree_at(lambda p: p.terms[0].data["measurement"], problem, z)
+        return jaxba.solve(moved, params, SOLVER).value.cameras[4, 0]
+
+    grad = float(jax.jit(jax.grad(final_x))(0.0))
+    f = jax.jit(final_x)
+    eps = 1e-6
+    np.testing.assert_allclose(grad, float(f(eps) - f(-eps)) / (2 * eps), rtol=1e-5)
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+SE3_EDGE_INFO = " ".join(["100 0 0 0 0 0", "100 0 0 0 0", "100 0 0 0", "25 0 0", "25 0", "25"])
+
+
+def test_g2o_reader_records_and_round_trip(tmp_path):
+    text = ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\n\n"
+            "VERTEX_SE3:QUAT 1   1 0 0 0 0 0 -2\n"   # w < 0 and not normalised: normalised
+            f"EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {SE3_EDGE_INFO}\n"
+            "FIX 1\n")
+    graph = jaxba.g2o.read(_write(tmp_path / "a.g2o", text))
+    assert (graph.kind, graph.num_vertices, graph.num_edges, graph.fixed.tolist()) == ("se3", 2, 1, [1])
+    np.testing.assert_allclose(graph.poses[1], [-1, 0, 0, 0, 1, 0, 0])
+    assert graph.information[0][0, 0] == 100 and graph.information[0][5, 5] == 25
+    out = jaxba.g2o.write(tmp_path / "b.g2o", graph)
+    again = jaxba.g2o.read(out)
+    for field in ("poses", "edges", "measurements", "information", "fixed"):
+        np.testing.assert_allclose(getattr(again, field) * (np.sign(again.poses[:, :1]) if field == "poses" else 1),
+                                   getattr(graph, field) * (np.sign(graph.poses[:, :1]) if field == "poses" else 1))
+    with pytest.raises(FileExistsError):
+        jaxba.g2o.write(out, graph)
+    # Edges only (2-D): the initial poses chain the odometry from the identity.
+    chained = jaxba.g2o.read(_write(tmp_path / "c.g2o", "EDGE_SE2 0 1 1 0 1.5707963267948966 1 0 0 1 0 1\n"
+                                    "EDGE_SE2 1 2 1 0 0 1 0 0 1 0 1\n"))
+    np.testing.assert_allclose(chained.poses, [[0, 0, 0], [1, 0, np.pi / 2], [1, 1, np.pi / 2]], atol=1e-12)
+
+
+@pytest.mark.parametrize("text,message", [
+    ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0\n", r"b.g2o:1: VERTEX_SE3:QUAT needs 8 values, got 7"),
+    ("VERTEX_XYZ 0 1 2 3\n", r"b.g2o:1: unsupported record 'VERTEX_XYZ'"),
+    ("VERTEX_SE2 0 0 0 x\n", r"b.g2o:1: VERTEX_SE2 holds a value that is not a number"),
+    ("VERTEX_SE2 0 0 0 nan\n", r"b.g2o:1: VERTEX_SE2 holds a value that is not finite"),
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 0 0 0 0\n", r"b.g2o:2: vertex 0 was already declared at line 1"),
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE3:QUAT 1 0 0 0 0 0 0 1\n", r"b.g2o:2: .* not both in one file"),
+    ("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 3 1 0 0 1 0 0 1 0 1\n", r"b.g2o:2: the edge names vertex 3, which no VERTEX"),
+    ("VERTEX_SE2 0 0 0 0\n", r"no edges"),
+    ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 7\n", r"b.g2o:2: FIX names vertex 7"),
+    ("EDGE_SE2 0 1 1 0 0 1 2 0 1 0 1\n", r"b.g2o:1: the information matrix is not positive definite"),
+    ("EDGE_SE2 0 0 1 0 0 1 0 0 1 0 1\n", r"b.g2o:1: the edge relates vertex 0 to itself"),
+])
+def test_g2o_reader_names_the_bad_line(tmp_path, text, message):
+    with pytest.raises(ValueError, match=message):
+        jaxba.g2o.to_problem(jaxba.g2o.read(_write(tmp_path / "b.g2o", text)))
+
+
+# Files that REFERENCE.md calls converged and dependable, small enough for the suite; the
+# costs are GTSAM's converged LM errors (tolerance 1e-12) from reference.json.
+DEPENDABLE = ["tinyGrid3D.g2o", "smallGrid3D.g2o", "intel.g2o", "CSAIL.g2o", "kitti_00.g2o"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", DEPENDABLE)
+def test_g2o_files_reach_gtsams_converged_cost(name):
+    if not (G2O / name).exists():
+        pytest.skip(f"the shared g2o data ({G2O}) is not here")
+    reference = json.loads((G2O / "reference.json").read_text())[name.removesuffix(".g2o")]
+    expected = _converged_cost(reference)
+    graph = jaxba.g2o.read(G2O / name)
+    problem, params = jaxba.g2o.to_problem(graph)
+    assert isinstance(problem.structure.automatic_linear_solver(params.cameras.dtype), jaxba.SparseSchur)
+    sol = _solve(problem, params, solver=SOLVER)
+    assert sol.converged, sol.result_name
+    np.testing.assert_allclose(float(sol.final_cost), expected, rtol=1e-6)
+
+
+def _converged_cost(reference):
+    """GTSAM's converged LM error (tolerance 1e-12, from the file's values) of a reference.json
+    entry."""
+    return float(reference["LM_tight_from_file"]["final_error"])
