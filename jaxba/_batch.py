@@ -109,6 +109,9 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     terms the same way: copies of their last row, of weight zero.
     """
     n_obs = problem.num_observations
+    if n_obs == 0:
+        raise ValueError("jaxba.pad does not pad problems without points (pose graphs) yet; solve them "
+                         "unpadded.")
     num_cameras = problem.num_cameras if num_cameras is None else num_cameras
     num_points = problem.num_points if num_points is None else num_points
     group_rows = dict(problem.group_rows) | (group_rows or {})

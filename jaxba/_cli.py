@@ -69,9 +69,10 @@ def _parser():
     p.add_argument("file", help="a BAL file (plain, .bz2 or .gz), a COLMAP model directory "
                                 "(cameras/images/points3D, .bin or .txt), or a g2o pose graph "
                                 "(.g2o, .g2o.bz2, .g2o.gz: SE(3) or SE(2) poses and edges)")
-    p.add_argument("--linear-solver", choices=["auto", "pcg", "dense"], default="auto",
-                   help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, or "
-                        "chosen by size (default)")
+    p.add_argument("--linear-solver", choices=["auto", "pcg", "dense", "sparse"], default="auto",
+                   help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, its "
+                        "sparse factorisation (SuperLU), or chosen by size (default: sparse for a "
+                        "g2o pose graph, else dense up to 5000 reduced unknowns, else PCG)")
     p.add_argument("--max-iterations", type=int, default=50, metavar="N",
                    help="Levenberg-Marquardt iterations, accepted and rejected together, as Ceres "
                         "counts them (default 50)")
@@ -314,7 +315,7 @@ def _load(args):
 
     from jaxba import bal, colmap, ply
 
-    pairs = {"auto": "auto", "dense": True, "pcg": False}[args.linear_solver]
+    pairs = {"auto": "auto", "dense": True, "sparse": True, "pcg": False}[args.linear_solver]
     dtype = np.float32 if args.float32 else np.float64
     path = Path(args.file)
     if _is_g2o(path) and not path.is_dir():
@@ -390,7 +391,7 @@ def _load_g2o(args, path, dtype):
         ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
         ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
         ("--perturb-points", args.perturb_points), ("--fix-intrinsics", args.fix_intrinsics),
-        ("--loss", args.loss is not None)) if given]
+        ("--loss", args.loss is not None), ("--size-class", args.size_class)) if given]
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: not for g2o pose graphs.")
     graph = g2o.read(path)
@@ -438,7 +439,8 @@ def _solve(args) -> int:
     problem, params, counts, write = _load(args)
     load_seconds = time.perf_counter() - t0
     pcg = jaxba.SchurPCG(eta=args.eta)  # eta None: the default for the solve's dtype
-    linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "pcg": pcg}[args.linear_solver]
+    linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "sparse": jaxba.SparseSchur(),
+                     "pcg": pcg}[args.linear_solver]
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     capacity = jaxba.capacity_of(problem) if args.size_class else None
     user_problem, user_params = problem, params

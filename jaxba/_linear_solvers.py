@@ -166,7 +166,9 @@ def _sparse_solve(values, rows, cols, b):
     import scipy.sparse
     import scipy.sparse.linalg
 
-    values, b = np.asarray(values), np.asarray(b)
+    # Factorised in float64 whatever the problem's dtype: a float32 reduced matrix loses
+    # definiteness (docs/solvers.md, float32).
+    values, b = np.asarray(values, dtype=np.float64), np.asarray(b)
     n = b.size
     matrix = scipy.sparse.csc_matrix((values, (np.asarray(rows), np.asarray(cols))), shape=(n, n))
     try:

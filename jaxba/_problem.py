@@ -301,14 +301,7 @@ class Problem(eqx.Module):
             num_points = int(point_index.max()) + 1
         _check_range(camera_index, num_cameras, "camera")
         _check_range(point_index, num_points, "point")
-        terms = tuple(terms)
-        for term in terms:
-            if not isinstance(term, CameraTerm):
-                raise TypeError(f"terms must hold jaxba.CameraTerm objects, got {type(term).__name__}.")
-            term.check_indices(num_cameras)
-        names = [term.name for term in terms]
-        if len(set(names)) != len(names):
-            raise ValueError(f"terms need distinct names, got {names}.")
+        terms = _checked_terms(terms, num_cameras)
         _check_all_used(np.concatenate([camera_index] + [np.asarray(t.camera_index).ravel() for t in terms]),
                         num_cameras, "camera", "observation" + (" or term row" if terms else ""))
         _check_all_used(point_index, num_points, "point")
@@ -410,16 +403,9 @@ class Problem(eqx.Module):
         observations: a pose graph (see `jaxba.g2o`). Every camera must be used by a term
         row; `fixed` may name ``"cameras"`` only. Its (empty) camera-pair lists let
         `DenseSchur` solve it; the reduced system is then the whole normal equations."""
-        terms = tuple(terms)
+        terms = _checked_terms(terms, num_cameras)
         if not terms:
             raise ValueError("a problem without points needs at least one term.")
-        for term in terms:
-            if not isinstance(term, CameraTerm):
-                raise TypeError(f"terms must hold jaxba.CameraTerm objects, got {type(term).__name__}.")
-            term.check_indices(num_cameras)
-        names = [term.name for term in terms]
-        if len(set(names)) != len(names):
-            raise ValueError(f"terms need distinct names, got {names}.")
         _check_all_used(np.concatenate([np.asarray(t.camera_index).ravel() for t in terms]), num_cameras,
                         "camera", "term row")
         if set(fixed or {}) - {"cameras"}:
@@ -504,6 +490,19 @@ def _check_residual_shapes(residual, observations, stored_dims):
             f"the residual must return one vector per observation (shape (r,)), got "
             f"{getattr(out, 'shape', type(out).__name__)}."
         )
+
+
+def _checked_terms(terms, num_cameras: int) -> tuple:
+    """`terms` as a tuple of `CameraTerm`s with distinct names and cameras in range."""
+    terms = tuple(terms)
+    for term in terms:
+        if not isinstance(term, CameraTerm):
+            raise TypeError(f"terms must hold jaxba.CameraTerm objects, got {type(term).__name__}.")
+        term.check_indices(num_cameras)
+    names = [term.name for term in terms]
+    if len(set(names)) != len(names):
+        raise ValueError(f"terms need distinct names, got {names}.")
+    return terms
 
 
 def _check_term_shapes(term: CameraTerm, stored_dims):

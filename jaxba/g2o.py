@@ -5,11 +5,12 @@ qz qw`` + the 21 upper-triangle entries of the 6×6 information (row-major, g2o'
 translation, then rotation), ``VERTEX_SE2 id x y θ``, ``EDGE_SE2 i j x y θ`` + the 6 entries of
 the 3×3 information (order x, y, θ), and ``FIX id``. An edge measures ``T_i⁻¹·T_j``.
 Quaternions are normalised (as g2o and GTSAM do). Files with edges only get their initial
-poses by chaining the edges from the identity, as GTSAM's ``readG2o`` does: an unseen ``i``
-starts at the identity, an unseen ``j`` at ``T_i·Z``. Blank lines are skipped. Anything else (an
-unknown tag, a wrong number of fields, a non-finite number, 2-D and 3-D records mixed, an edge
-to an undeclared vertex in a file that declares vertices, a duplicate vertex, an information
-matrix that is not positive definite) is refused with ``file:line``.
+poses by chaining the edges from the identity, as GTSAM's ``readG2o`` does for 2-D files (jaxba
+does it for 3-D ones too): an unseen ``i`` starts at the identity, an unseen ``j`` at ``T_i·Z``.
+Blank lines are skipped. Anything else (an unknown tag, a wrong number of fields, a non-finite
+number, 2-D and 3-D records mixed, an edge to an undeclared vertex in a file that declares
+vertices, a declared vertex that no edge uses, a duplicate vertex) is refused by `read` with
+``file:line``, and an information matrix that is not positive definite by `to_problem`.
 
 `to_problem` gives GTSAM's cost convention, ``½·Σ rᵀΩr`` with ``r = Log(Z⁻¹·T_i⁻¹·T_j)``, so
 final costs compare with GTSAM's ``graph.error``. g2o's χ² differs: it has no ½, and its SE(3)
@@ -26,7 +27,7 @@ import numpy as np
 from ._files import read_text, write_atomically
 from ._pose_graph import pose_graph_problem
 
-_FIELDS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31, "VERTEX_SE2": 5, "EDGE_SE2": 12, "FIX": 2}
+_FIELDS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31, "VERTEX_SE2": 5, "EDGE_SE2": 12, "FIX": None}
 
 
 @dataclasses.dataclass
@@ -105,10 +106,12 @@ def read(path) -> PoseGraph:
         tag = fields[0]
         if tag not in _FIELDS:
             raise ValueError(f"{where}: unsupported record {tag!r} (jaxba reads {', '.join(_FIELDS)}).")
-        if len(fields) != _FIELDS[tag]:
+        if tag == "FIX" and len(fields) < 2:
+            raise ValueError(f"{where}: FIX needs at least one vertex id.")
+        if tag != "FIX" and len(fields) != _FIELDS[tag]:
             raise ValueError(f"{where}: {tag} needs {_FIELDS[tag] - 1} values, got {len(fields) - 1}.")
         try:
-            ids = [int(f) for f in fields[1:3 if tag.startswith("EDGE") else 2]]
+            ids = [int(f) for f in (fields[1:] if tag == "FIX" else fields[1:3 if tag.startswith("EDGE") else 2])]
             values = np.array([float(f) for f in fields[3 if tag.startswith("EDGE") else 2:]])
         except ValueError:
             raise ValueError(f"{where}: {tag} holds a value that is not a number: {line.strip()!r}.") from None
@@ -116,8 +119,8 @@ def read(path) -> PoseGraph:
             raise ValueError(f"{where}: {tag} holds a value that is not finite.")
         if any(i < 0 for i in ids):
             raise ValueError(f"{where}: vertex ids must be >= 0, got {ids}.")
-        if tag == "FIX":
-            fixed.append((ids[0], where))
+        if tag == "FIX":  # g2o allows several ids on one FIX line
+            fixed += [(v, where) for v in ids]
             continue
         kind = "se3" if tag.endswith("SE3:QUAT") else "se2"
         kinds.add(kind)
@@ -150,6 +153,11 @@ def read(path) -> PoseGraph:
             missing = [v for v in (i, j) if v not in vertices]
             if missing:
                 raise ValueError(f"{path}:{number}: the edge names vertex {missing[0]}, which no VERTEX line declares.")
+        used = {v for edge in edges for v in edge}
+        lonely = sorted(set(vertices) - used)
+        if lonely:
+            raise ValueError(f"{path}:{vertex_lines[lonely[0]]}: vertex {lonely[0]} is in no edge "
+                             f"({len(lonely)} such vertices); its pose has no defined solution.")
     else:
         # Edges only: chain them from the identity, as GTSAM's readG2o does.
         identity = np.r_[1.0, 0, 0, 0, 0, 0, 0] if kind == "se3" else np.zeros(3)

@@ -31,6 +31,8 @@ def test_se2_exp_and_log_are_inverse_and_match_the_closed_form():
     a, b = T[0], T[1]
     np.testing.assert_allclose(np.asarray(jaxba.se2_compose(jaxba.se2_inverse(a), jaxba.se2_compose(a, b))),
                                np.asarray(b), atol=1e-12)
+    # The angle of the log is wrapped into (-π, π].
+    np.testing.assert_allclose(np.asarray(jaxba.se2_log(jnp.asarray([0.0, 0.0, 2 * np.pi + 0.5]))), [0, 0, 0.5], atol=1e-12)
     # Finite values and gradients at the zero rotation (the small-angle branch).
     zero = jnp.zeros(3)
     assert np.isfinite(np.asarray(jax.jacfwd(jaxba.se2_exp)(zero))).all()
@@ -104,11 +106,15 @@ SE3_EDGE_INFO = " ".join(["100 0 0 0 0 0", "100 0 0 0 0", "100 0 0 0", "25 0 0",
 def test_g2o_reader_records_and_round_trip(tmp_path):
     text = ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\n\n"
             "VERTEX_SE3:QUAT 1   1 0 0 0 0 0 -2\n"   # w < 0 and not normalised: normalised
+            "VERTEX_SE3:QUAT 2 0 1 2 0.2 0.4 0.4 0.8\n"   # x y z w in the file, stored w x y z
             f"EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {SE3_EDGE_INFO}\n"
-            "FIX 1\n")
+            f"EDGE_SE3:QUAT 1 2 1 0 0 0.2 0.4 0.4 0.8 {SE3_EDGE_INFO}\n"
+            "FIX 1 2\n")
     graph = jaxba.g2o.read(_write(tmp_path / "a.g2o", text))
-    assert (graph.kind, graph.num_vertices, graph.num_edges, graph.fixed.tolist()) == ("se3", 2, 1, [1])
+    assert (graph.kind, graph.num_vertices, graph.num_edges, graph.fixed.tolist()) == ("se3", 3, 2, [1, 2])
     np.testing.assert_allclose(graph.poses[1], [-1, 0, 0, 0, 1, 0, 0])
+    np.testing.assert_allclose(graph.poses[2], [0.8, 0.2, 0.4, 0.4, 0, 1, 2])
+    np.testing.assert_allclose(graph.measurements[1], [0.8, 0.2, 0.4, 0.4, 1, 0, 0])
     assert graph.information[0][0, 0] == 100 and graph.information[0][5, 5] == 25
     out = jaxba.g2o.write(tmp_path / "b.g2o", graph)
     again = jaxba.g2o.read(out)
@@ -132,6 +138,8 @@ def test_g2o_reader_records_and_round_trip(tmp_path):
     ("VERTEX_SE2 0 0 0 0\nVERTEX_SE3:QUAT 1 0 0 0 0 0 0 1\n", r"b.g2o:2: .* not both in one file"),
     ("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 3 1 0 0 1 0 0 1 0 1\n", r"b.g2o:2: the edge names vertex 3, which no VERTEX"),
     ("VERTEX_SE2 0 0 0 0\n", r"no edges"),
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 0 0 0\nVERTEX_SE2 2 0 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\n",
+     r"b.g2o:3: vertex 2 is in no edge"),
     ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 7\n", r"b.g2o:2: FIX names vertex 7"),
     ("EDGE_SE2 0 1 1 0 0 1 2 0 1 0 1\n", r"b.g2o:1: the information matrix is not positive definite"),
     ("EDGE_SE2 0 0 1 0 0 1 0 0 1 0 1\n", r"b.g2o:1: the edge relates vertex 0 to itself"),
