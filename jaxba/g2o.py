@@ -19,12 +19,16 @@ rotational terms are about a quarter of these (see docs/file-formats.md).
 """
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Optional
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._files import read_text, write_atomically
+from ._geometry import se2_compose, se3_compose
 from ._pose_graph import pose_graph_problem
 
 _FIELDS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31, "VERTEX_SE2": 5, "EDGE_SE2": 12, "FIX": None}
@@ -72,23 +76,33 @@ def _quaternion(values, where):
     return q / norm
 
 
-def _compose_se3(a, b):
-    wa, va = a[0], a[1:4]
-    wb, vb = b[0], b[1:4]
-    q = np.r_[wa * wb - va @ vb, wa * vb + wb * va + np.cross(va, vb)]
-    t = a[4:] + _rotate(a[:4], b[4:])
-    return np.r_[q / np.linalg.norm(q), t]
+def _chain(edges, measurements, kind) -> dict:
+    """Initial poses of a file of edges only: an unseen ``i`` at the identity, an unseen ``j`` at
+    ``T_i·Z``, in file order. The order of the compositions is found on the host; they run as
+    one `lax.scan` of `_geometry`'s compose, in float64 whatever JAX's x64 mode."""
+    seen, steps = {}, []
+    for k, (i, j) in enumerate(edges):
+        seen.setdefault(i, len(seen))
+        if j not in seen:
+            seen[j] = len(seen)
+            steps.append((seen[i], seen[j], k))
+    identity = np.r_[1.0, 0, 0, 0, 0, 0, 0] if kind == "se3" else np.zeros(3)
+    parent, child, k = (np.array(column, dtype=np.int32) for column in zip(*steps))
+    with jax.enable_x64(True):
+        poses = np.asarray(_chain_scan(jnp.asarray(np.tile(identity, (len(seen), 1))), parent, child,
+                                       jnp.asarray(np.asarray(measurements)[k], jnp.float64), kind))
+    return {v: poses[r] for v, r in seen.items()}
 
 
-def _rotate(q, p):
-    w, v = q[0], q[1:]
-    uv = 2.0 * np.cross(v, p)
-    return p + w * uv + np.cross(v, uv)
+@functools.partial(jax.jit, static_argnames="kind")
+def _chain_scan(poses, parent, child, measurements, kind):
+    compose = se3_compose if kind == "se3" else se2_compose
 
+    def step(poses, edge):
+        i, j, z = edge
+        return poses.at[j].set(compose(poses[i], z)), None
 
-def _compose_se2(a, b):
-    c, s = np.cos(a[2]), np.sin(a[2])
-    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], a[2] + b[2]])
+    return jax.lax.scan(step, poses, (parent, child, measurements))[0]
 
 
 def read(path) -> PoseGraph:
@@ -160,13 +174,7 @@ def read(path) -> PoseGraph:
                              f"({len(lonely)} such vertices); its pose has no defined solution.")
     else:
         # Edges only: chain them from the identity, as GTSAM's readG2o does.
-        identity = np.r_[1.0, 0, 0, 0, 0, 0, 0] if kind == "se3" else np.zeros(3)
-        compose = _compose_se3 if kind == "se3" else _compose_se2
-        for (i, j), z in zip(edges, measurements):
-            if i not in vertices:
-                vertices[i] = identity.copy()
-            if j not in vertices:
-                vertices[j] = compose(vertices[i], z)
+        vertices = _chain(edges, measurements, kind)
     ids = np.array(sorted(vertices))
     row = {v: k for k, v in enumerate(ids)}
     for v, where in fixed:
