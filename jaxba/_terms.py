@@ -79,20 +79,12 @@ class CameraTerm(eqx.Module):
             if np.shape(leaf)[:1] != (rows,):
                 raise ValueError(f"term {name!r}: every data array needs one entry per row ({rows}), "
                                  f"got shape {np.shape(leaf)}.")
-            if np.issubdtype(np.asarray(leaf).dtype, np.inexact):
-                bad = ~np.isfinite(np.asarray(leaf).reshape(rows, -1)).all(axis=1)
-                if bad.any():
-                    raise ValueError(f"term {name!r}: data of row {int(np.flatnonzero(bad)[0])} is not finite.")
         if weights is not None:
             weights = np.asarray(weights)
             if weights.shape != (rows,):
                 raise ValueError(f"term {name!r}: weights must have shape ({rows},), got {weights.shape}.")
-            bad = ~np.isfinite(weights) | (weights < 0)
-            if bad.any():
-                k = int(np.flatnonzero(bad)[0])
-                raise ValueError(f"term {name!r}: the weight of row {k} must be finite and >= 0, got {weights[k]}.")
             weights = jnp.asarray(weights)
-        return cls(
+        term = cls(
             residual=residual if isinstance(residual, eqx.Module) else _StaticFunction(residual),
             camera_index=jnp.asarray(index.astype(np.int32)),
             data=jax.tree_util.tree_map(jnp.asarray, data),
@@ -100,6 +92,8 @@ class CameraTerm(eqx.Module):
             weights=weights,
             name=name,
         )
+        term.check_values()  # finite data, finite non-negative weights, named by row
+        return term
 
     @property
     def arity(self) -> int:
@@ -110,8 +104,7 @@ class CameraTerm(eqx.Module):
         return self.camera_index.shape[0]
 
     def residuals(self, cameras: Float[Array, "n_cam dc"]) -> Float[Array, "rows r"]:
-        rows = [cameras[self.camera_index[:, s]] for s in range(self.arity)]
-        return jax.vmap(lambda *args: self.residual(*args))(*rows, self.data)
+        return jax.vmap(lambda *args: self.residual(*args))(*_rows_of(cameras, self.camera_index), self.data)
 
     def cost(self, cameras: Float[Array, "n_cam dc"]) -> Float[Array, ""]:
         r = self.residuals(cameras)
@@ -158,6 +151,22 @@ class CameraTerm(eqx.Module):
 _term_residuals_jit = eqx.filter_jit(lambda term, cameras: term.residuals(cameras))
 
 
+def _rows_of(x, camera_index) -> tuple:
+    """Each row's cameras' rows of `x` (``(n_cam, d)``), one ``(rows, d)`` array per slot."""
+    return tuple(x[camera_index[:, s]] for s in range(camera_index.shape[1]))
+
+
+def _sum_into_cameras(per_row, camera_index, num_cameras: int):
+    """``(rows, k·d)`` values, slot ``s`` of each row added into its camera ``camera_index[:, s]``:
+    ``(num_cameras, d)``."""
+    k = camera_index.shape[1]
+    d = per_row.shape[1] // k
+    out = jnp.zeros((num_cameras, d), per_row.dtype)
+    for s in range(k):
+        out = out.at[camera_index[:, s]].add(per_row[:, s * d:(s + 1) * d])
+    return out
+
+
 class TermBlocks(eqx.Module):
     """A term's normal-equation blocks: one ``(k·d)×(k·d)`` matrix per row over its ``k``
     cameras (Gauss-Newton ``JᵀJ`` or the exact Hessian of the row's cost)."""
@@ -176,13 +185,8 @@ class TermBlocks(eqx.Module):
 
     def times(self, x: Float[Array, "n_cam d"]) -> Float[Array, "n_cam d"]:
         """``H x`` summed into the cameras' rows."""
-        k, d = self.camera_index.shape[1], self.dim
-        y = jnp.concatenate([x[self.camera_index[:, s]] for s in range(k)], axis=1)
-        Hy = blocks.matvec(self.H, y)
-        out = jnp.zeros_like(x)
-        for s in range(k):
-            out = out.at[self.camera_index[:, s]].add(Hy[:, s * d:(s + 1) * d])
-        return out
+        Hy = blocks.matvec(self.H, jnp.concatenate(_rows_of(x, self.camera_index), axis=1))
+        return _sum_into_cameras(Hy, self.camera_index, self.num_cameras)
 
     def diagonal_blocks(self) -> Float[Array, "n_cam d d"]:
         """The rows' ``d×d`` diagonal blocks summed per camera."""
@@ -209,17 +213,10 @@ class TermLinearization(eqx.Module):
     num_cameras: int = eqx.field(static=True)
 
     def mv(self, x: Float[Array, "n_cam d"]) -> Float[Array, "rows r"]:
-        k = self.camera_index.shape[1]
-        return blocks.matvec(self.J, jnp.concatenate([x[self.camera_index[:, s]] for s in range(k)], axis=1))
+        return blocks.matvec(self.J, jnp.concatenate(_rows_of(x, self.camera_index), axis=1))
 
     def rmv(self, y: Float[Array, "rows r"]) -> Float[Array, "n_cam d"]:
-        k = self.camera_index.shape[1]
-        d = self.J.shape[-1] // k
-        per_row = blocks.rmatvec(self.J, y)
-        out = jnp.zeros((self.num_cameras, d), y.dtype)
-        for s in range(k):
-            out = out.at[self.camera_index[:, s]].add(per_row[:, s * d:(s + 1) * d])
-        return out
+        return _sum_into_cameras(blocks.rmatvec(self.J, y), self.camera_index, self.num_cameras)
 
     def gauss_newton(self) -> TermBlocks:
         return TermBlocks(self.camera_index, blocks.matmul_at(self.J, self.J), self.num_cameras)
@@ -240,15 +237,14 @@ def _free_columns(term: CameraTerm, camera_mask, dim: int, dtype):
     """``(rows, k·d)``: 1 where the row's camera coordinate is free."""
     if camera_mask is None:
         return None
-    return jnp.concatenate([1 - camera_mask[term.camera_index[:, s]] for s in range(term.arity)],
-                           axis=1).astype(dtype)
+    return 1 - jnp.concatenate(_rows_of(camera_mask, term.camera_index), axis=1).astype(dtype)
 
 
 def linearize_term(term: CameraTerm, manifold, dim: int, cameras, num_cameras: int,
                    camera_mask=None) -> tuple:
     """``(cost, TermLinearization)`` of `term` at `cameras`; fixed columns are zero."""
     f = _row_function(term, manifold, dim, lambda r: (r, r))
-    rows = tuple(cameras[term.camera_index[:, s]] for s in range(term.arity))
+    rows = _rows_of(cameras, term.camera_index)
     delta = jnp.zeros((term.arity * dim,), cameras.dtype)
     J, r = jax.vmap(jax.jacrev(f, has_aux=True), in_axes=(None, 0, 0))(delta, rows, term.data)
     free = _free_columns(term, camera_mask, dim, J.dtype)
@@ -283,7 +279,7 @@ def exact_term_hessian(term: CameraTerm, manifold, dim: int, cameras, num_camera
         s = jnp.sum(r * r)
         return 0.5 * s if plain else 0.5 * weight * term.loss(s)[0]
 
-    rows = tuple(cameras[term.camera_index[:, s]] for s in range(term.arity))
+    rows = _rows_of(cameras, term.camera_index)
     weights = jnp.ones((term.num_rows,), cameras.dtype) if term.weights is None else term.weights
     delta = jnp.zeros((term.arity * dim,), cameras.dtype)
     H = jax.vmap(jax.hessian(row_cost), in_axes=(None, 0, 0, 0))(delta, rows, term.data, weights)
