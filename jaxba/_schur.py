@@ -147,10 +147,7 @@ class ReducedSystem(eqx.Module):
                              "this one has parameter groups (use DenseSchur or SchurPCG).")
         n_cam, dc = self.blocks[0].rows, self.blocks[0].dim
         pairs = self.camera_pairs
-        summed = blocks.chunked_segment_sum(
-            lambda k: _pair_products(self, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
-            pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
-        )
+        summed = _camera_pair_blocks(self)
         cameras = jnp.arange(n_cam, dtype=jnp.int32)
         pieces = [(self.diagonal_blocks()[0], cameras, cameras),
                   (-summed, pairs.block_row, pairs.block_col),
@@ -161,8 +158,11 @@ class ReducedSystem(eqx.Module):
         values, rows, cols = [], [], []
         for block, row, col in pieces:
             values.append(block.reshape(-1))
-            rows.append((row[:, None, None] * dc + i[None, :, None] + 0 * i[None, None, :]).reshape(-1))
-            cols.append((col[:, None, None] * dc + i[None, None, :] + 0 * i[None, :, None]).reshape(-1))
+            # Entry (p, q) of a block at (row, col) lies at (row·dc + p, col·dc + q).
+            r, c = jnp.broadcast_arrays(row[:, None, None] * dc + i[None, :, None],
+                                        col[:, None, None] * dc + i[None, None, :])
+            rows.append(r.reshape(-1))
+            cols.append(c.reshape(-1))
         return jnp.concatenate(values), jnp.concatenate(rows), jnp.concatenate(cols)
 
 
@@ -172,12 +172,8 @@ def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks):
     camera-only terms."""
     pairs = system.camera_pairs
     n_cam, dc = system.blocks[0].rows, system.blocks[0].dim
-    # One dc×dc product per pair a < b of observations of the same point, summed per camera
-    # block; the blocks of the pairs b > a are their transposes, so S = D - (X + Xᵀ).
-    summed = blocks.chunked_segment_sum(
-        lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
-        pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
-    )
+    # The blocks of the pairs b > a are the transposes of those of a < b, so S = D - (X + Xᵀ).
+    summed = _camera_pair_blocks(system)
     X = jnp.zeros((n_cam, n_cam, dc, dc), diagonal_blocks.dtype)
     X = X.at[pairs.block_row, pairs.block_col].add(summed)
     S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
@@ -187,6 +183,16 @@ def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks):
         for block, row, col in term.off_diagonal():
             S = S.at[row, col].add(block)
     return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
+
+
+def _camera_pair_blocks(system: ReducedSystem):
+    """``Σ W_a V*⁻¹ W_bᵀ`` per camera block ``(block_row, block_col)`` of the pair lists: one
+    dc×dc product per pair a < b of observations of the same point, ``(num_blocks, dc, dc)``."""
+    pairs = system.camera_pairs
+    return blocks.chunked_segment_sum(
+        lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
+        pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
+    )
 
 
 def _pair_products(system: ReducedSystem, b, c, a, d):
