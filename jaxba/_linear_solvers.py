@@ -160,8 +160,16 @@ class SparseSchur(AbstractReducedSolver):
         return (x,), jnp.asarray(1, jnp.int32)
 
 
+# SparseSchur's orderings by pattern, the least recently used dropped first; a vmapped batch of
+# pose graphs calls the solve once per graph per iteration, so this bounds the batch that keeps
+# its orderings.
+_ORDERINGS: dict = {}
+_MAX_ORDERINGS = 64
+
+
 def _sparse_solve(values, rows, cols, b):
-    """``S⁻¹ b`` on the host, `S` given by summed coordinate entries; NaN when it is singular."""
+    """``S⁻¹ b`` on the host, `S` given by summed coordinate entries of its camera blocks (`b` is
+    ``(cameras, camera dof)``); NaN when it is singular."""
     import numpy as np
     import scipy.sparse
     import scipy.sparse.linalg
@@ -169,14 +177,41 @@ def _sparse_solve(values, rows, cols, b):
     # Factorised in float64 whatever the problem's dtype: a float32 reduced matrix loses
     # definiteness (docs/solvers.md, float32).
     values, b = np.asarray(values, dtype=np.float64), np.asarray(b)
+    rows, cols = np.asarray(rows), np.asarray(cols)
     n = b.size
-    matrix = scipy.sparse.csc_matrix((values, (np.asarray(rows), np.asarray(cols))), shape=(n, n))
+    block = b.shape[-1] if b.ndim == 2 else 1
+    # S is symmetric positive definite: pivots taken on the diagonal (symmetric mode) keep the
+    # factors' fill that of a Cholesky factorisation of the ordered matrix (partial pivoting broke
+    # the ordering: manhattan.g2o took 26.5 s instead of 2.7 s, sphere2500 265 s instead of 3.6 s).
+    symmetric = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    # The fill-reducing ordering is found on the pattern of the camera blocks, a matrix block² times
+    # smaller than S, once per pattern (every iteration of a solve has the same one), and S is
+    # factorised in that order: the same fill as SuperLU's ordering of S itself, whose cost was
+    # 45% of the factorisation (torus3D: 1.5 s of 2.8 s).
+    key = (n, block, rows.size, rows[::997].tobytes(), cols[::997].tobytes())
+    entry = _ORDERINGS.pop(key, None)  # a key shared by two patterns costs speed, never accuracy
+    if entry is None:
+        cameras = n // block
+        pattern = scipy.sparse.csc_matrix((np.ones(rows.size), (rows // block, cols // block)),
+                                          shape=(cameras, cameras))
+        pattern.sum_duplicates()
+        pattern.data[:] = 1.0
+        pattern = (pattern + cameras * scipy.sparse.identity(cameras, format="csc")).tocsc()  # no pivoting
+        order = np.argsort(scipy.sparse.linalg.splu(pattern, permc_spec="MMD_AT_PLUS_A", **symmetric).perm_c)
+        permutation = (order[:, None] * block + np.arange(block)).reshape(-1)
+        inverse = np.empty_like(permutation)
+        inverse[permutation] = np.arange(n)
+        entry = permutation, inverse
+        while len(_ORDERINGS) >= _MAX_ORDERINGS:
+            _ORDERINGS.pop(next(iter(_ORDERINGS)), None)
+    _ORDERINGS[key] = entry  # last in the dict: least recently used first out
+    permutation, inverse = entry
+    # Entry (r, c) of S is entry (inverse[r], inverse[c]) of P·S·Pᵀ.
+    matrix = scipy.sparse.csc_matrix((values, (inverse[rows], inverse[cols])), shape=(n, n))
     try:
-        # S is symmetric positive definite: an ordering of S + Sᵀ, and pivots taken on the
-        # diagonal (symmetric mode), keep the factors' fill that of a Cholesky factorisation;
-        # partial pivoting broke the ordering: manhattan.g2o took 26.5 s instead of 2.7 s, sphere2500 265 s instead of 3.6 s.
-        x = scipy.sparse.linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                     options={"SymmetricMode": True}).solve(b.reshape(-1).astype(np.float64))
+        x = np.empty(n)
+        x[permutation] = scipy.sparse.linalg.splu(matrix, permc_spec="NATURAL", **symmetric).solve(
+            b.reshape(-1).astype(np.float64)[permutation])
     except RuntimeError:  # "Factor is exactly singular"
         x = np.full(n, np.nan)
     return x.reshape(b.shape).astype(b.dtype)
