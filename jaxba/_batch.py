@@ -109,9 +109,12 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     terms the same way: copies of their last row, of weight zero.
     """
     n_obs = problem.num_observations
-    if n_obs == 0:
-        raise ValueError("jaxba.pad does not pad problems without points (pose graphs) yet; solve them "
-                         "unpadded.")
+    if n_obs == 0 and (num_observations or (num_points or 0) > problem.num_points or num_pairs or num_pair_blocks):
+        # A padded observation copies the last one; a problem without any (a pose graph) pads only
+        # its cameras and term rows.
+        raise ValueError("a problem without observations (a pose graph) pads only num_cameras, group_rows and "
+                         f"term_rows; got num_observations={num_observations}, num_points={num_points}, "
+                         f"num_pairs={num_pairs}, num_pair_blocks={num_pair_blocks}.")
     num_cameras = problem.num_cameras if num_cameras is None else num_cameras
     num_points = problem.num_points if num_points is None else num_points
     group_rows = dict(problem.group_rows) | (group_rows or {})
@@ -203,6 +206,10 @@ def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
     """The sizes of `problem`'s size class, as keyword arguments of `pad`: every count
     (observations, cameras, points, group rows, camera pairs and their blocks) rounded up with
     `size_class`. Problems of one class share one compiled solver."""
+    if problem.num_observations == 0:  # a pose graph: its cameras and term rows
+        return dict(num_observations=0, num_cameras=size_class(problem.num_cameras, growth),
+                    group_rows={name: size_class(rows, growth) for name, rows in problem.group_rows},
+                    term_rows={term.name: size_class(term.num_rows, growth) for term in problem.terms})
     sizes = dict(
         num_observations=size_class(problem.num_observations, growth),
         num_cameras=size_class(problem.num_cameras, growth),
@@ -247,7 +254,7 @@ def stack(problems: Sequence[Problem], params: Sequence[BAParams]):
     with_pairs = {p.camera_pairs is not None for p in problems}
     if len(with_pairs) != 1:
         raise ValueError("either every problem of a batch has camera-pair lists or none has.")
-    if with_pairs.pop():
+    if with_pairs.pop() and sizes["num_observations"]:  # pose graphs' pair lists are empty
         n_pairs = [p.camera_pairs.observation_a.shape[0] for p in problems]
         sizes["num_pairs"] = max(n_pairs)
         sizes["num_pair_blocks"] = max(p.camera_pairs.num_blocks for p in problems) + 1

@@ -106,6 +106,11 @@ def _parser():
                    help="write the refined problem (BAL file, or COLMAP model in the input's "
                         "format), its points (PLY, with colours from COLMAP) and its camera "
                         "centres (PLY) into DIR; nothing is overwritten")
+    p.add_argument("--init", choices=["file", "chordal"], default="file",
+                   help="g2o: start from the file's poses, or from the chordal initialisation "
+                        "(rotations estimated globally, then translations; jaxba.g2o."
+                        "chordal_initialization), which avoids the local minima and slow "
+                        "convergence of some graphs from their odometry (default file)")
     p.add_argument("--fix-intrinsics", action="store_true",
                    help="COLMAP: hold the intrinsics fixed (they are refined by default)")
     p.add_argument("--normalize", action="store_true",
@@ -320,6 +325,8 @@ def _load(args):
     path = Path(args.file)
     if _is_g2o(path) and not path.is_dir():
         return _load_g2o(args, path, dtype)
+    if args.init != "file":
+        raise ValueError(f"--init {args.init}: g2o pose graphs only.")
     if path.is_dir():
         bal_only = [flag for flag, given in (
             ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
@@ -391,14 +398,15 @@ def _load_g2o(args, path, dtype):
         ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
         ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
         ("--perturb-points", args.perturb_points), ("--fix-intrinsics", args.fix_intrinsics),
-        ("--loss", args.loss is not None), ("--size-class", args.size_class)) if given]
+        ("--loss", args.loss is not None)) if given]
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: not for g2o pose graphs.")
     graph = g2o.read(path)
-    problem, params = g2o.to_problem(graph, dtype=dtype)
+    start = g2o.chordal_initialization(graph) if args.init == "chordal" else graph
+    problem, params = g2o.to_problem(start, dtype=dtype)
     d = 6 if graph.kind == "se3" else 3
     counts = dict(vertices=graph.num_vertices, edges=graph.num_edges, pose_graph=graph.kind.upper(),
-                  residuals=graph.num_edges * d)
+                  residuals=graph.num_edges * d, init=args.init)
 
     def write(outputs, solution_params):
         out_dir, g2o_path, _, poses_path = outputs
@@ -451,13 +459,13 @@ def _solve(args) -> int:
     if linear_solver is None and isinstance(structure.automatic_linear_solver(params.points.dtype), jaxba.SchurPCG):
         linear_solver = pcg
     monitor = _Monitor(log, time.perf_counter(), quiet=args.quiet, verbose=args.verbose)
-    solver = jaxba.LevenbergMarquardt(linear_solver=linear_solver,
-                                      max_iterations=args.max_iterations,
-                                      function_tolerance=args.function_tolerance,
-                                      gradient_tolerance=args.gradient_tolerance,
-                                      parameter_tolerance=args.parameter_tolerance,
-                                      time_limit=args.time_limit,
-                                      callback=None if cache else monitor)
+    # A pose graph starts near Gauss-Newton (jaxba.pose_graph_solver), bundle adjustment as Ceres does.
+    make_solver = jaxba.pose_graph_solver if "vertices" in counts else jaxba.LevenbergMarquardt
+    solver = make_solver(linear_solver=linear_solver, max_iterations=args.max_iterations,
+                         function_tolerance=args.function_tolerance,
+                         gradient_tolerance=args.gradient_tolerance,
+                         parameter_tolerance=args.parameter_tolerance, time_limit=args.time_limit,
+                         callback=None if cache else monitor)
     chosen = type(structure.resolve_linear_solver(linear_solver, params.points.dtype)).__name__
     dtype = "float32" if args.float32 else "float64"
     device = jax.devices()[0]
@@ -629,7 +637,8 @@ def _count_words(counts):
     """The sizes as the input's format names them: COLMAP models have images (the problem's
     camera rows) and cameras (intrinsics); BAL files have cameras."""
     if "vertices" in counts:
-        return f"{counts['pose_graph']} pose graph of {counts['vertices']} poses and {counts['edges']} edges"
+        start = ", from the chordal initialisation" if counts.get("init") == "chordal" else ""
+        return f"{counts['pose_graph']} pose graph of {counts['vertices']} poses and {counts['edges']} edges{start}"
     if "images" in counts:
         return (f"{counts['images']} images, {counts['cameras']} cameras, {counts['points']} points, "
                 f"{counts['observations']} observations")

@@ -141,6 +141,22 @@ def so3_to_matrix(q: Float[Array, "4"]) -> Float[Array, "3 3"]:
     return jnp.stack([so3_act(q, e) for e in jnp.eye(3, dtype=q.dtype)], axis=1)
 
 
+def so3_from_matrix(R: Float[Array, "3 3"]) -> Float[Array, "4"]:
+    """The unit quaternion ``(w, x, y, z)``, ``w ≥ 0``, of a rotation matrix. Shepperd's method:
+    each of the four rows below is ``4·q_k·q``; the one whose ``q_k²`` is largest is divided by
+    its norm, so no small number is ever divided by."""
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    rows = jnp.stack([
+        jnp.stack([1 + trace, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]),
+        jnp.stack([R[2, 1] - R[1, 2], 1 + R[0, 0] - R[1, 1] - R[2, 2], R[0, 1] + R[1, 0], R[0, 2] + R[2, 0]]),
+        jnp.stack([R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1 - R[0, 0] + R[1, 1] - R[2, 2], R[1, 2] + R[2, 1]]),
+        jnp.stack([R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1], 1 - R[0, 0] - R[1, 1] + R[2, 2]]),
+    ])
+    q = rows[jnp.argmax(jnp.stack([trace, R[0, 0], R[1, 1], R[2, 2]]))]
+    q = q / jnp.linalg.norm(q)
+    return jnp.where(q[0] < 0, -q, q)
+
+
 def so3_retract(q: Float[Array, "4"], delta: Float[Array, "3"]) -> Float[Array, "4"]:
     """``q ⊗ exp(delta)``, renormalised so that rounding never drifts off the unit sphere."""
     out = so3_compose(q, so3_exp(delta))

@@ -328,3 +328,18 @@ def test_cli_solves_a_g2o_pose_graph_and_writes_it(tmp_path, capsys):
     for flag in (["--loss", "huber"], ["--perturb-points", "1"]):
         assert main(["solve", "--no-compilation-cache", str(path), *flag]) == 2
         assert "not for g2o pose graphs" in capsys.readouterr().err
+    # The measurements are exact, so the chordal initialisation is the solution already.
+    # Padded to its size class (5 poses, 5 edges); what is written is the 4 poses.
+    out = tmp_path / "out-chordal"
+    assert main(["solve", "--no-compilation-cache", str(path), "--json", "--init", "chordal", "--size-class",
+                 "--output", str(out)]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert summary["init"] == "chordal" and summary["initial_cost"] < 1e-10
+    assert summary["size_class"] == {"num_observations": 0, "num_cameras": 5, "group_rows": {},
+                                     "term_rows": {"between": 5}}
+    assert "4 edges, from the chordal initialisation" in captured.err
+    assert jaxba.g2o.read(summary["output_g2o"]).num_vertices == 4
+    assert ply.read_points(summary["output_cameras_ply"]).shape == (4, 3)
+    assert main(["solve", str(tmp_path / "problem.txt"), "--init", "chordal"]) == 2
+    assert "--init chordal: g2o pose graphs only" in capsys.readouterr().err

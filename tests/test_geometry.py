@@ -76,6 +76,20 @@ def test_so3_compose_act_inverse():
     np.testing.assert_allclose(jaxba.so3_retract(q1, jnp.zeros(3)), q1, atol=1e-15)
 
 
+def test_so3_from_matrix_inverts_so3_to_matrix_near_every_branch():
+    """Shepperd's four formulas, each chosen somewhere (angles near 0, π/2 and π about each axis),
+    under jit and vmap: the quaternion of the matrix, with w ≥ 0."""
+    angle_axes = np.array([*_angle_axes(), [np.pi, 0, 0], [0, np.pi, 0], [0, 0, np.pi], [np.pi / 2, 0, 0]])
+    expected = np.array([_wxyz(Rotation.from_rotvec(w)) for w in angle_axes])
+    expected *= np.where(expected[:, :1] < 0, -1.0, 1.0)
+    matrices = np.array([Rotation.from_rotvec(w).as_matrix() for w in angle_axes])
+    q = np.asarray(jax.jit(jax.vmap(geo.so3_from_matrix))(jnp.asarray(matrices)))
+    at_pi = np.abs(expected[:, 0]) < 1e-6  # q and -q both have w ≈ 0 there
+    np.testing.assert_allclose(q[~at_pi], expected[~at_pi], atol=1e-12)
+    np.testing.assert_allclose(np.abs(np.sum(q[at_pi] * expected[at_pi], axis=1)), 1.0, atol=1e-12)
+    assert (q[:, 0] >= 0).all()
+
+
 def test_se3_exp_log_roundtrip_and_action():
     rng = np.random.default_rng(3)
     # log is the principal branch (rotation angle in [0, π]), so keep |phi| < π.
