@@ -113,6 +113,13 @@ def _parser():
                         "convergence of some graphs from their odometry (default file)")
     p.add_argument("--fix-intrinsics", action="store_true",
                    help="COLMAP: hold the intrinsics fixed (they are refined by default)")
+    for kind, what in (("focal-length", "the focal lengths (f, or fx and fy)"),
+                       ("principal-point", "the principal points (cx, cy)"),
+                       ("extra-params", "the distortion parameters (k, k1, k2, p1, p2)")):
+        p.add_argument(f"--fix-{kind}", action="store_true",
+                       help=f"COLMAP: hold {what} of every camera, as COLMAP's "
+                            f"BundleAdjustmentOptions.refine_{kind.replace('-', '_')} = false does "
+                            "(COLMAP's own default holds the principal point)")
     p.add_argument("--normalize", action="store_true",
                    help="BAL: solve the scene moved and scaled as Ceres' BALProblem::Normalize does "
                         "(median point at the origin, points' median absolute deviation 100) and map "
@@ -338,7 +345,9 @@ def _load(args):
         rec = colmap.read(path)
         binary = (path / "images.bin").exists()
         problem, params, index = colmap.to_problem(
-            rec, refine_intrinsics=not args.fix_intrinsics, camera_pairs=pairs, dtype=dtype,
+            rec, refine_intrinsics=not args.fix_intrinsics, refine_focal_length=not args.fix_focal_length,
+            refine_principal_point=not args.fix_principal_point, refine_extra_params=not args.fix_extra_params,
+            camera_pairs=pairs, dtype=dtype,
             loss=_loss_object(args.loss))
         used_cameras = {image.camera_id for image in rec.images.values()}
         counts = dict(images=len(rec.images), cameras=len(used_cameras), points=len(rec.points3D),
@@ -356,8 +365,11 @@ def _load(args):
 
         return problem, params, counts, write
 
-    if args.fix_intrinsics:
-        raise ValueError("--fix-intrinsics applies to COLMAP models; BAL cameras hold f, k1, k2 in the camera rows.")
+    colmap_only = [flag for flag, given in (
+        ("--fix-intrinsics", args.fix_intrinsics), ("--fix-focal-length", args.fix_focal_length),
+        ("--fix-principal-point", args.fix_principal_point), ("--fix-extra-params", args.fix_extra_params)) if given]
+    if colmap_only:
+        raise ValueError(f"{', '.join(colmap_only)}: COLMAP models only; BAL cameras hold f, k1, k2 in the camera rows.")
     data = bal.read(path)
     ratio = bal.offset_ratio(data)
     if not args.normalize and ratio > _FAR_FROM_THE_ORIGIN:
@@ -398,6 +410,8 @@ def _load_g2o(args, path, dtype):
         ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
         ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
         ("--perturb-points", args.perturb_points), ("--fix-intrinsics", args.fix_intrinsics),
+        ("--fix-focal-length", args.fix_focal_length), ("--fix-principal-point", args.fix_principal_point),
+        ("--fix-extra-params", args.fix_extra_params),
         ("--loss", args.loss is not None)) if given]
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: not for g2o pose graphs.")

@@ -254,12 +254,19 @@ def test_cli_solves_a_colmap_model_and_writes_model_points_and_cameras(tmp_path,
     from jaxba import colmap
 
     out_dir = tmp_path / "out"
-    assert main(["solve", "--no-compilation-cache", str(COLMAP_MOUSE), "--max-iterations", "2", "--json", "--output", str(out_dir)]) == 0
+    assert main(["solve", "--no-compilation-cache", str(COLMAP_MOUSE), "--max-iterations", "2", "--json",
+                 "--fix-principal-point", "--output", str(out_dir)]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["observations"] == 25656 and summary["final_cost"] < summary["initial_cost"]
     refined = colmap.read(summary["output_model"])
     original = colmap.read(COLMAP_MOUSE)
     assert refined.num_observations == original.num_observations
+    # --fix-principal-point (COLMAP's refine_principal_point = false): cx, cy kept, f refined.
+    kinds = colmap.intrinsics_coordinates(original.cameras[1].model)
+    for camera_id, camera in original.cameras.items():
+        new = refined.cameras[camera_id].params
+        np.testing.assert_array_equal(new[list(kinds["principal_point"])], camera.params[list(kinds["principal_point"])])
+        assert not np.array_equal(new[list(kinds["focal_length"])], camera.params[list(kinds["focal_length"])])
     header = open(summary["output_ply"]).read(400)
     assert "element vertex 4443" in header and "property uchar red" in header
     centres = ply.read_points(summary["output_cameras_ply"])
@@ -343,3 +350,5 @@ def test_cli_solves_a_g2o_pose_graph_and_writes_it(tmp_path, capsys):
     assert ply.read_points(summary["output_cameras_ply"]).shape == (4, 3)
     assert main(["solve", str(tmp_path / "problem.txt"), "--init", "chordal"]) == 2
     assert "--init chordal: g2o pose graphs only" in capsys.readouterr().err
+    assert main(["solve", str(path), "--fix-extra-params"]) == 2
+    assert "--fix-extra-params: not for g2o pose graphs" in capsys.readouterr().err

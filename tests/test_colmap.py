@@ -358,6 +358,24 @@ def test_fixed_intrinsics_stay_put():
     assert not np.array_equal(new.points3D[7].xyz, rec.points3D[7].xyz)
 
 
+def test_refinement_options_hold_the_kinds_of_intrinsics_colmap_holds():
+    """refine_principal_point=False and refine_extra_params=False (COLMAP's
+    BundleAdjustmentOptions): cx, cy and the distortion stay exactly, the focal lengths move."""
+    assert colmap.intrinsics_coordinates("OPENCV") == {
+        "focal_length": (0, 1), "principal_point": (2, 3), "extra_params": (4, 5, 6, 7)}
+    rec = synthetic("OPENCV", n_images=4, num_points=12, noise=1.0)
+    assert colmap.to_problem(rec, refine_focal_length=True)[0].fixed == {}
+    everything = colmap.to_problem(rec, refine_focal_length=False, refine_principal_point=False,
+                                   refine_extra_params=False)[0]
+    np.testing.assert_array_equal(everything.fixed["intrinsics"].resolve(1, 8, bool, xp=np), np.ones((1, 8), bool))
+    problem, params, index = colmap.to_problem(rec, refine_principal_point=False, refine_extra_params=False)
+    start = jaxba.BAParams(params.cameras, params.points, {"intrinsics": params.groups["intrinsics"] * 1.01})
+    solution = jax.jit(jaxba.solve, static_argnames="solver")(problem, start, solver=jaxba.LevenbergMarquardt(max_iterations=5))
+    before, after = np.asarray(start.groups["intrinsics"]), np.asarray(solution.value.groups["intrinsics"])
+    np.testing.assert_array_equal(after[:, 2:], before[:, 2:])
+    assert (np.abs(after[:, :2] - before[:, :2]) > 1e-3).all()
+
+
 def test_mixed_camera_models_are_refused():
     rec = synthetic("PINHOLE", num_cameras=2)
     rec.cameras[8] = colmap.Camera(8, "SIMPLE_PINHOLE", 640, 480, [500.0, 320.0, 240.0])

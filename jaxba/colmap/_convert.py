@@ -11,7 +11,7 @@ import numpy as np
 
 from .._camera import ColmapReprojection, colmap_model_params
 from .._geometry import se3_inverse
-from .._problem import BAParams, ParameterGroup, Problem, float_dtype
+from .._problem import BAParams, Fix, ParameterGroup, Problem, float_dtype
 from ._checks import check
 from ._model import Reconstruction
 
@@ -110,8 +110,21 @@ class ProblemIndex:
         return getattr(self, key)
 
 
-def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pairs="auto", dtype=None,
-               loss=None):
+def intrinsics_coordinates(model: str) -> dict:
+    """The intrinsic parameters of a COLMAP camera model by kind, as COLMAP's
+    ``BundleAdjustmentOptions`` refines them: ``{"focal_length": (...), "principal_point": (...),
+    "extra_params": (...)}``, indices in COLMAP's parameter order (``PINHOLE``: ``(0, 1)``,
+    ``(2, 3)``, ``()``)."""
+    names = colmap_model_params(model)
+    kind = lambda name: ("focal_length" if name in ("f", "fx", "fy") else
+                         "principal_point" if name in ("cx", "cy") else "extra_params")
+    return {k: tuple(i for i, name in enumerate(names) if kind(name) == k)
+            for k in ("focal_length", "principal_point", "extra_params")}
+
+
+def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_focal_length: bool = True,
+               refine_principal_point: bool = True, refine_extra_params: bool = True, camera_pairs="auto",
+               dtype=None, loss=None):
     """A bundle-adjustment problem of a COLMAP model: ``(problem, params, index)``.
 
     One camera row per image, ``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` on SE(3)
@@ -119,7 +132,10 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
     per COLMAP camera that an image uses (its parameters in COLMAP order), shared by that
     camera's images; one observation per track element ``(image_id, point2D_idx)``, whose pixel
     is ``images[image_id].xys[point2D_idx]``. All cameras must have one model. With
-    ``refine_intrinsics=False`` the intrinsics are held fixed. `index` is a `ProblemIndex`.
+    ``refine_intrinsics=False`` the intrinsics are held fixed; `refine_focal_length`,
+    `refine_principal_point` and `refine_extra_params` hold those parameters of every camera
+    (`intrinsics_coordinates`) when False, as COLMAP's ``BundleAdjustmentOptions`` do (whose
+    defaults are True, False, True; jaxba refines all by default). `index` is a `ProblemIndex`.
     `dtype` as for `jaxba.bal.to_problem` (float64 by default; float32 with a warning when
     JAX's x64 mode is off). `loss`: a robust loss on the squared pixel error (plain least
     squares by default), as for `Problem.build`.
@@ -174,11 +190,28 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, camera_pa
         camera_pairs=camera_pairs,
         params=params,
         groups={"intrinsics": ParameterGroup(intrinsics_index, per="camera")},
-        fixed=None if refine_intrinsics else {"intrinsics": True},
+        fixed=_fixed_intrinsics(model, refine_intrinsics, refine_focal_length, refine_principal_point,
+                                refine_extra_params),
         loss=loss,
     )
     index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1), model)
     return problem, params, index
+
+
+def _fixed_intrinsics(model, refine_intrinsics, refine_focal_length, refine_principal_point, refine_extra_params):
+    """`Problem.build`'s ``fixed`` for the intrinsics group: everything, some coordinates of
+    every row, or nothing."""
+    if not refine_intrinsics:
+        return {"intrinsics": True}
+    kinds = intrinsics_coordinates(model)
+    held = sorted(i for kind, refine in (("focal_length", refine_focal_length),
+                                          ("principal_point", refine_principal_point),
+                                          ("extra_params", refine_extra_params)) if not refine for i in kinds[kind])
+    if not held:
+        return None
+    if len(held) == len(colmap_model_params(model)):
+        return {"intrinsics": True}
+    return {"intrinsics": Fix(coordinates=tuple(held))}
 
 
 def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> Reconstruction:

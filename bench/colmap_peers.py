@@ -1,0 +1,143 @@
+"""jaxba against pycolmap's bundle adjustment (COLMAP's, on Ceres) on the shared COLMAP models, in
+the same run.
+
+    python bench/colmap_peers.py                   # coke-scene2mesh and mouse-myhan1023
+    python bench/colmap_peers.py --refine-principal-point --json out.json
+
+Both solve the same problem: every image and point free, no gauge fixed, COLMAP's default
+refinement (focal length and extra parameters refined, principal point held; ``
+--refine-principal-point`` refines it in both), plain least squares, at most 100 iterations
+(COLMAP's default). Each solve runs in a subprocess of its own, one after the other, so that its
+peak memory (``ru_maxrss``) is its own; jaxba's compilation is timed apart from a warm solve.
+The final cost of both is recomputed by one function, `jaxba.cost` of jaxba's problem at the
+refined model (pycolmap's written as text and read back), ``½·Σ‖r‖²`` in pixels². pycolmap is
+optional (``pip install pycolmap``; only this script uses it); without it only jaxba runs.
+"""
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+COLMAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "colmap"
+MODELS = ["coke-scene2mesh", "mouse-myhan1023"]
+MAX_ITERATIONS = 100
+
+
+def common_cost(model_dir, refined_dir, refine_principal_point):
+    """``½·Σ‖r‖²`` of the refined model, by jaxba's residual on the original's problem."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxba
+
+    original = jaxba.colmap.read(model_dir)
+    problem, _, index = jaxba.colmap.to_problem(original, refine_principal_point=refine_principal_point)
+    refined = jaxba.colmap.read(refined_dir)
+    _, params, refined_index = jaxba.colmap.to_problem(refined)
+    assert (refined_index.image_ids == index.image_ids).all() and (refined_index.point_ids == index.point_ids).all()
+    return float(jax.jit(jaxba.cost)(problem, params))
+
+
+def run_jaxba(model_dir, refine_principal_point, out_dir):
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxba
+
+    rec = jaxba.colmap.read(model_dir)
+    problem, params, index = jaxba.colmap.to_problem(rec, refine_principal_point=refine_principal_point)
+    solver = jaxba.LevenbergMarquardt(max_iterations=MAX_ITERATIONS)
+    t0 = time.perf_counter()
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile()
+    compile_s = time.perf_counter() - t0
+    with jaxba.limit_blas_threads():
+        t0 = time.perf_counter()
+        sol = jax.block_until_ready(compiled(problem, params))
+        seconds = time.perf_counter() - t0
+    jaxba.colmap.write_text(out_dir, jaxba.colmap.from_params(rec, index, sol.value))
+    return dict(linear_solver=type(sol.stats.linear_solver).__name__, iterations=int(sol.iterations),
+                initial_cost=float(sol.initial_cost), reported_final_cost=float(sol.final_cost),
+                result=sol.result_name, compile_s=compile_s, seconds=seconds)
+
+
+def run_pycolmap(model_dir, refine_principal_point, out_dir):
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_principal_point = refine_principal_point
+    options.ceres.solver_options.max_num_iterations = MAX_ITERATIONS
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)
+    t0 = time.perf_counter()
+    summary = adjuster.solve()
+    seconds = time.perf_counter() - t0
+    os.makedirs(out_dir, exist_ok=True)
+    rec.write_text(str(out_dir))
+    ceres = summary.ceres_summary
+    return dict(version=pycolmap.__version__, linear_solver=str(ceres.linear_solver_type_used),
+                iterations=int(ceres.num_successful_steps + ceres.num_unsuccessful_steps),
+                initial_cost=float(ceres.initial_cost), reported_final_cost=float(ceres.final_cost),
+                result=str(ceres.termination_type), compile_s=0.0, seconds=seconds)
+
+
+def child(library, model, refine_principal_point, out_dir):
+    run = run_jaxba if library == "jaxba" else run_pycolmap
+    row = run(COLMAP / model, refine_principal_point, out_dir)
+    row["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(row))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("models", nargs="*", default=MODELS)
+    parser.add_argument("--refine-principal-point", action="store_true")
+    parser.add_argument("--json", metavar="PATH")
+    parser.add_argument("--child", nargs=3, metavar=("LIBRARY", "MODEL", "OUT"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        return child(*args.child[:2], args.refine_principal_point, args.child[2])
+    if not COLMAP.is_dir():
+        print(f"the shared COLMAP data ({COLMAP}) is not here", file=sys.stderr)
+        return 1
+    try:
+        import pycolmap  # noqa: F401 (installed or not)
+        libraries = ["pycolmap", "jaxba"]
+    except ImportError:
+        libraries = ["jaxba"]
+    rows = []
+    print(f"refine principal point: {args.refine_principal_point}; at most {MAX_ITERATIONS} iterations")
+    print("| model | library | linear solver | iterations | initial cost | final cost (common) | solve s | s / iteration "
+          "| compile s | peak RSS MiB |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for model in args.models:
+        for library in libraries:
+            with tempfile.TemporaryDirectory() as tmp:
+                out = Path(tmp) / "refined"
+                flags = ["--refine-principal-point"] if args.refine_principal_point else []
+                done = subprocess.run([sys.executable, __file__, "--child", library, model, str(out), *flags],
+                                      capture_output=True, text=True, check=True, env=os.environ | {"OPENBLAS_NUM_THREADS": "1"})
+                row = json.loads(done.stdout.strip().splitlines()[-1])
+                row["final_cost"] = common_cost(COLMAP / model, out, args.refine_principal_point)
+            row.update(model=model, library=library)
+            rows.append(row)
+            print(f"| {model} | {library} | {row['linear_solver']} | {row['iterations']} ({row['result']}) | "
+                  f"{row['initial_cost']:.8g} | {row['final_cost']:.10g} | {row['seconds']:.2f} | "
+                  f"{row['seconds'] / max(row['iterations'], 1):.3f} | {row['compile_s']:.2f} | "
+                  f"{row['peak_rss_mib']:.0f} |", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
