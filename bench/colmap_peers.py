@@ -49,18 +49,12 @@ def run_jaxba(model_dir, refine_principal_point, out_dir):
 
     jax.config.update("jax_enable_x64", True)
     import jaxba
+    from _timing import compile_and_solve
 
     rec = jaxba.colmap.read(model_dir)
     problem, params, index = jaxba.colmap.to_problem(rec, refine_principal_point=refine_principal_point)
     solver = jaxba.LevenbergMarquardt(max_iterations=MAX_ITERATIONS)
-    t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
-    compile_s = time.perf_counter() - t0
-    with jaxba.limit_blas_threads():
-        t0 = time.perf_counter()
-        sol = jax.block_until_ready(compiled(problem, params))
-        seconds = time.perf_counter() - t0
+    sol, compile_s, seconds = compile_and_solve(problem, params, solver)
     jaxba.colmap.write_text(out_dir, jaxba.colmap.from_params(rec, index, sol.value))
     return dict(linear_solver=type(sol.stats.linear_solver).__name__, iterations=int(sol.iterations),
                 initial_cost=float(sol.initial_cost), reported_final_cost=float(sol.final_cost),

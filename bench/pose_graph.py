@@ -37,6 +37,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 import jaxba  # noqa: E402
+from _timing import compile_and_solve  # noqa: E402
 
 G2O = Path(__file__).resolve().parents[2] / "shared" / "data" / "g2o"
 DEPENDABLE = ["tinyGrid3D.g2o", "smallGrid3D.g2o", "sphere2500.g2o.bz2", "intel.g2o", "CSAIL.g2o",
@@ -63,14 +64,7 @@ def run_jaxba(graph, start, init_s, max_iterations, target):
         return dict(kind=graph.kind, vertices=graph.num_vertices, edges=graph.num_edges, refused=str(error).split(": ", 1)[-1])
     solver = jaxba.pose_graph_solver(function_tolerance=1e-12, parameter_tolerance=1e-12,
                                      max_iterations=max_iterations)
-    t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
-    compile_s = time.perf_counter() - t0
-    with jaxba.limit_blas_threads():
-        t0 = time.perf_counter()
-        sol = jax.block_until_ready(compiled(problem, params))
-        solve_s = time.perf_counter() - t0
+    sol, compile_s, solve_s = compile_and_solve(problem, params, solver)
     # The iterations jaxba needed to come within 1e-6 of the reference: GTSAM's default LM stops at
     # a relative decrease of 1e-5, jaxba's tolerance here is 1e-12, so its total is not comparable.
     costs = np.asarray(sol.stats.history.cost)[:int(sol.iterations) + 1]

@@ -1,0 +1,21 @@
+"""The timing the benchmarks share: compile `jaxba.solve` for one problem apart, then run it warm."""
+
+import time
+
+import jax
+
+import jaxba
+
+
+def compile_and_solve(problem, params, solver):
+    """``(solution, compile_s, solve_s)``: `jaxba.solve` lowered and compiled for `problem` (timed
+    apart), then one warm solve with jaxba's BLAS thread limit."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile()
+    compile_s = time.perf_counter() - t0
+    with jaxba.limit_blas_threads():
+        t0 = time.perf_counter()
+        solution = jax.block_until_ready(compiled(problem, params))
+        solve_s = time.perf_counter() - t0
+    return solution, compile_s, solve_s
