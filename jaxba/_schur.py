@@ -22,6 +22,7 @@ size) and `DenseSchur` (explicit ``S`` and a Cholesky factorisation, for small c
 from typing import Optional
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -213,6 +214,51 @@ def _summed_blocks(pieces, rows_b, rows_c, d_b, d_c, dtype):
     return jnp.transpose(total.reshape(rows_b, rows_c, d_b, d_c), (0, 2, 1, 3)).reshape(rows_b * d_b, rows_c * d_c)
 
 
+def _by_points(system: ReducedSystem, b: int, c: int) -> bool:
+    """Whether the blocks ``S_bc`` (``c`` a parameter group) are cheaper summed per point than per
+    pair of observations: with ``G_p,r = Σ_{d ∈ track p, row r} W_c,d`` a group of few rows
+    couples through each point in ``O(observations × rows)`` products instead of
+    ``O(pairs)``. On coke-scene2mesh (one intrinsics row, 422,256 pairs of 30,249 observations)
+    the group's blocks cost more than the camera block's pairs."""
+    pairs = system.camera_pairs
+    n_obs = system.normal.incidence.point_index.shape[0]
+    rows = system.blocks[c].rows * (system.blocks[b].rows if b == c else 1)
+    return pairs is not None and n_obs * rows < pairs.observation_a.shape[0] and n_obs * rows <= 1_000_000
+
+
+def _point_summed_blocks(system: ReducedSystem, b: int, c: int, dtype):
+    """``S_bc`` as a dense ``(rows_b·d_b, rows_c·d_c)`` matrix, summed per point: the
+    observations' own cross blocks minus ``Σ_p Σ_{a,d ∈ p} W_b,a V_p*⁻¹ W_c,dᵀ`` (every ordered
+    pair of one track, ``a = d`` included). For ``b == c`` the whole block, Schur-Jacobi diagonal
+    included."""
+    normal = system.normal
+    incidence = normal.incidence
+    point = incidence.point_index
+    index = incidence.reduced_index
+    block_b, block_c = system.blocks[b], system.blocks[c]
+    R = block_c.rows
+    W_c = normal.camera_point_blocks(c)                                   # (n_obs, d_c, 3)
+    G = jax.ops.segment_sum(W_c, point * R + index[c], incidence.num_points * R)
+    G = G.reshape(incidence.num_points, R, block_c.dim, 3)                # Σ of a track's W_c per row
+    if b == c:
+        # Σ_p G_p,r V⁻¹ G_p,sᵀ, minus each observation's own term, which the diagonal blocks hold.
+        full = jnp.einsum("prik,pkl,psjl->rsij", G, system.V_inv, G)
+        W_V = blocks.matmul(W_c, system.V_inv[point])
+        own = jax.ops.segment_sum(blocks.matmul_bt(W_V, W_c), index[c], R)
+        rows = jnp.arange(R)
+        M = jnp.zeros((R, R, block_c.dim, block_c.dim), dtype).at[rows, rows].add(own) - full
+        M = M.at[rows, rows].add(system.diagonal_blocks()[c])
+        return jnp.transpose(M, (0, 2, 1, 3)).reshape(block_c.size, block_c.size)
+    own = _summed_blocks([(lambda k: normal.cross_block(b, c, k), index[b], index[c])],
+                         block_b.rows, R, block_b.dim, block_c.dim, dtype)
+    W_V = blocks.matmul(normal.camera_point_blocks(b), system.V_inv[point])   # (n_obs, d_b, 3)
+    coupled = jnp.einsum("oik,orjk->orij", W_V, G[point])                 # (n_obs, R, d_b, d_c)
+    key = (index[b][:, None] * R + jnp.arange(R)[None, :]).reshape(-1)
+    summed = jax.ops.segment_sum(coupled.reshape(-1, block_b.dim, block_c.dim), key, block_b.rows * R)
+    coupled = jnp.transpose(summed.reshape(block_b.rows, R, block_b.dim, block_c.dim), (0, 2, 1, 3))
+    return own - coupled.reshape(block_b.size, block_c.size)
+
+
 def reduced_matrix(system: ReducedSystem):
     """The explicit reduced matrix over all reduced blocks, in `ReducedBlock.offset` order: the
     camera block as in `reduced_camera_matrix`; every other block summed from each
@@ -237,6 +283,14 @@ def reduced_matrix(system: ReducedSystem):
     for b, block in enumerate(system.blocks):
         for c in range(max(b, 1), len(system.blocks)):
             other = system.blocks[c]
+            if _by_points(system, b, c):
+                M = _point_summed_blocks(system, b, c, S_cc.dtype)
+                if b == c:
+                    S = place(S, b, b, M)
+                else:
+                    S = place(S, b, c, M)
+                    S = place(S, c, b, M.T)
+                continue
             if b == c:
                 # Each pair a < d once; the diagonal blocks carry the observations' own terms.
                 pieces = [(lambda k, b=b: -_pair_products(system, b, b, a[k], d[k]), index[b][a], index[b][d])]

@@ -376,6 +376,32 @@ def test_refinement_options_hold_the_kinds_of_intrinsics_colmap_holds():
     assert (np.abs(after[:, :2] - before[:, :2]) > 1e-3).all()
 
 
+def test_group_blocks_summed_per_point_equal_those_summed_per_pair(monkeypatch):
+    """One intrinsics row shared by images whose tracks are long: the reduced matrix's group
+    blocks summed per point (`_point_summed_blocks`, chosen since observations × rows < pairs)
+    equal the pair-by-pair sums."""
+    from jaxba import _schur
+    from jaxba._structure import no_fixed
+
+    rec = synthetic("OPENCV", n_images=8, num_points=12, noise=1.0)
+    problem, params, _ = colmap.to_problem(rec)
+    lin = jax.jit(jaxba.linearize)(problem, params)
+    diagonal = jax.tree_util.tree_map(lambda d: jnp.clip(d, 1e-6, 1e32), lin.normal.diagonal())
+
+    def matrix():
+        return np.asarray(jax.jit(lambda lin, diagonal: _schur.ReducedSystem.build(
+            problem.structure, problem.camera_pairs, lin.normal, lin.gradient, diagonal, 1e-3,
+            no_fixed(problem.structure)).matrix())(lin, diagonal))
+
+    chosen = []
+    by_points = _schur._by_points
+    monkeypatch.setattr(_schur, "_by_points", lambda *args: chosen.append(by_points(*args)) or chosen[-1])
+    per_point = matrix()
+    assert chosen == [True, True]
+    monkeypatch.setattr(_schur, "_by_points", lambda *args: False)
+    np.testing.assert_allclose(per_point, matrix(), rtol=1e-10, atol=1e-10 * np.abs(per_point).max())
+
+
 def test_mixed_camera_models_are_refused():
     rec = synthetic("PINHOLE", num_cameras=2)
     rec.cameras[8] = colmap.Camera(8, "SIMPLE_PINHOLE", 640, 480, [500.0, 320.0, 240.0])
