@@ -365,9 +365,7 @@ def _load(args):
 
         return problem, params, counts, write
 
-    colmap_only = [flag for flag, given in (
-        ("--fix-intrinsics", args.fix_intrinsics), ("--fix-focal-length", args.fix_focal_length),
-        ("--fix-principal-point", args.fix_principal_point), ("--fix-extra-params", args.fix_extra_params)) if given]
+    colmap_only = [flag for flag, given in _intrinsics_flags(args) if given]
     if colmap_only:
         raise ValueError(f"{', '.join(colmap_only)}: COLMAP models only; BAL cameras hold f, k1, k2 in the camera rows.")
     data = bal.read(path)
@@ -400,6 +398,12 @@ def _load(args):
     return problem, params, counts, write
 
 
+def _intrinsics_flags(args):
+    """``(flag, given)`` of the options that hold COLMAP intrinsics, for refusing them elsewhere."""
+    return (("--fix-intrinsics", args.fix_intrinsics), ("--fix-focal-length", args.fix_focal_length),
+            ("--fix-principal-point", args.fix_principal_point), ("--fix-extra-params", args.fix_extra_params))
+
+
 def _load_g2o(args, path, dtype):
     """`_load` for a g2o pose graph: the poses are the problem's cameras, its edges one term."""
     import numpy as np
@@ -409,9 +413,7 @@ def _load_g2o(args, path, dtype):
     not_here = [flag for flag, given in (
         ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
         ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
-        ("--perturb-points", args.perturb_points), ("--fix-intrinsics", args.fix_intrinsics),
-        ("--fix-focal-length", args.fix_focal_length), ("--fix-principal-point", args.fix_principal_point),
-        ("--fix-extra-params", args.fix_extra_params),
+        ("--perturb-points", args.perturb_points), *_intrinsics_flags(args),
         ("--loss", args.loss is not None)) if given]
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: not for g2o pose graphs.")

@@ -229,8 +229,8 @@ def _by_points(system: ReducedSystem, b: int, c: int) -> bool:
 def _point_summed_blocks(system: ReducedSystem, b: int, c: int, dtype):
     """``S_bc`` as a dense ``(rows_b·d_b, rows_c·d_c)`` matrix, summed per point: the
     observations' own cross blocks minus ``Σ_p Σ_{a,d ∈ p} W_b,a V_p*⁻¹ W_c,dᵀ`` (every ordered
-    pair of one track, ``a = d`` included). For ``b == c`` the whole block, Schur-Jacobi diagonal
-    included."""
+    pair of one track, ``a = d`` included). For ``b == c`` the whole block: the damped diagonal
+    blocks ``U*`` minus the same sum."""
     normal = system.normal
     incidence = normal.incidence
     point = incidence.point_index
@@ -241,13 +241,10 @@ def _point_summed_blocks(system: ReducedSystem, b: int, c: int, dtype):
     G = jax.ops.segment_sum(W_c, point * R + index[c], incidence.num_points * R)
     G = G.reshape(incidence.num_points, R, block_c.dim, 3)                # Σ of a track's W_c per row
     if b == c:
-        # Σ_p G_p,r V⁻¹ G_p,sᵀ, minus each observation's own term, which the diagonal blocks hold.
-        full = jnp.einsum("prik,pkl,psjl->rsij", G, system.V_inv, G)
-        W_V = blocks.matmul(W_c, system.V_inv[point])
-        own = jax.ops.segment_sum(blocks.matmul_bt(W_V, W_c), index[c], R)
+        # The damped U* of each row, minus Σ_p G_p,r V⁻¹ G_p,sᵀ.
         rows = jnp.arange(R)
-        M = jnp.zeros((R, R, block_c.dim, block_c.dim), dtype).at[rows, rows].add(own) - full
-        M = M.at[rows, rows].add(system.diagonal_blocks()[c])
+        M = -jnp.einsum("prik,pkl,psjl->rsij", G, system.V_inv, G)
+        M = M.at[rows, rows].add(_add_to_diagonal(normal.reduced_diagonal_blocks(c), system.damping[c]))
         return jnp.transpose(M, (0, 2, 1, 3)).reshape(block_c.size, block_c.size)
     own = _summed_blocks([(lambda k: normal.cross_block(b, c, k), index[b], index[c])],
                          block_b.rows, R, block_b.dim, block_c.dim, dtype)

@@ -197,11 +197,21 @@ def to_problem(graph: PoseGraph, *, fixed=None, dtype=None):
     values; by default the file's ``FIX`` vertices, or the first vertex when there are none (the
     gauge GTSAM's reference runs fix with a prior). An information matrix that is not positive
     definite is refused, naming its line."""
+    fixed = _fixed_or_default(graph, fixed)
+    return pose_graph_problem(graph.poses, graph.edges, graph.measurements, graph.information,
+                              fixed=tuple(int(v) for v in fixed), dtype=dtype, where=_edge_line(graph))
+
+
+def _fixed_or_default(graph: PoseGraph, fixed) -> np.ndarray:
+    """The rows to hold: `fixed`, else the file's ``FIX`` vertices, else the first vertex."""
     if fixed is None:
         fixed = graph.fixed if graph.fixed.size else np.array([0])
-    where = lambda k: f"{graph.path or 'graph'}:{int(graph.edge_lines[k])}"
-    return pose_graph_problem(graph.poses, graph.edges, graph.measurements, graph.information,
-                              fixed=tuple(int(v) for v in np.atleast_1d(fixed)), dtype=dtype, where=where)
+    return np.atleast_1d(fixed)
+
+
+def _edge_line(graph: PoseGraph):
+    """``where(k)`` for errors about edge ``k``: its ``file:line``."""
+    return lambda k: f"{graph.path or 'graph'}:{int(graph.edge_lines[k])}"
 
 
 def chordal_initialization(graph: PoseGraph, *, fixed=None) -> PoseGraph:
@@ -209,11 +219,8 @@ def chordal_initialization(graph: PoseGraph, *, fixed=None) -> PoseGraph:
     rotations estimated globally, then translations, with the `fixed` vertices (by default as in
     `to_problem`) at their values. A better start than the file's poses where those are far off:
     on torus3D, LM from here reaches a cost 2.5× lower in a few iterations."""
-    if fixed is None:
-        fixed = graph.fixed if graph.fixed.size else np.array([0])
-    where = lambda k: f"{graph.path or 'graph'}:{int(graph.edge_lines[k])}"
     poses = chordal_poses(graph.poses, graph.edges, graph.measurements, graph.information,
-                          fixed=np.atleast_1d(fixed), where=where)
+                          fixed=_fixed_or_default(graph, fixed), where=_edge_line(graph))
     return dataclasses.replace(graph, poses=poses)
 
 
