@@ -13,6 +13,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._colmap_cameras import colmap_distort_to_pixels, colmap_model_params
 from ._geometry import angle_axis_rotate, se3_act
 from ._manifold import AbstractManifold, Euclidean, SE3Prefix
 
@@ -113,72 +114,8 @@ class PinholeIntrinsicsReprojection(eqx.Module):
 
 
 # ---------------------------------------------------------------------------------------
-# COLMAP's camera models (jaxba.colmap)
+# COLMAP's camera models (jaxba.colmap); the models themselves are in jaxba._colmap_cameras
 # ---------------------------------------------------------------------------------------
-
-# name -> (COLMAP model id, parameter names in COLMAP order)
-COLMAP_CAMERA_MODELS = {
-    "SIMPLE_PINHOLE": (0, ("f", "cx", "cy")),
-    "PINHOLE": (1, ("fx", "fy", "cx", "cy")),
-    "SIMPLE_RADIAL": (2, ("f", "cx", "cy", "k")),
-    "RADIAL": (3, ("f", "cx", "cy", "k1", "k2")),
-    "OPENCV": (4, ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")),
-}
-COLMAP_MODEL_BY_ID = {model_id: name for name, (model_id, _) in COLMAP_CAMERA_MODELS.items()}
-# COLMAP models jaxba does not implement, named in error messages.
-COLMAP_UNSUPPORTED_MODELS = {
-    5: "FULL_OPENCV",
-    6: "FOV",
-    7: "SIMPLE_RADIAL_FISHEYE",
-    8: "RADIAL_FISHEYE",
-    9: "OPENCV_FISHEYE",
-    10: "THIN_PRISM_FISHEYE",
-    11: "RAD_TAN_THIN_PRISM_FISHEYE",
-}
-COLMAP_SUPPORTED = ", ".join(COLMAP_CAMERA_MODELS)
-
-
-def colmap_unsupported_hint(model: str) -> str:
-    """What an error says after naming an unknown model: whether COLMAP has it."""
-    return " (a COLMAP model jaxba does not implement)" if model in COLMAP_UNSUPPORTED_MODELS.values() else ""
-
-
-def colmap_model_params(model: str) -> tuple:
-    """The parameter names of a COLMAP camera model, in COLMAP order; `ValueError` for a
-    model jaxba does not support."""
-    if model not in COLMAP_CAMERA_MODELS:
-        raise ValueError(f"unsupported camera model {model!r}{colmap_unsupported_hint(model)}; "
-                         f"jaxba supports {COLMAP_SUPPORTED}.")
-    return COLMAP_CAMERA_MODELS[model][1]
-
-
-def colmap_distort_to_pixels(model: str, x, y, params):
-    """Pixel coordinates of normalised coordinates ``(x, y)`` under a COLMAP camera model.
-
-    Only arithmetic and indexing along the last axis, so it serves numpy arrays (many
-    observations at once) and jnp scalars (one observation in a residual) alike."""
-    p = lambda i: params[..., i]
-    if model == "SIMPLE_PINHOLE":
-        return p(0) * x + p(1), p(0) * y + p(2)
-    if model == "PINHOLE":
-        return p(0) * x + p(2), p(1) * y + p(3)
-    if model == "SIMPLE_RADIAL":
-        radial = 1.0 + p(3) * (x * x + y * y)
-        return p(0) * radial * x + p(1), p(0) * radial * y + p(2)
-    if model == "RADIAL":
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (p(3) + p(4) * r2)
-        return p(0) * radial * x + p(1), p(0) * radial * y + p(2)
-    if model == "OPENCV":
-        k1, k2, p1, p2 = p(4), p(5), p(6), p(7)
-        xx, yy, xy = x * x, y * y, x * y
-        r2 = xx + yy
-        radial = 1.0 + r2 * (k1 + k2 * r2)
-        xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-        yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
-        return p(0) * xd + p(2), p(1) * yd + p(3)
-    colmap_model_params(model)  # raises, naming the model
-    raise AssertionError(model)
 
 
 class ColmapReprojection(eqx.Module):
@@ -204,3 +141,38 @@ class ColmapReprojection(eqx.Module):
         y = p_cam[1] / p_cam[2]
         u, v = colmap_distort_to_pixels(self.model, x, y, intrinsics)
         return jnp.stack([u, v]) - observation
+
+
+class MixedColmapReprojection(eqx.Module):
+    """The reprojection error of one observation when the images' cameras have different
+    COLMAP models (a photo collection, say).
+
+    As `ColmapReprojection`, but the observation is ``{"pixel": (2,), "model": ()}``, where
+    ``model`` indexes `models`, and the row of the group ``"intrinsics"`` holds the model's
+    parameters in COLMAP order followed by zeros up to the widest model's count (those padded
+    coordinates are held fixed by `jaxba.colmap.to_problem`). Every model is evaluated and the
+    observation's one selected, so that a batch of observations stays one vectorised
+    computation; each model sees zeros in place of another model's parameters, for which all
+    of COLMAP's models are finite and differentiable."""
+
+    models: tuple = eqx.field(static=True)
+    camera_manifold: AbstractManifold = SE3Prefix()
+    camera_dim: ClassVar[int] = 7
+
+    def __check_init__(self):
+        if not self.models or len(set(self.models)) != len(self.models):
+            raise ValueError(f"models must be distinct COLMAP model names, got {self.models!r}.")
+        for model in self.models:
+            colmap_model_params(model)
+
+    def __call__(self, camera, point, observation, intrinsics):
+        p_cam = se3_act(camera[:7], point)
+        x = p_cam[0] / p_cam[2]
+        y = p_cam[1] / p_cam[2]
+        code = observation["model"]
+        pixel = jnp.zeros(2, p_cam.dtype)
+        for i, model in enumerate(self.models):
+            mine = code == i
+            u, v = colmap_distort_to_pixels(model, x, y, jnp.where(mine, intrinsics, 0.0))
+            pixel = jnp.where(mine, jnp.stack([u, v]), pixel)
+        return pixel - observation["pixel"]

@@ -351,7 +351,7 @@ def _load(args):
             loss=_loss_object(args.loss))
         used_cameras = {image.camera_id for image in rec.images.values()}
         counts = dict(images=len(rec.images), cameras=len(used_cameras), points=len(rec.points3D),
-                      observations=rec.num_observations)
+                      observations=rec.num_observations, residuals=2 * rec.num_observations)
 
         def write(outputs, solution_params):
             out_dir, model_dir, ply_path, cameras_path = outputs
@@ -468,7 +468,7 @@ def _solve(args) -> int:
     jaxba.check(problem, params)  # bad input named here, not as a runtime error of XLA
     capacity = jaxba.capacity_of(problem) if args.size_class else None
     user_problem, user_params = problem, params
-    residual_count = counts.pop("residuals", int(problem.observations.size))
+    residual_count = counts.pop("residuals") if "residuals" in counts else int(problem.observations.size)
     if capacity is not None:
         problem, params = jaxba.pad(problem, params, **capacity)
     structure = problem.structure  # the loaders record the dimensions

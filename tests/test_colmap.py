@@ -2,10 +2,13 @@
 bundle-adjustment problem, against the real models in shared/data/colmap and small synthetic
 ones (whose projection is checked against formulas written out independently here)."""
 
+import functools
+import json
 import os
 import re
 import struct
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,9 +16,12 @@ import pytest
 
 import jaxba
 from jaxba import bal, colmap, ply
+from jaxba._colmap_cameras import colmap_distort_to_pixels
 from jaxba._files import write_all_atomically, write_atomically
 from conftest import ROOT
 from helpers import cost_gradient, synthetic_bal
+
+residuals = eqx.filter_jit(jaxba.residuals)
 
 DATA = ROOT.parent / "shared" / "data" / "colmap"
 COKE = DATA / "coke-scene2mesh"
@@ -71,7 +77,9 @@ def rotation_matrix(q):
 
 
 def project(model, params, q, t, X):
-    """COLMAP's projection, written out per model."""
+    """COLMAP's projection, written out per model for the five classic ones; the others go
+    through jaxba's projection, which `test_projections_match_colmaps_own` checks against
+    pixels computed by COLMAP."""
     P = rotation_matrix(q) @ X + t
     x, y = P[0] / P[2], P[1] / P[2]
     r2 = x * x + y * y
@@ -94,7 +102,12 @@ def project(model, params, q, t, X):
         xd = x * s + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
         yd = y * s + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
         return np.array([fx * xd + cx, fy * yd + cy])
-    raise AssertionError(model)
+    return np.array(_host_pixels(model, x, y, np.asarray(params, np.float64)))
+
+
+def _host_pixels(model, x, y, params):
+    with jax.enable_x64(True):
+        return tuple(np.asarray(_pixels_of(model)(np.array([[x, y, 1.0]]), params))[0])
 
 
 BASE_PARAMS = {
@@ -103,6 +116,15 @@ BASE_PARAMS = {
     "SIMPLE_RADIAL": [500.0, 320.0, 240.0, -0.05],
     "RADIAL": [500.0, 320.0, 240.0, -0.05, 0.01],
     "OPENCV": [500.0, 520.0, 320.0, 240.0, -0.05, 0.01, 0.002, -0.003],
+    "OPENCV_FISHEYE": [500.0, 520.0, 320.0, 240.0, 0.01, -0.005, 0.001, 0.0005],
+    "FULL_OPENCV": [500.0, 520.0, 320.0, 240.0, -0.05, 0.01, 0.002, -0.003, 0.001, 0.01, 0.002, 0.0005],
+    "FOV": [500.0, 520.0, 320.0, 240.0, 0.8],
+    "SIMPLE_RADIAL_FISHEYE": [500.0, 320.0, 240.0, -0.02],
+    "RADIAL_FISHEYE": [500.0, 320.0, 240.0, -0.02, 0.005],
+    "THIN_PRISM_FISHEYE": [500.0, 520.0, 320.0, 240.0, -0.02, 0.005, 0.001, -0.001, 0.0005, 0.0002, 0.001,
+                           -0.001],
+    "RAD_TAN_THIN_PRISM_FISHEYE": [500.0, 520.0, 320.0, 240.0, 0.01, -0.005, 0.001, 0.0005, 0.0001, 0.00005,
+                                   0.001, -0.001, 0.0005, 0.0002, -0.0003, 0.0001],
 }
 
 
@@ -112,9 +134,11 @@ def synthetic(model="PINHOLE", n_images=4, num_points=12, num_cameras=1, seed=0,
     rng = np.random.default_rng(seed)
     camera_ids = [5 + 3 * c for c in range(num_cameras)]
     cameras = {}
+    models = (model,) if isinstance(model, str) else tuple(model)  # several: camera c has models[c % n]
     for c, cid in enumerate(camera_ids):
-        params = np.array(BASE_PARAMS[model]) * (1 + 0.01 * c)
-        cameras[cid] = colmap.Camera(cid, model, 640, 480, params)
+        m = models[c % len(models)]
+        params = np.array(BASE_PARAMS[m]) * (1 + 0.01 * c)
+        cameras[cid] = colmap.Camera(cid, m, 640, 480, params)
     image_ids = [2 * i + 3 for i in range(n_images)]
     point_ids = [10 * j + 7 for j in range(num_points)]
     xyz = rng.uniform(-1, 1, (num_points, 3))
@@ -130,7 +154,7 @@ def synthetic(model="PINHOLE", n_images=4, num_points=12, num_cameras=1, seed=0,
         q, t = poses[i]
         xys, ids = [], []
         for j, pid in enumerate(point_ids):
-            xys.append(project(model, cam.params, q, t, xyz[j]) + noise * rng.standard_normal(2))
+            xys.append(project(cam.model, cam.params, q, t, xyz[j]) + noise * rng.standard_normal(2))
             ids.append(pid)
             tracks[pid].append((iid, len(ids) - 1))
             if i == 1 and j == 0:  # a second keypoint of the same point in the same image
@@ -242,7 +266,7 @@ def test_to_problem_structure(scenes, name):
     np.testing.assert_array_equal(observed, expected)
     # The jax residual equals the numpy reprojection error of every observation.
     r = np.empty((n_obs, 2))
-    r[order] = np.asarray(jaxba.residuals(problem, params))
+    r[order] = np.asarray(residuals(problem, params))
     _, image_ids, idxs, errors = colmap.reprojection_errors(rec)
     np.testing.assert_array_equal(np.stack([image_ids, idxs], axis=1), index.observations)
     np.testing.assert_allclose(np.linalg.norm(r, axis=1), errors, rtol=0, atol=1e-9)
@@ -319,7 +343,7 @@ def test_every_model_projects_round_trips_and_differentiates(model, tmp_path):
     assert params.groups["intrinsics"].shape == (2, len(BASE_PARAMS[model]))
     order = np.asarray(problem.observation_order)
     r = np.empty((problem.num_observations, 2))
-    r[order] = np.asarray(jaxba.residuals(problem, params))
+    r[order] = np.asarray(residuals(problem, params))
     for k, (iid, idx) in enumerate(index.observations):
         im = rec.images[int(iid)]
         pid = int(im.point3D_ids[idx])
@@ -332,11 +356,72 @@ def test_every_model_projects_round_trips_and_differentiates(model, tmp_path):
     assert np.abs(np.asarray(grad.groups["intrinsics"])).max() > 0
 
 
+PROJECTIONS = ROOT / "tests" / "data" / "colmap_projections.json"
+
+
+@functools.lru_cache(maxsize=None)
+def _pixels_of(model):
+    """jaxba's projection of camera-frame points, jitted once per model."""
+    def pixels(points, params):
+        x, y = points[:, 0] / points[:, 2], points[:, 1] / points[:, 2]
+        u, v = jax.vmap(colmap_distort_to_pixels, (None, 0, 0, None))(model, x, y, params)
+        return jnp.stack([u, v], axis=1)
+    return jax.jit(pixels)
+
+
+def test_projections_match_colmaps_own():
+    """Every model against pixels computed by COLMAP (pycolmap's ``img_from_cam``, stored by
+    ``tests/data/make_colmap_projections.py``): with and without distortion, on the optical
+    axis, next to it, and up to 40° (75° for the fisheye models and FOV) off it."""
+    cases = json.loads(PROJECTIONS.read_text())["cases"]
+    assert sorted({c["model"] for c in cases}) == sorted(colmap.CAMERA_MODELS)
+    with jax.enable_x64(True):
+        for case in cases:
+            points, params, expected = (np.array(case[k], np.float64) for k in ("points", "params", "pixels"))
+            got = np.asarray(_pixels_of(case["model"])(points, params))
+            np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-9, err_msg=str(case["params"]))
+
+
+@pytest.mark.parametrize("model", list(colmap.CAMERA_MODELS))
+def test_projection_derivatives_are_finite_and_match_differences(model):
+    """At the image centre (the point on the optical axis), next to it and off it, with the
+    model's distortion and without (FOV: ω = 0 and ω in COLMAP's small-ω branch too), the
+    derivatives of the pixel by the camera-frame point and the parameters are finite and equal
+    central differences."""
+    base = np.array(BASE_PARAMS[model], np.float64)
+    n_focal_centre = 3 if colmap.CAMERA_MODELS[model][1][1] == "cx" else 4
+    without = base.copy()
+    without[n_focal_centre:] = 0.0
+    param_sets = [base, without] + ([np.r_[base[:4], 0.005]] if model == "FOV" else [])
+    points = np.array([[0.0, 0.0, 1.0], [1e-6, -2e-6, 2.0], [0.3, -0.2, 1.5]])
+    with jax.enable_x64(True):
+        f = jax.jit(lambda point, params: _pixels_of(model)(point[None], params)[0])
+        jac = jax.jit(jax.jacfwd(f, argnums=(0, 1)))
+        for params in param_sets:
+            for point in points:
+                d_point, d_params = (np.asarray(d) for d in jac(point, params))
+                assert np.isfinite(d_point).all() and np.isfinite(d_params).all(), (params, point)
+                for d, arg, h in ((d_point, 0, 1e-6), (d_params, 1, 1e-6)):
+                    x = (point, params)[arg]
+                    for i in range(x.size):
+                        step = h * max(1.0, abs(x[i]))
+                        up, down = x.copy(), x.copy()
+                        up[i] += step
+                        down[i] -= step
+                        args_up = (up, params) if arg == 0 else (point, up)
+                        args_down = (down, params) if arg == 0 else (point, down)
+                        fd = (np.asarray(f(*args_up)) - np.asarray(f(*args_down))) / (2 * step)
+                        np.testing.assert_allclose(d[:, i], fd, rtol=1e-5, atol=1e-4 * (1 + np.abs(fd).max()),
+                                                   err_msg=f"{model} params {params} point {point} arg {arg}[{i}]")
+
+
 def test_colmap_reprojection_is_a_module_with_se3_cameras():
+    with pytest.raises(ValueError, match="distinct COLMAP model names"):
+        colmap.MixedColmapReprojection(("PINHOLE", "PINHOLE"))
     residual = colmap.ColmapReprojection("OPENCV")
     assert isinstance(residual.camera_manifold, jaxba.SE3Prefix)
-    with pytest.raises(ValueError, match="unsupported camera model 'FOV'"):
-        colmap.ColmapReprojection("FOV")
+    with pytest.raises(ValueError, match="unsupported camera model 'EUCM' \\(a COLMAP model jaxba does not"):
+        colmap.ColmapReprojection("EUCM")
     camera = jnp.array([1.0, 0, 0, 0, 0, 0, 0])
     r = residual(camera, jnp.array([0.0, 0.0, 2.0]), jnp.zeros(2), intrinsics=jnp.array(BASE_PARAMS["OPENCV"]))
     np.testing.assert_allclose(np.asarray(r), [320.0, 240.0])
@@ -402,12 +487,44 @@ def test_group_blocks_summed_per_point_equal_those_summed_per_pair(monkeypatch):
     np.testing.assert_allclose(per_point, matrix(), rtol=1e-10, atol=1e-10 * np.abs(per_point).max())
 
 
-def test_mixed_camera_models_are_refused():
-    rec = synthetic("PINHOLE", num_cameras=2)
-    rec.cameras[8] = colmap.Camera(8, "SIMPLE_PINHOLE", 640, 480, [500.0, 320.0, 240.0])
-    with pytest.raises(ValueError, match=r"one camera model .* found 2: PINHOLE \(cameras \[5\]\); "
-                                         r"SIMPLE_PINHOLE \(cameras \[8\]\)"):
-        colmap.to_problem(rec)
+def test_mixed_camera_models_solve_with_their_padding_held(tmp_path):
+    """Three models in one reconstruction: each observation projected by its own camera's
+    model, the intrinsics rows padded with zeros that stay exactly zero, the refinement options
+    applied per model, and the refined model written back with each camera's own parameters."""
+    models = ("PINHOLE", "OPENCV", "OPENCV_FISHEYE")
+    rec = synthetic(models, n_images=6, num_points=12, num_cameras=3, noise=1.0)
+    assert sorted({c.model for c in rec.cameras.values()}) == sorted(models)
+    problem, params, index = colmap.to_problem(rec, refine_principal_point=False)
+    assert isinstance(problem.residual, colmap.MixedColmapReprojection)
+    assert index.model is None and index.camera_models == tuple(rec.cameras[int(c)].model for c in index.camera_ids)
+    intrinsics = np.asarray(params.groups["intrinsics"])
+    assert intrinsics.shape == (3, 8) and (intrinsics[0, 4:] == 0).all()
+    held = np.asarray(problem.fixed["intrinsics"].resolve(3, 8, bool, xp=np))
+    np.testing.assert_array_equal(held[0], [0, 0, 1, 1, 1, 1, 1, 1])  # PINHOLE: cx, cy and the padding
+    np.testing.assert_array_equal(held[1], [0, 0, 1, 1, 0, 0, 0, 0])
+
+    order = np.asarray(problem.observation_order)
+    r = np.empty((problem.num_observations, 2))
+    r[order] = np.asarray(residuals(problem, params))
+    for k, (iid, idx) in enumerate(index.observations):
+        im = rec.images[int(iid)]
+        camera = rec.cameras[im.camera_id]
+        expected = project(camera.model, camera.params, im.qvec, im.tvec,
+                           rec.points3D[int(im.point3D_ids[idx])].xyz) - im.xys[idx]
+        np.testing.assert_allclose(r[k], expected, rtol=0, atol=1e-9)
+
+    start = jaxba.BAParams(params.cameras, params.points, {"intrinsics": params.groups["intrinsics"] * 1.001})
+    solution = jax.jit(jaxba.solve, static_argnames="solver")(
+        problem, start, solver=jaxba.LevenbergMarquardt(max_iterations=10))
+    assert float(solution.final_cost) < float(solution.initial_cost)
+    after = np.asarray(solution.value.groups["intrinsics"])
+    np.testing.assert_array_equal(after[held], np.asarray(start.groups["intrinsics"])[held])
+    new = colmap.from_params(rec, index, solution.value)
+    for row, cid in enumerate(index.camera_ids.tolist()):
+        assert new.cameras[cid].model == rec.cameras[cid].model
+        np.testing.assert_array_equal(new.cameras[cid].params, after[row, :rec.cameras[cid].params.size])
+    colmap.write_binary(tmp_path, new)
+    assert colmap.read(tmp_path) == new
 
 
 def test_read_detects_the_format(tmp_path):
@@ -653,8 +770,8 @@ TEXT_CASES = [
      r"cameras\.txt:4: camera 5 \(PINHOLE\) needs 4 parameters \(fx fy cx cy\), found 3"),
     ("unknown model", "cameras", 4, _tokens(1, "FISHEYE_X"),
      r"cameras\.txt:4: unknown camera model 'FISHEYE_X'; jaxba supports SIMPLE_PINHOLE"),
-    ("unsupported model", "cameras", 4, _tokens(1, "FULL_OPENCV"),
-     r"cameras\.txt:4: unknown camera model 'FULL_OPENCV' \(a COLMAP model jaxba does not implement\)"),
+    ("unsupported model", "cameras", 4, _tokens(1, "EUCM"),
+     r"cameras\.txt:4: unknown camera model 'EUCM' \(a COLMAP model jaxba does not implement\)"),
     ("bad token", "cameras", 4, _tokens(5, "abc"),
      r"cameras\.txt:4: a parameter of camera 5 must be a number, got 'abc'"),
     ("non-finite", "cameras", 4, _tokens(4, "inf"),
@@ -767,7 +884,7 @@ def test_malformed_binary_names_file_and_offset(small, tmp_path):
         colmap.read(tmp_path)
 
     # cameras.bin: u64 count, then camera 5: i32 id at byte 8, i32 model id at byte 12.
-    for model_id, message in ((5, r"camera model FULL_OPENCV \(id 5\)"), (42, "unknown camera model id 42")):
+    for model_id, message in ((16, r"camera model EUCM \(id 16\)"), (42, "unknown camera model id 42")):
         fresh()
         _patch(tmp_path / "cameras.bin", 12, struct.pack("<i", model_id))
         with pytest.raises(ValueError, match=rf"cameras\.bin at byte 12: camera 5 has {message}"):

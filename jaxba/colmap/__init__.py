@@ -17,11 +17,13 @@ except the residual, which is pure jnp.
 
 The modules: `_model` (the data classes and `differences`), `_checks` (`check`), `_text` and
 `_binary` (the two file formats), `_io` (reading and writing a model directory), `_convert`
-(`to_problem`, `from_params` and the reprojection errors). The camera models and their residual
-`ColmapReprojection` live with jaxba's other camera models, in `jaxba._camera`.
+(`to_problem`, `from_params` and the reprojection errors). The camera models are in
+`jaxba._colmap_cameras`; their residuals `ColmapReprojection` and `MixedColmapReprojection` live
+with jaxba's other residuals, in `jaxba._camera`.
 """
 
-from .._camera import COLMAP_CAMERA_MODELS as CAMERA_MODELS, ColmapReprojection
+from .._camera import ColmapReprojection, MixedColmapReprojection
+from .._colmap_cameras import COLMAP_CAMERA_MODELS as CAMERA_MODELS
 from ._checks import check
 from ._convert import (
     ProblemIndex,
@@ -43,6 +45,7 @@ __all__ = [
     "Reconstruction",
     "ProblemIndex",
     "ColmapReprojection",
+    "MixedColmapReprojection",
     "read",
     "read_text",
     "read_binary",

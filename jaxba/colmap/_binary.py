@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._camera import COLMAP_CAMERA_MODELS, COLMAP_MODEL_BY_ID, COLMAP_UNSUPPORTED_MODELS
+from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_MODEL_BY_ID, COLMAP_UNSUPPORTED_MODELS
 from ._checks import INT64_MAX, Locator
 from ._model import Camera, Image, Point3D, Reconstruction
 

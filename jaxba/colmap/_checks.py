@@ -4,7 +4,7 @@ errors located at ``file:line`` or ``file at byte N`` when the model was read fr
 
 import numpy as np
 
-from .._camera import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED
+from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED
 from ._model import KINDS, Reconstruction
 
 INT32_MAX = 2**31 - 1

@@ -4,22 +4,35 @@ problem's residual, `ColmapReprojection`, and the poses go through `jaxba._geome
 on the host in float64 whatever JAX's x64 mode."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._camera import ColmapReprojection, colmap_model_params
+from .._camera import ColmapReprojection, MixedColmapReprojection
+from .._colmap_cameras import COLMAP_CAMERA_MODELS, colmap_model_params
 from .._geometry import se3_inverse
 from .._problem import BAParams, Fix, ParameterGroup, Problem, float_dtype
 from ._checks import check
 from ._model import Reconstruction
 
 
+@functools.lru_cache(maxsize=64)
+def _jitted_rows(f):
+    return jax.jit(jax.vmap(f))
+
+
 def _on_rows(f, *arrays) -> np.ndarray:
-    """``jax.vmap(f)`` over the rows of numpy `arrays`, in float64 (whatever JAX's x64 mode)."""
+    """``jax.vmap(f)`` over the rows of numpy `arrays`, in float64 (whatever JAX's x64 mode),
+    compiled once per `f` (a module-level function or a residual, equal by value): op by op, a
+    fisheye model's projection took seconds."""
     with jax.enable_x64(True):
-        return np.asarray(jax.vmap(f)(*(jnp.asarray(a, jnp.float64) for a in arrays)))
+        return np.asarray(_jitted_rows(f)(*(jnp.asarray(a, jnp.float64) for a in arrays)))
+
+
+def _camera_centre(pose):
+    return se3_inverse(pose)[4:]
 
 
 def _poses(rec: Reconstruction, image_ids) -> np.ndarray:
@@ -38,7 +51,7 @@ def _pixels(rec: Reconstruction, image_ids, idxs) -> np.ndarray:
 def camera_centers(rec: Reconstruction) -> np.ndarray:
     """Camera centres ``c = -Rᵀ t`` in world coordinates, one per image in id order."""
     poses = _poses(rec, sorted(rec.images))
-    return _on_rows(lambda pose: se3_inverse(pose)[4:], poses)
+    return _on_rows(_camera_centre, poses)
 
 
 def _observations(rec: Reconstruction, point_ids):
@@ -97,14 +110,16 @@ class ProblemIndex:
     - `camera_ids[r]`: the COLMAP camera of row ``r`` of the group ``"intrinsics"``.
     - `observations[k]`: ``(image_id, point2D_idx)`` of observation ``k``, in the order given
       to `Problem.build` (points by id, each track in order).
-    - `model`: the camera model of all the cameras.
+    - `model`: the camera model of all the cameras, or ``None`` where they differ.
+    - `camera_models[r]`: the camera model of row ``r`` of the group ``"intrinsics"``.
     """
 
     image_ids: np.ndarray
     point_ids: np.ndarray
     camera_ids: np.ndarray
     observations: np.ndarray
-    model: str
+    model: str | None
+    camera_models: tuple
 
     def __getitem__(self, key):
         return getattr(self, key)
@@ -131,7 +146,9 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     (quaternions normalised); one point row per point3D; one row of the group ``"intrinsics"``
     per COLMAP camera that an image uses (its parameters in COLMAP order), shared by that
     camera's images; one observation per track element ``(image_id, point2D_idx)``, whose pixel
-    is ``images[image_id].xys[point2D_idx]``. All cameras must have one model. With
+    is ``images[image_id].xys[point2D_idx]``. The cameras may have different models: the
+    residual is then `MixedColmapReprojection`, each observation names its image's model, and
+    the intrinsics rows are zero-padded to the widest model (the padding held fixed). With
     ``refine_intrinsics=False`` the intrinsics are held fixed; `refine_focal_length`,
     `refine_principal_point` and `refine_extra_params` hold those parameters of every camera
     (`intrinsics_coordinates`) when False, as COLMAP's ``BundleAdjustmentOptions`` do (whose
@@ -147,14 +164,8 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
         raise ValueError(f"the reconstruction has {image_ids.size} images and {point_ids.size} points3D; "
                          f"a problem needs at least one of each.")
     camera_ids = np.array(sorted({rec.images[i].camera_id for i in image_ids.tolist()}), dtype=np.int64)
-    models = {}
-    for cid in camera_ids.tolist():
-        models.setdefault(rec.cameras[cid].model, []).append(cid)
-    if len(models) != 1:
-        found = "; ".join(f"{m} (cameras {ids[:5]}{'...' if len(ids) > 5 else ''})" for m, ids in sorted(models.items()))
-        raise ValueError(f"to_problem needs one camera model for the whole reconstruction, found "
-                         f"{len(models)}: {found}.")
-    (model,) = models
+    camera_models = tuple(rec.cameras[cid].model for cid in camera_ids.tolist())
+    models = tuple(sorted(set(camera_models), key=list(COLMAP_CAMERA_MODELS).index))
     for pid in point_ids.tolist():
         if rec.points3D[pid].track_length == 0:
             raise ValueError(f"point3D {pid} has an empty track; an unobserved point cannot be adjusted.")
@@ -173,7 +184,17 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     dtype = float_dtype(dtype, "jaxba.colmap")
     poses = _poses(rec, image_ids.tolist())
     points = np.stack([rec.points3D[p].xyz for p in point_ids.tolist()])
-    intrinsics = np.stack([rec.cameras[c].params for c in camera_ids.tolist()])
+    width = max(len(colmap_model_params(m)) for m in models)
+    intrinsics = np.zeros((camera_ids.size, width))
+    for row, cid in enumerate(camera_ids.tolist()):
+        intrinsics[row, :rec.cameras[cid].params.size] = rec.cameras[cid].params
+    if len(models) == 1:
+        residual, observations = ColmapReprojection(models[0]), pixels.astype(dtype)
+    else:
+        model_of_intrinsics_row = np.array([models.index(m) for m in camera_models], np.int32)
+        model_code = model_of_intrinsics_row[intrinsics_index[camera_index]]
+        residual = MixedColmapReprojection(models)
+        observations = {"pixel": pixels.astype(dtype), "model": model_code}
 
     params = BAParams(
         cameras=jnp.asarray(poses, dtype),
@@ -181,37 +202,46 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
         groups={"intrinsics": jnp.asarray(intrinsics, dtype)},
     )
     problem = Problem.build(
-        ColmapReprojection(model),
+        residual,
         camera_index,
         point_index,
-        pixels.astype(dtype),
+        observations,
         num_cameras=int(image_ids.size),
         num_points=int(point_ids.size),
         camera_pairs=camera_pairs,
         params=params,
         groups={"intrinsics": ParameterGroup(intrinsics_index, per="camera")},
-        fixed=_fixed_intrinsics(model, refine_intrinsics, refine_focal_length, refine_principal_point,
-                                refine_extra_params),
+        fixed=_fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_length,
+                                refine_principal_point, refine_extra_params),
         loss=loss,
     )
-    index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1), model)
+    index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1),
+                         models[0] if len(models) == 1 else None, camera_models)
     return problem, params, index
 
 
-def _fixed_intrinsics(model, refine_intrinsics, refine_focal_length, refine_principal_point, refine_extra_params):
+def _fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_length, refine_principal_point,
+                      refine_extra_params):
     """`Problem.build`'s ``fixed`` for the intrinsics group: everything, some coordinates of
-    every row, or nothing."""
+    every row (one model), a per-row mask (mixed models, whose padding is always held), or
+    nothing."""
     if not refine_intrinsics:
         return {"intrinsics": True}
-    kinds = intrinsics_coordinates(model)
-    held = sorted(i for kind, refine in (("focal_length", refine_focal_length),
-                                          ("principal_point", refine_principal_point),
-                                          ("extra_params", refine_extra_params)) if not refine for i in kinds[kind])
-    if not held:
-        return None
-    if len(held) == len(colmap_model_params(model)):
+    refine = {"focal_length": refine_focal_length, "principal_point": refine_principal_point,
+              "extra_params": refine_extra_params}
+    held = np.zeros((len(camera_models), width), bool)
+    for row, model in enumerate(camera_models):
+        held[row, len(colmap_model_params(model)):] = True
+        for kind, coordinates in intrinsics_coordinates(model).items():
+            if not refine[kind]:
+                held[row, list(coordinates)] = True
+    if held.all():
         return {"intrinsics": True}
-    return {"intrinsics": Fix(coordinates=tuple(held))}
+    if not held.any():
+        return None
+    if len(set(camera_models)) == 1:
+        return {"intrinsics": Fix(coordinates=tuple(np.flatnonzero(held[0]).tolist()))}
+    return {"intrinsics": held}
 
 
 def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> Reconstruction:
@@ -223,7 +253,7 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
     if "intrinsics" not in params.groups:
         raise ValueError("params.groups has no 'intrinsics' (params of to_problem expected).")
     intrinsics = np.asarray(params.groups["intrinsics"], dtype=np.float64)
-    n_par = len(colmap_model_params(index.model))
+    n_par = max(len(colmap_model_params(m)) for m in index.camera_models)
     for what, array, shape in (("cameras", cameras, (index.image_ids.size, 7)),
                                ("points", points, (index.point_ids.size, 3)),
                                ("groups['intrinsics']", intrinsics, (index.camera_ids.size, n_par))):
@@ -239,9 +269,10 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
 
     new_cameras = {cid: dataclasses.replace(c, params=c.params.copy()) for cid, c in rec.cameras.items()}
     for row, cid in enumerate(index.camera_ids.tolist()):
-        if new_cameras[cid].model != index.model:
-            raise ValueError(f"camera {cid} has model {new_cameras[cid].model}, the index {index.model}.")
-        new_cameras[cid].params = intrinsics[row].copy()
+        model = index.camera_models[row]
+        if new_cameras[cid].model != model:
+            raise ValueError(f"camera {cid} has model {new_cameras[cid].model}, the index {model}.")
+        new_cameras[cid].params = intrinsics[row, :len(colmap_model_params(model))].copy()
     new_images = {iid: dataclasses.replace(im, qvec=im.qvec.copy(), tvec=im.tvec.copy(), xys=im.xys.copy(),
                                            point3D_ids=im.point3D_ids.copy())
                   for iid, im in rec.images.items()}

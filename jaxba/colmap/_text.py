@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._camera import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED, colmap_unsupported_hint
+from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED, colmap_unsupported_hint
 from ._checks import INT32_MAX, Locator
 from ._model import Camera, Image, Point3D, Reconstruction
 
