@@ -19,9 +19,9 @@ DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.glob("*.md"))
 # Pages whose blocks take more than ~10 s on two cores (compilation of their solves).
 SLOW = {"getting-started", "concepts", "solvers", "differentiation", "batching", "performance",
-        "file-formats"}
+        "file-formats", "uncertainty"}
 EXPECTED = {"index", "getting-started", "concepts", "solvers", "differentiation", "batching",
-            "performance", "file-formats", "api"}
+            "performance", "file-formats", "api", "uncertainty"}
 
 
 def python_blocks(text):

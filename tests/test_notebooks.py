@@ -30,7 +30,7 @@ def _draws(cell) -> bool:
 
 def test_there_are_notebooks():
     assert [p.stem for p in NOTEBOOKS] == ["01_quickstart", "02_custom_model", "03_differentiable_ba", "04_batches",
-                                       "05_pose_graph"]
+                                       "05_pose_graph", "06_uncertainty"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -1,0 +1,270 @@
+"""Covariance of a solution: marginal covariances of cameras, parameter-group rows and chosen
+points, from the Gauss-Newton normal matrix ``H = JᵀJ`` at the solution, through the Schur
+complement, without forming anything of size points × points.
+
+In blocks, ``H = [[U, W], [Wᵀ, V]]`` over the reduced coordinates (cameras and group rows) and
+the points, ``V`` block-diagonal (3×3 per point), and ``S = U - W V⁻¹ Wᵀ``. With ``S⁻`` a
+generalised inverse of ``S``,
+
+    G = [[S⁻, -S⁻ W V⁻¹], [-V⁻¹ Wᵀ S⁻, V⁻¹ + V⁻¹ Wᵀ S⁻ W V⁻¹]]
+
+is one of ``H`` (``H G H = H``). When ``H`` is regular (enough parameters fixed) ``G = H⁻¹``.
+When it is not (a free gauge: 7 dimensions for a similarity, 6 with known scale), its
+null space is ``N = [m; -V⁻¹ Wᵀ m]`` for the null vectors ``m`` of ``S``, and with ``Q`` an
+orthonormal basis of it and ``P = I - Q Qᵀ``, the Moore-Penrose pseudo-inverse is
+``H⁺ = P G P`` (true of every generalised inverse of a symmetric matrix). Its blocks need
+``G Q`` (``k`` solves) and ``Qᵀ G Q`` (``k×k``) only.
+
+``S`` is formed explicitly and diagonalised after Jacobi scaling (``D S D`` with
+``D = diag(S)^-1/2``), whose eigenvalues below ``rtol·max`` are the gauge's; that is a dense
+``n×n`` eigendecomposition of the reduced system, for problems whose reduced system `DenseSchur`
+would factorise (a few thousand coordinates).
+"""
+
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from . import _blocks as blocks
+from ._jacobian import linearize
+from ._problem import BAParams, Problem, _check_groups
+from ._schur import ReducedSystem
+from ._structure import fixed_masks, structure_of
+
+
+class Covariance(eqx.Module):
+    """Marginal covariances at a solution, in tangent coordinates (the coordinates of each
+    block's manifold: for `SE3Prefix` camera rows the tangent of `jaxba.se3_retract`, then the
+    remaining Euclidean coordinates; for Euclidean rows the stored numbers). Fixed coordinates
+    have zero rows and columns.
+
+    - `cameras`: ``(num_cameras, d, d)``, one block per camera row.
+    - `groups`: ``{name: (rows, d, d)}``, one block per row of each parameter group.
+    - `points`: ``(k, 3, 3)`` for the point rows `point_rows`.
+    - `reduced`: the covariance of all reduced coordinates (cameras, then the groups in
+      ``problem.structure.blocks`` order, each row-major), ``(n, n)``: cross-covariances between
+      cameras are its off-diagonal blocks.
+    - `gauge_dimension`: the dimension of the null space removed (0: the fixed gauge, the
+      inverse; 7: a free similarity; 6: known scale), and `spectrum`: the eigenvalues of the
+      Jacobi-scaled reduced matrix, ascending, the first `gauge_dimension` of them the gauge's.
+    """
+
+    cameras: Float[Array, "cameras d d"]
+    groups: dict
+    points: Float[Array, "k 3 3"]
+    point_rows: Int[Array, " k"]
+    reduced: Float[Array, "n n"]
+    spectrum: Float[Array, " n"]
+    gauge_dimension: int = eqx.field(static=True)
+
+
+def gauge_dimension_of(spectrum, rtol: float = 1e-8) -> int:
+    """The null space's dimension from the ascending eigenvalues of a Jacobi-scaled matrix: of
+    the eigenvalues at most ``rtol`` times the largest (the candidates), cut where the next one
+    is the most times larger. The gauge's eigenvalues are zero only to the rounding of the Schur
+    complement, which is ``1e-16`` on well-triangulated problems but reaches ``1e-9`` on
+    problem-49 at its solution (whose next eigenvalue is ``3e-5``): a threshold alone either
+    misses them or takes a genuinely weak direction with them."""
+    spectrum = np.asarray(spectrum, np.float64)
+    top = spectrum[-1]
+    candidates = int(np.sum(spectrum <= rtol * top))
+    if candidates == 0:
+        return 0
+    floor = np.maximum(np.abs(spectrum), np.finfo(np.float64).eps * top)
+    jumps = floor[1:candidates + 1] / floor[:candidates]
+    return int(np.argmax(jumps)) + 1
+
+
+GAUGE_CONDITIONS = ("cameras", "minimum-norm")
+
+
+def covariance(problem: Problem, params: BAParams, *, points=None, gauge="auto", gauge_condition: str = "cameras",
+               rtol: float = 1e-8, point_chunk: int = 256) -> Covariance:
+    """Marginal covariances of the camera rows, the parameter-group rows and the point rows
+    `points` of ``(problem, params)`` (a solution, say), from the Gauss-Newton matrix ``JᵀJ``
+    there (with a robust loss, Ceres' corrected Jacobian, as the solver uses; weights included).
+    The cost is taken to be ``½ Σ ‖r‖²`` with residuals in units of their standard deviation:
+    scale the result by ``2·cost/(residuals - parameters)`` for an estimate of the pixel noise.
+
+    - `points`: point rows whose 3×3 covariance is wanted (``None``: none; ``"all"``).
+    - `gauge`: ``"auto"`` removes the null space found (`gauge_dimension_of`: among the
+      eigenvalues of the Jacobi-scaled reduced matrix at most ``rtol`` times the largest, up to
+      the largest jump to the next); an integer ``k`` removes the ``k`` smallest
+      (7 for a free similarity, 6 when the scale is known, 0 to insist on the inverse). With
+      fixed parameters holding the gauge the matrix is regular and ``"auto"`` finds 0.
+    - `gauge_condition`, where a null space is removed, which of the covariances it leaves
+      (they differ by the choice of gauge only; camera-centre distances, say, agree):
+      ``"cameras"`` (the default) holds the reduced coordinates' deviation orthogonal to the
+      gauge directions in the metric ``diag(S)``, that is the pseudo-inverse of the Jacobi-scaled
+      reduced system, with the points following the cameras. It is unchanged by a change of any
+      coordinate's unit and not swayed by the points. ``"minimum-norm"`` is the Moore-Penrose
+      pseudo-inverse of ``JᵀJ`` over every tangent coordinate, points included; its gauge is set
+      by plain Euclidean norms, so distant points dominate it (on problem-49, whose farthest point
+      lies 9e5 from the origin, camera rotations get standard deviations of 200 rad, against
+      4e-4 rad in the other gauges).
+
+    Decides the gauge on the host, so it is not traceable itself; its two steps are compiled.
+    """
+    if gauge_condition not in GAUGE_CONDITIONS:
+        raise ValueError(f"gauge_condition must be one of {GAUGE_CONDITIONS}, got {gauge_condition!r}.")
+    _check_groups(problem, params)
+    structure = structure_of(problem, params)
+    n = sum(block.size for block in structure.blocks)
+    if points is None:
+        point_rows = np.zeros(0, np.int32)
+    elif isinstance(points, str) and points == "all":
+        point_rows = np.arange(problem.num_points, dtype=np.int32)
+    else:
+        point_rows = np.asarray(points)
+        if point_rows.ndim != 1 or not np.issubdtype(point_rows.dtype, np.integer):
+            raise ValueError(f"points must be None, 'all' or a 1-D array of point rows, got {points!r}.")
+        bad = point_rows[(point_rows < 0) | (point_rows >= problem.num_points)]
+        if bad.size:
+            raise ValueError(f"point row {int(bad[0])} is out of range 0..{problem.num_points - 1}.")
+        point_rows = point_rows.astype(np.int32)
+    spectrum, vectors, scale = _scaled_spectrum(problem, params, structure)
+    spectrum_host = np.asarray(spectrum)
+    if not np.isfinite(spectrum_host).all():
+        raise ValueError("the reduced matrix at these parameters is not finite; covariance needs finite "
+                         "residuals and Jacobians.")
+    found = gauge_dimension_of(spectrum_host, rtol)
+    if isinstance(gauge, str):
+        if gauge != "auto":
+            raise ValueError(f"gauge must be 'auto' or a number of dimensions, got {gauge!r}.")
+        k = found
+    else:
+        k = int(gauge)
+        if not 0 <= k < n:
+            raise ValueError(f"gauge={gauge} must lie in 0..{n - 1} (the reduced system has {n} coordinates).")
+        if k < found:
+            raise ValueError(f"gauge={k} leaves {found - k} eigenvalue{'s' if found - k > 1 else ''} of the null "
+                             f"space in the scaled reduced matrix ({spectrum_host[k]:.3g} against a largest of "
+                             f"{spectrum_host[-1]:.3g}), whose inverse would swamp the covariance: it has {found} "
+                             f"dimensions; pass gauge={found} or 'auto', or fix parameters.")
+    if spectrum_host[k] <= 0:
+        raise ValueError(f"the reduced matrix has {int(np.sum(spectrum_host <= 0))} non-positive eigenvalues after "
+                         f"removing {k} gauge dimensions (smallest kept {spectrum_host[k]:.3g}): the covariance is "
+                         f"undefined; fix parameters or pass gauge= the null space's dimension.")
+    projected = k if gauge_condition == "minimum-norm" else 0
+    cameras, groups, point_blocks, reduced = _blocks_of(problem, params, structure, spectrum, vectors, scale,
+                                                        jnp.asarray(point_rows), k, projected, int(point_chunk))
+    return Covariance(cameras, groups, point_blocks, jnp.asarray(point_rows), reduced, spectrum, k)
+
+
+@eqx.filter_jit
+def _scaled_spectrum(problem, params, structure):
+    """The eigen-decomposition of ``D S D`` (``S`` undamped, ``D = diag(S)^-1/2``) and ``D``."""
+    masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+    system = _system(problem, params, structure, masks)
+    S = _reduced_matrix(system, structure)
+    scale = 1.0 / jnp.sqrt(jnp.clip(jnp.diagonal(S), jnp.finfo(S.dtype).tiny))
+    spectrum, vectors = jnp.linalg.eigh(scale[:, None] * S * scale[None, :])
+    return spectrum, vectors, scale
+
+
+def _system(problem, params, structure, masks):
+    lin = linearize(problem, params, structure, masks)
+    zero = jax.tree_util.tree_map(jnp.zeros_like, lin.gradient)
+    return ReducedSystem.build(structure, problem.camera_pairs, lin.normal, zero, zero, 0.0, masks)
+
+
+def _reduced_matrix(system, structure):
+    if system.camera_pairs is not None:
+        return system.matrix()
+    # Without the pair lists, column by column through the matrix-free product.
+    n = sum(block.size for block in structure.blocks)
+    columns = jax.lax.map(lambda e: _flat(system.S_times(_unflat(structure, e))), jnp.eye(n, dtype=system.V_inv.dtype))
+    return 0.5 * (columns + columns.T)
+
+
+def _flat(reduced: tuple):
+    return jnp.concatenate([x.reshape(x.shape[:-2] + (-1,)) for x in reduced], axis=-1)
+
+
+def _unflat(structure, x):
+    out, start = [], 0
+    for block in structure.blocks:
+        out.append(x[..., start:start + block.size].reshape(x.shape[:-1] + (block.rows, block.dim)))
+        start += block.size
+    return tuple(out)
+
+
+@eqx.filter_jit
+def _blocks_of(problem, params, structure, spectrum, vectors, scale, point_rows, k, projected, point_chunk):
+    """The blocks of ``G`` built on ``S⁻ = D (D S D)⁺ D`` without the `k` gauge eigenvalues,
+    projected onto the complement of the null space when `projected` (the minimum-norm gauge)."""
+    masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+    system = _system(problem, params, structure, masks)
+    normal, incidence = system.normal, system.normal.incidence
+
+    def to_points(x_flat):
+        """``Wᵀ x`` per point, ``(num_points, 3)``."""
+        return incidence.sum_points(normal.point_coupling(incidence.gather(_unflat(structure, x_flat))))
+
+    def to_reduced(z_points):
+        """``W z`` flat, for a point vector ``(num_points, 3)``."""
+        return _flat(normal.reduced_from_points(z_points[incidence.point_index]))
+
+    V_inv = system.V_inv
+    # S⁻ = R Rᵀ over the kept eigenvectors; the gauge's give the null vectors m of S.
+    R = scale[:, None] * vectors[:, k:] / jnp.sqrt(spectrum[k:])[None, :]
+    G_S = R @ R.T
+    if projected:
+        M = scale[:, None] * vectors[:, :k]
+        N_points = -jax.vmap(lambda m: blocks.matvec(V_inv, to_points(m)), in_axes=1, out_axes=-1)(M)  # (p, 3, k)
+        gram = M.T @ M + jnp.einsum("pik,pil->kl", N_points, N_points)
+        L_inv_T = jnp.linalg.inv(jnp.linalg.cholesky(gram)).T
+        Q_c, Q_p = M @ L_inv_T, jnp.einsum("pik,kl->pil", N_points, L_inv_T)
+
+        def apply_G(r_c, r_p):
+            x_c = G_S @ (r_c - to_reduced(blocks.matvec(V_inv, r_p)))
+            return x_c, blocks.matvec(V_inv, r_p - to_points(x_c))
+
+        A_c, A_p = jax.vmap(apply_G, in_axes=(1, 2), out_axes=(1, 2))(Q_c, Q_p)
+        B = Q_c.T @ A_c + jnp.einsum("pik,pil->kl", Q_p, A_p)
+        B = 0.5 * (B + B.T)
+        reduced = G_S - Q_c @ A_c.T - A_c @ Q_c.T + Q_c @ B @ Q_c.T
+    else:
+        reduced = G_S
+    free = 1.0 - _flat(tuple(jnp.zeros((b.rows, b.dim), reduced.dtype) if m is None else m
+                             for b, m in zip(structure.blocks, masks.reduced)))
+    reduced = 0.5 * (reduced + reduced.T) * free[:, None] * free[None, :]
+
+    per_block = []
+    for block in structure.blocks:
+        sub = reduced[block.offset:block.offset + block.size, block.offset:block.offset + block.size]
+        sub = sub.reshape(block.rows, block.dim, block.rows, block.dim)
+        rows = jnp.arange(block.rows)
+        per_block.append(sub[rows, :, rows, :])
+
+    point_cov = (_point_blocks(V_inv, R, to_points, point_rows, point_chunk, (Q_p, A_p, B) if projected else None, masks)
+                 if point_rows.shape[0] else jnp.zeros((0, 3, 3), reduced.dtype))
+    groups = {block.name: per_block[b] for b, block in enumerate(structure.blocks) if b > 0}
+    return per_block[0], groups, point_cov, reduced
+
+
+def _point_blocks(V_inv, R, to_points, point_rows, point_chunk, gauge, masks):
+    """The points' blocks ``G_pp = V⁻¹ + T Tᵀ`` with ``T = V⁻¹ (Wᵀ R)_p`` (the columns of ``R``
+    a chunk at a time, so that ``n_obs × columns`` is never held), less the gauge's part."""
+    V_inv_p = V_inv[point_rows]
+    columns = R.shape[1]
+    chunk = max(1, min(point_chunk, columns))
+    pad = (-columns) % chunk
+    R_chunks = jnp.pad(R, ((0, 0), (0, pad))).T.reshape(-1, chunk, R.shape[0])
+    WR = jax.lax.map(lambda Rs: jax.vmap(lambda r: to_points(r)[point_rows])(Rs), R_chunks)
+    WR = jnp.moveaxis(WR.reshape(-1, point_rows.shape[0], 3)[:columns], 0, -1)  # (k_p, 3, columns)
+    T = jnp.einsum("pij,pjr->pir", V_inv_p, WR)
+    point_cov = V_inv_p + jnp.einsum("pir,pjr->pij", T, T)
+    if gauge is not None:
+        Q_p, A_p, B = gauge
+        Qp, Ap = Q_p[point_rows], A_p[point_rows]
+        point_cov = (point_cov - jnp.einsum("pik,pjk->pij", Qp, Ap) - jnp.einsum("pik,pjk->pij", Ap, Qp)
+                     + jnp.einsum("pik,kl,pjl->pij", Qp, B, Qp))
+    point_cov = 0.5 * (point_cov + jnp.swapaxes(point_cov, -1, -2))
+    if masks.points is not None:
+        free_p = 1.0 - masks.points[point_rows]
+        point_cov = point_cov * free_p[:, :, None] * free_p[:, None, :]
+    return point_cov
