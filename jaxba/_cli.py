@@ -352,6 +352,9 @@ def _load(args):
         used_cameras = {image.camera_id for image in rec.images.values()}
         counts = dict(images=len(rec.images), cameras=len(used_cameras), points=len(rec.points3D),
                       observations=rec.num_observations, residuals=2 * rec.num_observations)
+        # Popped by _solve, for the per-image reprojection errors: each observation's image.
+        counts["_image_of_observation"] = (index.observations[:, 0].copy(),
+                                           {i: rec.images[i].name for i in rec.images})
 
         def write(outputs, solution_params):
             out_dir, model_dir, ply_path, cameras_path = outputs
@@ -461,6 +464,7 @@ def _solve(args) -> int:
 
     t0 = time.perf_counter()
     problem, params, counts, write = _load(args)
+    image_of_observation = counts.pop("_image_of_observation", None)
     load_seconds = time.perf_counter() - t0
     pcg = jaxba.SchurPCG(eta=args.eta)  # eta None: the default for the solve's dtype
     linear_solver = {"auto": None, "dense": jaxba.DenseSchur(), "sparse": jaxba.SparseSchur(),
@@ -532,11 +536,13 @@ def _solve(args) -> int:
     # loaded (not padded).
     pixel_errors = jax.jit(lambda p, x: jnp.sqrt(jnp.sum(jaxba.residuals(p, x) ** 2, axis=-1)))
 
-    def reprojection(x):  # a pose graph has no reprojections
-        if user_problem.num_observations == 0:
-            return None
-        errors = np.asarray(pixel_errors(user_problem, x), dtype=np.float64)
-        return {"mean": float(errors.mean()), "median": float(np.median(errors))}
+    # A pose graph has no reprojections.
+    has_pixels = user_problem.num_observations > 0
+    initial_errors = np.asarray(pixel_errors(user_problem, user_params), np.float64) if has_pixels else None
+    final_errors = np.asarray(pixel_errors(user_problem, refined), np.float64) if has_pixels else None
+
+    def reprojection(errors):
+        return None if errors is None else {"mean": float(errors.mean()), "median": float(np.median(errors))}
     iterations = int(sol.stats.iterations)
     if cache and not args.quiet:
         # No callbacks in a cached executable: the table comes from the history, after the solve.
@@ -566,8 +572,10 @@ def _solve(args) -> int:
         "termination": result_name(sol.result).upper(),
         "termination_message": sol.message,
         "converged": bool(sol.converged),
-        "initial_reprojection_error_px": reprojection(user_params),
-        "final_reprojection_error_px": reprojection(refined),
+        "initial_reprojection_error_px": reprojection(initial_errors),
+        "final_reprojection_error_px": reprojection(final_errors),
+        **({} if image_of_observation is None else {"per_image_reprojection_error_px": _per_image(
+            *image_of_observation, initial_errors, final_errors)}),
         "load_seconds": load_seconds,
         "compile_seconds": compile_seconds,
         "solve_seconds": solve_seconds,
@@ -599,6 +607,22 @@ def _solve(args) -> int:
     else:
         _print_summary(summary)
     return 0
+
+
+def _per_image(image_ids, names, initial_errors, final_errors):
+    """A COLMAP model's reprojection errors (pixels) per image, by image id: the number of
+    observations and the mean and median before and after the solve."""
+    import numpy as np
+
+    order = np.argsort(image_ids, kind="stable")
+    ids, starts = np.unique(image_ids[order], return_index=True)
+    rows = []
+    for image_id, before, after in zip(ids.tolist(), np.split(initial_errors[order], starts[1:]),
+                                       np.split(final_errors[order], starts[1:])):
+        rows.append({"image_id": image_id, "name": names[image_id], "observations": int(before.size),
+                     "initial_mean": float(before.mean()), "initial_median": float(np.median(before)),
+                     "final_mean": float(after.mean()), "final_median": float(np.median(after))})
+    return rows
 
 
 def _settings_lines(solver, linear_solver, structure, problem, dtype):
@@ -689,6 +713,10 @@ def _print_summary(s):
             **s["initial_reprojection_error_px"])),
            ("", "mean {mean:.4g}, median {median:.4g} (final)".format(**s["final_reprojection_error_px"]))]
           if s["initial_reprojection_error_px"] is not None else []),
+        *([("Worst image (final mean px)", "{name} (image {image_id}): {final_mean:.4g} over "
+                                           "{observations} observations (--json: every image)".format(
+            **max(s["per_image_reprojection_error_px"], key=lambda row: row["final_mean"])))]
+          if s.get("per_image_reprojection_error_px") else []),
         ("", ""),
         ("Iterations", s["iterations"]),
         *([("Time limit (s)", f"{s['time_limit_seconds']:g}")] if s["time_limit_seconds"] is not None else []),

@@ -260,6 +260,16 @@ def test_cli_solves_a_colmap_model_and_writes_model_points_and_cameras(tmp_path,
     assert summary["observations"] == 25656 and summary["final_cost"] < summary["initial_cost"]
     refined = colmap.read(summary["output_model"])
     original = colmap.read(COLMAP_MOUSE)
+    # Per image: every image once, by id, its observations adding up, and the observation-weighted
+    # means equal to the overall ones.
+    per_image = summary["per_image_reprojection_error_px"]
+    assert [row["image_id"] for row in per_image] == sorted(original.images)
+    assert [row["name"] for row in per_image] == [original.images[i].name for i in sorted(original.images)]
+    counts = np.array([row["observations"] for row in per_image])
+    assert counts.sum() == summary["observations"]
+    for when in ("initial", "final"):
+        weighted = np.dot(counts, [row[f"{when}_mean"] for row in per_image]) / counts.sum()
+        assert weighted == pytest.approx(summary[f"{when}_reprojection_error_px"]["mean"], rel=1e-12)
     assert refined.num_observations == original.num_observations
     # --fix-principal-point (COLMAP's refine_principal_point = false): cx, cy kept, f refined.
     kinds = colmap.intrinsics_coordinates(original.cameras[1].model)
