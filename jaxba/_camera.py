@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._colmap_cameras import colmap_distort_to_pixels, colmap_model_params
-from ._geometry import angle_axis_rotate, se3_act
+from ._geometry import angle_axis_rotate, se3_act, se3_compose
 from ._manifold import AbstractManifold, Euclidean, SE3Prefix
 
 
@@ -176,3 +176,26 @@ class MixedColmapReprojection(eqx.Module):
             u, v = colmap_distort_to_pixels(model, x, y, jnp.where(mine, intrinsics, 0.0))
             pixel = jnp.where(mine, jnp.stack([u, v]), pixel)
         return pixel - observation["pixel"]
+
+
+class RigColmapReprojection(eqx.Module):
+    """The reprojection error of one observation by a camera of a COLMAP rig (COLMAP 3.12+).
+
+    Camera rows are the frames' ``rig_from_world`` poses ``(qw, qx, qy, qz, tx, ty, tz)``
+    (retracted on SE(3)); the row of the group ``"sensor_from_rig"`` is the pose of the
+    observation's camera in its rig (identity for the rig's reference camera), so the image's
+    pose is ``sensor_from_rig ∘ rig_from_world`` and the images of one frame move together.
+    `image_residual` (`ColmapReprojection` or `MixedColmapReprojection`) takes it from there,
+    with the group ``"intrinsics"``."""
+
+    image_residual: eqx.Module
+    camera_manifold: AbstractManifold = SE3Prefix()
+    camera_dim: ClassVar[int] = 7
+
+    @property
+    def observation_shape(self):
+        return getattr(self.image_residual, "observation_shape", None)
+
+    def __call__(self, camera, point, observation, intrinsics, sensor_from_rig):
+        T_cam_world = se3_compose(sensor_from_rig[:7], camera[:7])
+        return self.image_residual(T_cam_world, point, observation, intrinsics)

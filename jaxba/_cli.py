@@ -67,7 +67,8 @@ def _parser():
     p = sub.add_parser("solve", help="refine a BAL problem, a COLMAP model or a g2o pose graph by "
                                      "Levenberg-Marquardt")
     p.add_argument("file", help="a BAL file (plain, .bz2 or .gz), a COLMAP model directory "
-                                "(cameras/images/points3D, .bin or .txt), or a g2o pose graph "
+                                "(cameras/images/points3D, and rigs/frames since COLMAP 3.12, .bin or "
+                                ".txt), or a g2o pose graph "
                                 "(.g2o, .g2o.bz2, .g2o.gz: SE(3) or SE(2) poses and edges)")
     p.add_argument("--linear-solver", choices=["auto", "pcg", "dense", "sparse"], default="auto",
                    help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, its "
@@ -352,6 +353,8 @@ def _load(args):
         used_cameras = {image.camera_id for image in rec.images.values()}
         counts = dict(images=len(rec.images), cameras=len(used_cameras), points=len(rec.points3D),
                       observations=rec.num_observations, residuals=2 * rec.num_observations)
+        if index.frame_ids is not None:  # a rig problem: its camera rows are frames
+            counts.update(frames=int(index.frame_ids.size), rigs=len(set(index.sensors[:, 0].tolist())))
         # Popped by _solve, for the per-image reprojection errors: each observation's image.
         counts["_image_of_observation"] = (index.observations[:, 0].copy(),
                                            {i: rec.images[i].name for i in rec.images})
@@ -680,7 +683,8 @@ def _count_words(counts):
         start = ", from the chordal initialisation" if counts.get("init") == "chordal" else ""
         return f"{counts['pose_graph']} pose graph of {counts['vertices']} poses and {counts['edges']} edges{start}"
     if "images" in counts:
-        return (f"{counts['images']} images, {counts['cameras']} cameras, {counts['points']} points, "
+        rigs = f" in {counts['frames']} frames of {counts['rigs']} rigs" if "frames" in counts else ""
+        return (f"{counts['images']} images{rigs}, {counts['cameras']} cameras, {counts['points']} points, "
                 f"{counts['observations']} observations")
     return f"{counts['cameras']} cameras, {counts['points']} points, {counts['observations']} observations"
 
@@ -695,6 +699,7 @@ def _print_summary(s):
         *([("Pose graph", s["pose_graph"]), ("Poses", s["vertices"]), ("Edges", s["edges"])]
           if "vertices" in s else [
             *([("Images", s["images"])] if "images" in s else []),
+            *([("Frames", s["frames"]), ("Rigs", s["rigs"])] if "frames" in s else []),
             ("Cameras", s["cameras"]),
             ("Points", s["points"]),
             ("Observations", s["observations"])]),

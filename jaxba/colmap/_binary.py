@@ -1,5 +1,6 @@
-"""The COLMAP binary format: parsing ``cameras.bin``, ``images.bin`` and ``points3D.bin``
-with errors at ``file at byte N``, and writing them byte for byte as COLMAP does."""
+"""The COLMAP binary format: parsing ``cameras.bin``, ``images.bin``, ``points3D.bin`` and
+(COLMAP 3.12+) ``rigs.bin`` and ``frames.bin`` with errors at ``file at byte N``, and writing
+them byte for byte as COLMAP does."""
 
 import struct
 from pathlib import Path
@@ -8,7 +9,7 @@ import numpy as np
 
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_MODEL_BY_ID, COLMAP_UNSUPPORTED_MODELS
 from ._checks import INT64_MAX, Locator
-from ._model import Camera, Image, Point3D, Reconstruction
+from ._model import SENSOR_TYPES, Camera, Frame, Image, Point3D, Reconstruction, Rig, RigSensor
 
 _KEYPOINT = np.dtype([("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
 _TRACK = np.dtype([("image_id", "<i4"), ("idx", "<i4")])
@@ -164,6 +165,58 @@ READERS = (
 )
 
 
+_SENSOR_TYPE_BY_CODE = {code: name for name, code in SENSOR_TYPES.items()}
+
+
+def _sensor(f: _BinaryFile, what: str) -> tuple:
+    pos = f.pos
+    code, sid = f.unpack("<iI", what)
+    if code not in _SENSOR_TYPE_BY_CODE:
+        raise ValueError(f"{f.where(pos)}: {what} has sensor type {code}; COLMAP's are "
+                         f"{', '.join(f'{n} ({c})' for n, c in SENSOR_TYPES.items())}.")
+    return _SENSOR_TYPE_BY_CODE[code], sid
+
+
+def _pose7(f: _BinaryFile, what: str) -> np.ndarray:
+    pos = f.pos
+    pose = _finite(f.unpack("<7d", what), f, pos, what)
+    if not np.linalg.norm(pose[:4]) > 0:
+        raise ValueError(f"{f.where(pos)}: {what} has a zero quaternion.")
+    return pose
+
+
+def _rig(f: _BinaryFile, i: int, count: int) -> Rig:
+    rid, num_sensors = f.unpack("<II", f"rig {i} of {count}")
+    ref = _sensor(f, f"the reference sensor of rig {rid}") if num_sensors else None
+    sensors = []
+    for j in range(1, num_sensors):
+        what = f"sensor {j} of rig {rid}"
+        kind, sid = _sensor(f, what)
+        pos = f.pos
+        (has_pose,) = f.unpack("<B", f"HAS_POSE of {what}")
+        if has_pose > 1:
+            raise ValueError(f"{f.where(pos)}: HAS_POSE of {what} is {has_pose}, not 0 or 1.")
+        pose = _pose7(f, f"the sensor_from_rig pose of {what}") if has_pose else None
+        sensors.append(RigSensor(kind, sid, *((pose[:4], pose[4:]) if has_pose else (None, None))))
+    return Rig(rid, ref, sensors)
+
+
+def _frame(f: _BinaryFile, i: int, count: int) -> Frame:
+    fid, rid = f.unpack("<II", f"frame {i} of {count}")
+    pose = _pose7(f, f"the rig_from_world pose of frame {fid}")
+    (n,) = f.unpack("<I", f"NUM_DATA_IDS of frame {fid}")
+    data = []
+    for k in range(n):
+        kind, sid = _sensor(f, f"data id {k} of frame {fid}")
+        (data_id,) = f.unpack("<Q", f"data id {k} of frame {fid}")
+        data.append((kind, sid, data_id))
+    return Frame(fid, rid, pose[:4], pose[4:], data)
+
+
+# The readers of rigs.bin and frames.bin, in the order of RIG_KINDS.
+RIG_READERS = (_reader("rigs", "rigs", "rig", _rig), _reader("frames", "frames", "frame", _frame))
+
+
 def contents(rec: Reconstruction) -> dict:
     """The three files of `rec` as ``{kind: bytes}``."""
     cams = [struct.pack("<Q", len(rec.cameras))]
@@ -192,3 +245,21 @@ def contents(rec: Reconstruction) -> dict:
         track["image_id"], track["idx"] = p.image_ids, p.point2D_idxs
         pts.append(track.tobytes())
     return {"cameras": b"".join(cams), "images": b"".join(imgs), "points3D": b"".join(pts)}
+
+def rig_contents(rec: Reconstruction) -> dict:
+    """``rigs.bin`` and ``frames.bin`` of `rec` as ``{kind: bytes}``."""
+    rigs = [struct.pack("<Q", len(rec.rigs))]
+    for rig in rec.rigs.values():
+        rigs.append(struct.pack("<II", rig.id, len(rig.sensors) + (rig.ref_sensor is not None)))
+        if rig.ref_sensor is not None:
+            rigs.append(struct.pack("<iI", SENSOR_TYPES[rig.ref_sensor[0]], rig.ref_sensor[1]))
+        for s in rig.sensors:
+            rigs.append(struct.pack("<iIB", SENSOR_TYPES[s.type], s.id, int(s.has_pose)))
+            if s.has_pose:
+                rigs.append(struct.pack("<7d", *s.qvec.tolist(), *s.tvec.tolist()))
+    frames = [struct.pack("<Q", len(rec.frames))]
+    for fr in rec.frames.values():
+        frames.append(struct.pack("<II7dI", fr.id, fr.rig_id, *fr.qvec.tolist(), *fr.tvec.tolist(),
+                                  len(fr.data_ids)))
+        frames.extend(struct.pack("<iIQ", SENSOR_TYPES[t], s, d) for t, s, d in fr.data_ids)
+    return {"rigs": b"".join(rigs), "frames": b"".join(frames)}

@@ -1,15 +1,21 @@
-"""Validation of a COLMAP model: supported camera models, finite values, ids in range, and
-links (images to cameras, keypoints to points, tracks) that are each other's inverse, with
-errors located at ``file:line`` or ``file at byte N`` when the model was read from files."""
+"""Validation of a COLMAP model: supported camera models, finite values, ids in range, links
+(images to cameras, keypoints to points, tracks) that are each other's inverse, and rigs and
+frames that hold the images consistently, with errors located at ``file:line`` or ``file at
+byte N`` when the model was read from files."""
 
 import numpy as np
 
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED
-from ._model import KINDS, Reconstruction
+from ._model import KINDS, RIG_KINDS, SENSOR_TYPES, Reconstruction, image_pose_in_frame
 
 INT32_MAX = 2**31 - 1
+UINT32_MAX = 2**32 - 1
 INT64_MAX = 2**63 - 1
-_SINGULAR = {"cameras": "camera", "images": "image", "points3D": "point3D"}
+_SINGULAR = {"cameras": "camera", "images": "image", "points3D": "point3D", "rigs": "rig", "frames": "frame"}
+# How far an image's stored pose may lie from its frame's pose composed with its sensor's
+# (quaternion entries; translation relative to 1 + its size): COLMAP writes both from one
+# computation with 17 digits, so anything above rounding means the files disagree.
+_POSE_RTOL = 1e-6
 
 
 class Locator:
@@ -18,7 +24,7 @@ class Locator:
     def __init__(self, paths=None, binary=False):
         self.paths = paths or {}
         self.binary = binary
-        self.where = {kind: {} for kind in KINDS}
+        self.where = {kind: {} for kind in KINDS + RIG_KINDS}
 
     def __call__(self, kind: str, record_id: int, second_line: bool = False) -> str:
         path = self.paths.get(kind)
@@ -144,10 +150,101 @@ def _check_links(rec: Reconstruction, locate: Locator) -> None:
                                  f"each other's inverse.")
 
 
+def _check_rigs(rec: Reconstruction, locate: Locator) -> None:
+    """Rigs and frames (COLMAP 3.12+), when the model has them: sensors that exist and belong
+    to one rig, frames of existing rigs holding their rig's sensors, every image in exactly one
+    frame, and image poses that equal ``sensor_from_rig ∘ rig_from_world``."""
+    if not rec.rigs and not rec.frames:
+        return
+    for kind in RIG_KINDS:
+        for key, value in getattr(rec, kind).items():
+            if key != value.id:
+                raise ValueError(f"{locate(kind, value.id)}: {kind}[{key}] holds a record with id {value.id}.")
+    rig_of_camera = {}
+    for rig in rec.rigs.values():
+        where = locate("rigs", rig.id)
+        if not 0 <= rig.id <= UINT32_MAX:
+            raise ValueError(f"{where}: rig id {rig.id} is outside 0..{UINT32_MAX}.")
+        keys = ([rig.ref_sensor] if rig.ref_sensor is not None else []) + [s.key for s in rig.sensors]
+        if rig.ref_sensor is None and rig.sensors:
+            raise ValueError(f"{where}: rig {rig.id} has sensors but no reference sensor.")
+        if len(set(keys)) != len(keys):
+            repeated = next(k for k in keys if keys.count(k) > 1)
+            raise ValueError(f"{where}: rig {rig.id} names sensor {repeated[0]} {repeated[1]} twice.")
+        for kind, sid in keys:
+            if kind not in SENSOR_TYPES:
+                raise ValueError(f"{where}: rig {rig.id} has a sensor of type {kind!r}; COLMAP's are "
+                                 f"{', '.join(SENSOR_TYPES)}.")
+            if kind == "CAMERA":
+                if sid not in rec.cameras:
+                    raise ValueError(f"{where}: rig {rig.id} names camera {sid}, which is not in the cameras.")
+                if sid in rig_of_camera:
+                    raise ValueError(f"{where}: camera {sid} is a sensor of rig {rig.id} and of rig "
+                                     f"{rig_of_camera[sid]} ({locate('rigs', rig_of_camera[sid])}); a "
+                                     f"camera belongs to one rig.")
+                rig_of_camera[sid] = rig.id
+        for s in rig.sensors:
+            if s.has_pose and not (s.qvec.shape == (4,) and s.tvec.shape == (3,)
+                                   and np.isfinite(s.qvec).all() and np.isfinite(s.tvec).all()
+                                   and np.linalg.norm(s.qvec) > 0):
+                raise ValueError(f"{where}: the sensor_from_rig pose of {s.type} {s.id} in rig {rig.id} "
+                                 f"needs a non-zero qvec of 4 and a tvec of 3 finite numbers.")
+    frame_of_image = {}
+    for fr in rec.frames.values():
+        where = locate("frames", fr.id)
+        if not 0 <= fr.id <= UINT32_MAX:
+            raise ValueError(f"{where}: frame id {fr.id} is outside 0..{UINT32_MAX}.")
+        rig = rec.rigs.get(fr.rig_id)
+        if rig is None:
+            raise ValueError(f"{where}: frame {fr.id} names rig {fr.rig_id}, which is not in the rigs.")
+        if not (fr.qvec.shape == (4,) and fr.tvec.shape == (3,) and np.isfinite(fr.qvec).all()
+                and np.isfinite(fr.tvec).all() and np.linalg.norm(fr.qvec) > 0):
+            raise ValueError(f"{where}: frame {fr.id} needs a non-zero qvec of 4 and a tvec of 3 finite numbers.")
+        for kind, sid, data_id in fr.data_ids:
+            if (kind, sid) != rig.ref_sensor and rig.sensor((kind, sid)) is None:
+                raise ValueError(f"{where}: frame {fr.id} holds data of {kind} {sid}, which is not a "
+                                 f"sensor of its rig {rig.id}.")
+            if kind != "CAMERA":
+                continue
+            image = rec.images.get(data_id)
+            if image is None:
+                raise ValueError(f"{where}: frame {fr.id} names image {data_id}, which is not in the images.")
+            if image.camera_id != sid:
+                raise ValueError(f"{where}: frame {fr.id} names image {data_id} as taken by camera "
+                                 f"{sid}, but the image's camera is {image.camera_id} "
+                                 f"({locate('images', data_id)}).")
+            if data_id in frame_of_image:
+                raise ValueError(f"{where}: image {data_id} is in frame {fr.id} and in frame "
+                                 f"{frame_of_image[data_id]}; an image belongs to one frame.")
+            frame_of_image[data_id] = fr.id
+    for im in rec.images.values():
+        fid = frame_of_image.get(im.id)
+        if fid is None:
+            raise ValueError(f"{locate('images', im.id)}: image {im.id} ({im.name}) is in no frame; "
+                             f"with rigs and frames, every image belongs to one frame.")
+        fr = rec.frames[fid]
+        rig = rec.rigs[fr.rig_id]
+        key = ("CAMERA", im.camera_id)
+        sensor = None if key == rig.ref_sensor else rig.sensor(key)
+        if sensor is not None and not sensor.has_pose:
+            continue  # COLMAP knows no sensor_from_rig: the image's pose stands alone
+        expected = image_pose_in_frame(fr, sensor)
+        q = im.qvec / np.linalg.norm(im.qvec)
+        rotation_gap = min(np.abs(q - expected[:4]).max(), np.abs(q + expected[:4]).max())
+        translation_gap = np.abs(im.tvec - expected[4:]).max()
+        if rotation_gap > _POSE_RTOL or translation_gap > _POSE_RTOL * (1.0 + np.abs(expected[4:]).max()):
+            raise ValueError(f"{locate('images', im.id)}: the pose of image {im.id} is not its frame "
+                             f"{fid}'s rig_from_world composed with camera {im.camera_id}'s "
+                             f"sensor_from_rig (rig {rig.id}): quaternion off by {rotation_gap:.3g}, "
+                             f"translation by {translation_gap:.3g} ({locate('frames', fid)}).")
+
+
 def check(rec: Reconstruction) -> None:
     """Raise `ValueError` unless `rec` is a consistent COLMAP model: supported models with the
     right parameter counts, finite values, images naming existing cameras, keypoints naming
-    existing points, and tracks that are exactly the inverse of the keypoints' point3D ids."""
+    existing points, tracks that are exactly the inverse of the keypoints' point3D ids, and
+    (COLMAP 3.12+) rigs whose sensors exist and belong to one rig, and frames that hold every
+    image once, with the image's pose equal to ``sensor_from_rig ∘ rig_from_world``."""
     check_located(rec, Locator())
 
 
@@ -155,3 +252,4 @@ def check_located(rec: Reconstruction, locate: Locator) -> None:
     """`check`, naming in errors where `locate` says each record was read."""
     _check_records(rec, locate)
     _check_links(rec, locate)
+    _check_rigs(rec, locate)

@@ -10,12 +10,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._camera import ColmapReprojection, MixedColmapReprojection
+from .._camera import ColmapReprojection, MixedColmapReprojection, RigColmapReprojection
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, colmap_model_params
 from .._geometry import se3_inverse
+from .._manifold import SE3Prefix
 from .._problem import BAParams, Fix, ParameterGroup, Problem, float_dtype
 from ._checks import check
-from ._model import Reconstruction
+from ._model import Reconstruction, compose_poses, image_pose_in_frame
 
 
 @functools.lru_cache(maxsize=64)
@@ -112,6 +113,11 @@ class ProblemIndex:
       to `Problem.build` (points by id, each track in order).
     - `model`: the camera model of all the cameras, or ``None`` where they differ.
     - `camera_models[r]`: the camera model of row ``r`` of the group ``"intrinsics"``.
+    - `frame_ids[r]`: in a rig problem (see `to_problem`), the COLMAP frame of camera row ``r``
+      (sorted by id), whose row is its ``rig_from_world``; ``None`` otherwise, when camera row
+      ``r`` is image ``image_ids[r]``.
+    - `sensors[r]`: in a rig problem, ``(rig_id, camera_id)`` of row ``r`` of the group
+      ``"sensor_from_rig"``; ``None`` otherwise.
     """
 
     image_ids: np.ndarray
@@ -120,6 +126,8 @@ class ProblemIndex:
     observations: np.ndarray
     model: str | None
     camera_models: tuple
+    frame_ids: np.ndarray | None = None
+    sensors: np.ndarray | None = None
 
     def __getitem__(self, key):
         return getattr(self, key)
@@ -137,9 +145,16 @@ def intrinsics_coordinates(model: str) -> dict:
             for k in ("focal_length", "principal_point", "extra_params")}
 
 
+def moves_images_together(rec: Reconstruction) -> bool:
+    """Whether `rec` has a rig with a camera other than its reference sensor, which
+    `to_problem` then solves with one pose per frame (a rig problem). A model without rigs, or
+    with COLMAP's trivial ones (each camera its own rig, each image its own frame), has none."""
+    return any(s.type == "CAMERA" for rig in rec.rigs.values() for s in rig.sensors) and bool(rec.frames)
+
+
 def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_focal_length: bool = True,
-               refine_principal_point: bool = True, refine_extra_params: bool = True, camera_pairs="auto",
-               dtype=None, loss=None):
+               refine_principal_point: bool = True, refine_extra_params: bool = True,
+               refine_sensor_from_rig: bool = True, camera_pairs="auto", dtype=None, loss=None):
     """A bundle-adjustment problem of a COLMAP model: ``(problem, params, index)``.
 
     One camera row per image, ``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` on SE(3)
@@ -156,6 +171,18 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     `dtype` as for `jaxba.bal.to_problem` (float64 by default; float32 with a warning when
     JAX's x64 mode is off). `loss`: a robust loss on the squared pixel error (plain least
     squares by default), as for `Problem.build`.
+
+    **Rigs** (COLMAP 3.12+): where a rig holds a camera besides its reference sensor
+    (`moves_images_together`), the problem is a rig problem: one camera row per frame that
+    holds images, its ``rig_from_world``, and the group ``"sensor_from_rig"`` with one SE(3) row
+    per ``(rig, camera)`` that took an image, shared by all that rig's frames, so that the
+    images of one frame move together (residual `RigColmapReprojection`; the intrinsics are
+    then indexed per observation). The reference camera's row is the identity and held; for a
+    rig whose reference sensor is no camera of the problem (an IMU), its first camera's row is
+    held instead, since frame and sensor poses otherwise trade one rigid motion per rig. With
+    ``refine_sensor_from_rig=False`` every sensor pose is held. A camera whose
+    ``sensor_from_rig`` COLMAP does not know (``HAS_POSE 0``) and that took images is refused.
+    A model with trivial rigs gives the problem of a model without rigs.
     """
     check(rec)
     image_ids = np.array(sorted(rec.images), dtype=np.int64)
@@ -196,28 +223,83 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
         residual = MixedColmapReprojection(models)
         observations = {"pixel": pixels.astype(dtype), "model": model_code}
 
+    fixed = _fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_length,
+                              refine_principal_point, refine_extra_params) or {}
+    groups = {"intrinsics": ParameterGroup(intrinsics_index, per="camera")}
+    group_rows = {"intrinsics": intrinsics}
+    frame_ids = sensors = None
+    if moves_images_together(rec):
+        layout = _rig_layout(rec, image_ids, obs_image)
+        frame_ids, sensors, sensor_rows, sensor_index, held = layout
+        residual = RigColmapReprojection(residual)
+        # The image's intrinsics row, per observation now that camera rows are frames.
+        groups = {"intrinsics": ParameterGroup(intrinsics_index[camera_index], per="observation"),
+                  "sensor_from_rig": ParameterGroup(sensor_index, manifold=SE3Prefix())}
+        group_rows["sensor_from_rig"] = sensor_rows
+        fixed["sensor_from_rig"] = True if not refine_sensor_from_rig else held
+        frame_row = {int(f): r for r, f in enumerate(frame_ids.tolist())}
+        frame_of_image = {d: f.id for f in rec.frames.values() for d in f.image_ids}
+        camera_index = np.array([frame_row[frame_of_image[i]] for i in obs_image.tolist()], np.int64)
+        poses = np.stack([np.r_[rec.frames[f].qvec / np.linalg.norm(rec.frames[f].qvec), rec.frames[f].tvec]
+                          for f in frame_ids.tolist()])
+
     params = BAParams(
         cameras=jnp.asarray(poses, dtype),
         points=jnp.asarray(points, dtype),
-        groups={"intrinsics": jnp.asarray(intrinsics, dtype)},
+        groups={name: jnp.asarray(rows, dtype) for name, rows in group_rows.items()},
     )
     problem = Problem.build(
         residual,
         camera_index,
         point_index,
         observations,
-        num_cameras=int(image_ids.size),
+        num_cameras=int(poses.shape[0]),
         num_points=int(point_ids.size),
         camera_pairs=camera_pairs,
         params=params,
-        groups={"intrinsics": ParameterGroup(intrinsics_index, per="camera")},
-        fixed=_fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_length,
-                                refine_principal_point, refine_extra_params),
+        groups=groups,
+        fixed=fixed or None,
         loss=loss,
     )
     index = ProblemIndex(image_ids, point_ids, camera_ids, np.stack([obs_image, obs_idx], axis=1),
-                         models[0] if len(models) == 1 else None, camera_models)
+                         models[0] if len(models) == 1 else None, camera_models, frame_ids, sensors)
     return problem, params, index
+
+
+def _rig_layout(rec: Reconstruction, image_ids, obs_image):
+    """The frames and sensors of a rig problem: ``(frame_ids, sensors, sensor_rows,
+    sensor_index, held)``: the frames that hold the problem's images (sorted by id), the
+    ``(rig_id, camera_id)`` of each row of ``"sensor_from_rig"`` (sorted), those rows (the
+    identity for a reference camera), each observation's row, and the rows held fixed."""
+    frame_of_image = {d: f.id for f in rec.frames.values() for d in f.image_ids}
+    frame_ids = np.array(sorted({frame_of_image[i] for i in image_ids.tolist()}), np.int64)
+    sensor_of_image = {}
+    for i in image_ids.tolist():
+        rig = rec.rigs[rec.frames[frame_of_image[i]].rig_id]
+        camera_id = rec.images[i].camera_id
+        sensor = rig.sensor(("CAMERA", camera_id))
+        if sensor is not None and not sensor.has_pose:
+            raise ValueError(f"camera {camera_id} of rig {rig.id} took image {i} ({rec.images[i].name}), "
+                             f"but the model holds no sensor_from_rig pose for it (HAS_POSE 0); "
+                             f"calibrate the rig first (COLMAP's rig_configurator), or make that camera "
+                             f"a rig of its own.")
+        sensor_of_image[i] = (rig.id, camera_id)
+    sensors = np.array(sorted(set(sensor_of_image.values())), np.int64).reshape(-1, 2)
+    sensor_row = {tuple(k): r for r, k in enumerate(sensors.tolist())}
+    identity = np.r_[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    rows = []
+    for rig_id, camera_id in sensors.tolist():
+        sensor = rec.rigs[rig_id].sensor(("CAMERA", camera_id))
+        rows.append(identity if sensor is None else compose_poses(identity, np.r_[sensor.qvec, sensor.tvec]))
+    # Each rig's own frame is held: its reference camera's row, or, where its reference took no
+    # image here (or is an IMU), its first camera's.
+    held = []
+    for rig_id in np.unique(sensors[:, 0]).tolist():
+        mine = [r for r, (rig, _) in enumerate(sensors.tolist()) if rig == rig_id]
+        reference = [r for r in mine if ("CAMERA", int(sensors[r, 1])) == rec.rigs[rig_id].ref_sensor]
+        held.append((reference or mine)[0])
+    sensor_index = np.array([sensor_row[sensor_of_image[i]] for i in obs_image.tolist()], np.int64)
+    return frame_ids, sensors, np.stack(rows), sensor_index, held
 
 
 def _fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_length, refine_principal_point,
@@ -247,16 +329,25 @@ def _fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_leng
 def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> Reconstruction:
     """A new reconstruction with the poses (quaternions normalised), intrinsics and point
     positions of `params`, and each point's ERROR recomputed as its mean reprojection error;
-    names, colours, keypoints and tracks are those of `rec`."""
+    names, colours, keypoints and tracks are those of `rec`. In a rig problem the frames'
+    poses and the rigs' sensor poses are updated and each image's pose is derived from them;
+    otherwise, where the model has (trivial) rigs, each frame takes its image's pose."""
     cameras = np.asarray(params.cameras, dtype=np.float64)
     points = np.asarray(params.points, dtype=np.float64)
     if "intrinsics" not in params.groups:
         raise ValueError("params.groups has no 'intrinsics' (params of to_problem expected).")
     intrinsics = np.asarray(params.groups["intrinsics"], dtype=np.float64)
     n_par = max(len(colmap_model_params(m)) for m in index.camera_models)
-    for what, array, shape in (("cameras", cameras, (index.image_ids.size, 7)),
-                               ("points", points, (index.point_ids.size, 3)),
-                               ("groups['intrinsics']", intrinsics, (index.camera_ids.size, n_par))):
+    rig_problem = index.frame_ids is not None
+    checked = [("cameras", cameras, ((index.frame_ids if rig_problem else index.image_ids).size, 7)),
+               ("points", points, (index.point_ids.size, 3)),
+               ("groups['intrinsics']", intrinsics, (index.camera_ids.size, n_par))]
+    if rig_problem:
+        if "sensor_from_rig" not in params.groups:
+            raise ValueError("params.groups has no 'sensor_from_rig' (params of to_problem of a rig model expected).")
+        sensor_rows = np.asarray(params.groups["sensor_from_rig"], dtype=np.float64)
+        checked.append(("groups['sensor_from_rig']", sensor_rows, (index.sensors.shape[0], 7)))
+    for what, array, shape in checked:
         if array.shape != shape:
             raise ValueError(f"params.{what} has shape {array.shape}, but the index expects {shape}.")
         if not np.isfinite(array).all():
@@ -276,19 +367,47 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
     new_images = {iid: dataclasses.replace(im, qvec=im.qvec.copy(), tvec=im.tvec.copy(), xys=im.xys.copy(),
                                            point3D_ids=im.point3D_ids.copy())
                   for iid, im in rec.images.items()}
-    for row, iid in enumerate(index.image_ids.tolist()):
+    new_rigs = {rid: dataclasses.replace(rig, sensors=[dataclasses.replace(x) for x in rig.sensors])
+                for rid, rig in rec.rigs.items()}
+    new_frames = {fid: dataclasses.replace(fr, qvec=fr.qvec.copy(), tvec=fr.tvec.copy(), data_ids=list(fr.data_ids))
+                  for fid, fr in rec.frames.items()}
+    frame_of_image = {d: fid for fid, fr in rec.frames.items() for d in fr.image_ids}
+    rows = index.frame_ids if rig_problem else index.image_ids
+    for row, record_id in enumerate(rows.tolist()):
         q = cameras[row, :4]
         norm = np.linalg.norm(q)
         if not norm > 0:
-            raise ValueError(f"params.cameras[{row}] (image {iid}) has a zero quaternion.")
-        new_images[iid].qvec = q / norm
-        new_images[iid].tvec = cameras[row, 4:7].copy()
+            what = "frame" if rig_problem else "image"
+            raise ValueError(f"params.cameras[{row}] ({what} {record_id}) has a zero quaternion.")
+        if rig_problem:
+            new_frames[record_id].qvec, new_frames[record_id].tvec = q / norm, cameras[row, 4:7].copy()
+            continue
+        new_images[record_id].qvec = q / norm
+        new_images[record_id].tvec = cameras[row, 4:7].copy()
+        if record_id in frame_of_image:  # a trivial rig: the image is its frame's reference
+            frame = new_frames[frame_of_image[record_id]]
+            frame.qvec, frame.tvec = q / norm, cameras[row, 4:7].copy()
+    if rig_problem:
+        for row, (rig_id, camera_id) in enumerate(index.sensors.tolist()):
+            sensor = new_rigs[rig_id].sensor(("CAMERA", camera_id))
+            if sensor is not None:
+                q = sensor_rows[row, :4]
+                if not np.linalg.norm(q) > 0:
+                    raise ValueError(f"params.groups['sensor_from_rig'][{row}] (camera {camera_id} of "
+                                     f"rig {rig_id}) has a zero quaternion.")
+                sensor.qvec, sensor.tvec = q / np.linalg.norm(q), sensor_rows[row, 4:7].copy()
+        for iid in index.image_ids.tolist():
+            frame = new_frames[frame_of_image[iid]]
+            rig = new_rigs[frame.rig_id]
+            sensor = rig.sensor(("CAMERA", new_images[iid].camera_id))
+            pose = image_pose_in_frame(frame, sensor)
+            new_images[iid].qvec, new_images[iid].tvec = pose[:4], pose[4:]
     new_points = {pid: dataclasses.replace(p, xyz=p.xyz.copy(), rgb=p.rgb.copy(), image_ids=p.image_ids.copy(),
                                            point2D_idxs=p.point2D_idxs.copy())
                   for pid, p in rec.points3D.items()}
     for row, pid in enumerate(index.point_ids.tolist()):
         new_points[pid].xyz = points[row].copy()
-    out = Reconstruction(new_cameras, new_images, new_points)
+    out = Reconstruction(new_cameras, new_images, new_points, new_rigs, new_frames)
     for pid, error in mean_reprojection_errors(out).items():
         out.points3D[pid].error = error
     return out

@@ -1,12 +1,18 @@
-"""The COLMAP model in memory: cameras, images, points3D and a reconstruction of them, with
-exact equality and readable differences."""
+"""The COLMAP model in memory: cameras, images, points3D, the rigs and frames of COLMAP 3.12+,
+and a reconstruction of them, with exact equality and readable differences."""
 
 import dataclasses
+from typing import Optional
 
 import numpy as np
 
-# The three parts of a model, in the order of its files.
+# The three parts every model has, in the order of its files.
 KINDS = ("cameras", "images", "points3D")
+# The two parts a COLMAP 3.12+ model adds: rigs of sensors, and frames (what one rig captured
+# at one instant).
+RIG_KINDS = ("rigs", "frames")
+# The sensor types of a rig, as COLMAP numbers them (its SensorType; -1 is INVALID).
+SENSOR_TYPES = {"CAMERA": 0, "IMU": 1}
 
 
 @dataclasses.dataclass(eq=False)
@@ -94,13 +100,132 @@ class Point3D:
         return not _point_differences(self, other)
 
 
+def _pose_or_none(values):
+    return None if values is None else np.asarray(values, dtype=np.float64).reshape(-1)
+
+
+@dataclasses.dataclass(eq=False)
+class RigSensor:
+    """A sensor of a rig other than its reference: ``type`` ``"CAMERA"`` (``id`` a camera id)
+    or ``"IMU"``, and its pose ``sensor_from_rig`` as ``qvec = (w, x, y, z)`` and ``tvec``, or
+    both ``None`` where COLMAP does not know it (``HAS_POSE 0``)."""
+
+    type: str
+    id: int
+    qvec: Optional[np.ndarray] = None
+    tvec: Optional[np.ndarray] = None
+
+    def __post_init__(self):
+        self.type, self.id = str(self.type), int(self.id)
+        self.qvec = _pose_or_none(self.qvec)
+        self.tvec = _pose_or_none(self.tvec)
+
+    @property
+    def has_pose(self) -> bool:
+        return self.qvec is not None
+
+    @property
+    def key(self) -> tuple:
+        return (self.type, self.id)
+
+
+@dataclasses.dataclass(eq=False)
+class Rig:
+    """A rig (COLMAP 3.12+): sensors mounted together. ``ref_sensor`` is ``(type, id)`` of the
+    reference sensor, whose frame is the rig's (``None`` for a rig without sensors); ``sensors``
+    are the others, each with its pose ``sensor_from_rig``, in file order."""
+
+    id: int
+    ref_sensor: Optional[tuple]
+    sensors: list = ()
+
+    def __post_init__(self):
+        self.id = int(self.id)
+        if self.ref_sensor is not None:
+            self.ref_sensor = (str(self.ref_sensor[0]), int(self.ref_sensor[1]))
+        self.sensors = list(self.sensors)
+
+    def sensor(self, key) -> Optional[RigSensor]:
+        """The non-reference sensor ``(type, id)``, or None."""
+        return next((s for s in self.sensors if s.key == tuple(key)), None)
+
+    def __eq__(self, other):
+        if not isinstance(other, Rig):
+            return NotImplemented
+        return not _rig_differences(self, other, 0.0)
+
+
+@dataclasses.dataclass(eq=False)
+class Frame:
+    """A frame (COLMAP 3.12+): what the sensors of one rig captured at one instant. Its pose
+    ``rig_from_world`` is ``qvec = (w, x, y, z)`` and ``tvec``; ``data_ids`` are
+    ``(sensor_type, sensor_id, data_id)`` triples, a camera's data id being an image id. An
+    image's pose is then ``sensor_from_rig ∘ rig_from_world`` (identity for the reference
+    sensor)."""
+
+    id: int
+    rig_id: int
+    qvec: np.ndarray
+    tvec: np.ndarray
+    data_ids: list = ()
+
+    def __post_init__(self):
+        self.id, self.rig_id = int(self.id), int(self.rig_id)
+        self.qvec = np.asarray(self.qvec, dtype=np.float64).reshape(-1)
+        self.tvec = np.asarray(self.tvec, dtype=np.float64).reshape(-1)
+        self.data_ids = [(str(t), int(s), int(d)) for t, s, d in self.data_ids]
+
+    @property
+    def image_ids(self) -> list:
+        return [d for t, _, d in self.data_ids if t == "CAMERA"]
+
+    def __eq__(self, other):
+        if not isinstance(other, Frame):
+            return NotImplemented
+        return not _frame_differences(self, other, 0.0)
+
+
+def _quaternion_product(a, b):
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _rotate(q, v):
+    return _quaternion_product(_quaternion_product(q, np.r_[0.0, v]), q * np.array([1, -1, -1, -1]))[1:]
+
+
+def compose_poses(first, second) -> np.ndarray:
+    """``first ∘ second`` of two poses ``(qw, qx, qy, qz, tx, ty, tz)`` (apply `second` first),
+    quaternions normalised, in float64 on the host."""
+    q1, q2 = first[:4] / np.linalg.norm(first[:4]), second[:4] / np.linalg.norm(second[:4])
+    return np.r_[_quaternion_product(q1, q2), _rotate(q1, second[4:]) + first[4:]]
+
+
+def image_pose_in_frame(frame: Frame, sensor: Optional[RigSensor]) -> np.ndarray:
+    """The pose ``T_cam_world`` an image of `frame` taken by `sensor` has: ``sensor_from_rig ∘
+    rig_from_world``, or the frame's own pose for the rig's reference sensor (`sensor` None)."""
+    rig_from_world = np.r_[frame.qvec, frame.tvec]
+    if sensor is None:
+        return compose_poses(np.r_[1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], rig_from_world)
+    return compose_poses(np.r_[sensor.qvec, sensor.tvec], rig_from_world)
+
+
 @dataclasses.dataclass(eq=False)
 class Reconstruction:
-    """A COLMAP sparse model: dicts keyed by COLMAP id (ids need not be contiguous)."""
+    """A COLMAP sparse model: dicts keyed by COLMAP id (ids need not be contiguous). `rigs` and
+    `frames` are empty for a model without them (COLMAP before 3.12)."""
 
     cameras: dict
     images: dict
     points3D: dict
+    rigs: dict = None
+    frames: dict = None
+
+    def __post_init__(self):
+        self.rigs = {} if self.rigs is None else self.rigs
+        self.frames = {} if self.frames is None else self.frames
 
     @property
     def num_observations(self) -> int:
@@ -117,8 +242,9 @@ class Reconstruction:
         return not differences(self, other)
 
     def __repr__(self):
+        rigs = f", {len(self.rigs)} rigs, {len(self.frames)} frames" if self.rigs or self.frames else ""
         return (f"Reconstruction({len(self.cameras)} cameras, {len(self.images)} images, "
-                f"{len(self.points3D)} points3D, {self.num_observations} observations)")
+                f"{len(self.points3D)} points3D, {self.num_observations} observations{rigs})")
 
 
 def _image_differences(a: Image, b: Image, pose_atol: float) -> list:
@@ -154,14 +280,44 @@ def _point_differences(a: Point3D, b: Point3D, error_atol: float = 0.0) -> list:
     return out
 
 
+def _close(x, y, atol) -> bool:
+    if x is None or y is None:
+        return x is None and y is None
+    return x.shape == y.shape and bool((np.abs(x - y) <= atol).all())
+
+
+def _rig_differences(a: Rig, b: Rig, pose_atol: float) -> list:
+    where = f"rig {a.id}"
+    if (a.id, a.ref_sensor) != (b.id, b.ref_sensor):
+        return [f"{where}: (id, ref_sensor) {(a.id, a.ref_sensor)} != {(b.id, b.ref_sensor)}"]
+    if [s.key for s in a.sensors] != [s.key for s in b.sensors]:
+        return [f"{where}: sensors {[s.key for s in a.sensors]} != {[s.key for s in b.sensors]}"]
+    pose = lambda s: None if s.qvec is None else s.qvec.tolist() + s.tvec.tolist()
+    return [f"{where}: sensor {x.key} pose {pose(x)} != {pose(y)}"
+            for x, y in zip(a.sensors, b.sensors)
+            if not (_close(x.qvec, y.qvec, pose_atol) and _close(x.tvec, y.tvec, pose_atol))]
+
+
+def _frame_differences(a: Frame, b: Frame, pose_atol: float) -> list:
+    where = f"frame {a.id}"
+    out = []
+    if (a.id, a.rig_id, a.data_ids) != (b.id, b.rig_id, b.data_ids):
+        out.append(f"{where}: (id, rig_id, data_ids) {(a.id, a.rig_id, a.data_ids)} != "
+                   f"{(b.id, b.rig_id, b.data_ids)}")
+    for field in ("qvec", "tvec"):
+        if not _close(getattr(a, field), getattr(b, field), pose_atol):
+            out.append(f"{where}: {field} {getattr(a, field).tolist()} != {getattr(b, field).tolist()}")
+    return out
+
+
 def differences(a: Reconstruction, b: Reconstruction, *, pose_atol: float = 0.0,
                 error_atol: float = 0.0) -> list:
     """What differs between two reconstructions, as readable lines (empty when equal).
 
-    Everything is compared exactly except image poses (``qvec``, ``tvec``: to `pose_atol`) and
-    the ERROR field (to `error_atol`)."""
+    Everything is compared exactly except poses (of images, frames and rig sensors: ``qvec``,
+    ``tvec`` to `pose_atol`) and the ERROR field (to `error_atol`)."""
     out = []
-    for kind in KINDS:
+    for kind in KINDS + RIG_KINDS:
         da, db = getattr(a, kind), getattr(b, kind)
         if set(da) != set(db):
             only_a, only_b = sorted(set(da) - set(db)), sorted(set(db) - set(da))
@@ -173,6 +329,10 @@ def differences(a: Reconstruction, b: Reconstruction, *, pose_atol: float = 0.0,
                     out.append(f"camera {key}: {x} != {y}")
             elif kind == "images":
                 out.extend(_image_differences(x, y, pose_atol))
+            elif kind == "rigs":
+                out.extend(_rig_differences(x, y, pose_atol))
+            elif kind == "frames":
+                out.extend(_frame_differences(x, y, pose_atol))
             else:
                 out.extend(_point_differences(x, y, error_atol))
     return out

@@ -1,5 +1,6 @@
-"""The COLMAP text format: parsing ``cameras.txt``, ``images.txt`` and ``points3D.txt`` with
-errors at ``file:line``, and writing them with floats that read back exactly."""
+"""The COLMAP text format: parsing ``cameras.txt``, ``images.txt``, ``points3D.txt`` and (COLMAP
+3.12+) ``rigs.txt`` and ``frames.txt`` with errors at ``file:line``, and writing them with floats
+that read back exactly."""
 
 import re
 from pathlib import Path
@@ -7,14 +8,14 @@ from pathlib import Path
 import numpy as np
 
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED, colmap_unsupported_hint
-from ._checks import INT32_MAX, Locator
-from ._model import Camera, Image, Point3D, Reconstruction
+from ._checks import INT32_MAX, UINT32_MAX, Locator
+from ._model import SENSOR_TYPES, Camera, Frame, Image, Point3D, Reconstruction, Rig, RigSensor
 
 
 class _TextFile:
     """Lines of a text file, with helpers that name ``file:line`` in errors."""
 
-    _HEADER = re.compile(r"#\s*Number of (cameras|images|points)\s*:\s*(\d+)")
+    _HEADER = re.compile(r"#\s*Number of (cameras|images|points|rigs|frames)\s*:\s*(\d+)")
 
     def __init__(self, path: Path, kind: str):
         self.path = path
@@ -50,8 +51,7 @@ class _TextFile:
 
     def check_count(self, count: int):
         if self.claimed is not None and self.claimed[0] != count:
-            what = {"cameras": "cameras", "images": "images", "points": "points"}[self.kind]
-            raise ValueError(f"{self.path}:{self.claimed[1]}: the header says {self.claimed[0]} {what} "
+            raise ValueError(f"{self.path}:{self.claimed[1]}: the header says {self.claimed[0]} {self.kind} "
                              f"but the file holds {count} (truncated?).")
 
     def where(self, line_no):
@@ -179,6 +179,90 @@ def _read_points(path: Path, locate: Locator) -> dict:
 READERS = (_read_cameras, _read_images, _read_points)
 
 
+def _sensor_type(token, where, what) -> str:
+    if token not in SENSOR_TYPES:
+        raise ValueError(f"{where}: {what} must be one of {', '.join(SENSOR_TYPES)}, got {token!r}.")
+    return token
+
+
+def _read_rigs(path: Path, locate: Locator) -> dict:
+    f = _TextFile(path, "rigs")
+    rigs = {}
+    for line_no, tokens in f.records():
+        where = f.where(line_no)
+        if len(tokens) < 2:
+            raise ValueError(f"{where}: expected RIG_ID NUM_SENSORS [REF_SENSOR_TYPE REF_SENSOR_ID "
+                             f"then (SENSOR_TYPE SENSOR_ID HAS_POSE [QW QX QY QZ TX TY TZ]) per other "
+                             f"sensor], found {len(tokens)} values.")
+        rid = _parse_int(tokens[0], where, "RIG_ID", 0, UINT32_MAX)
+        count = _parse_int(tokens[1], where, f"NUM_SENSORS of rig {rid}", 0, UINT32_MAX)
+        ref, sensors, k = None, [], 2
+        if count:
+            if len(tokens) < 4:
+                raise ValueError(f"{where}: rig {rid} has {count} sensors but no REF_SENSOR_TYPE "
+                                 f"REF_SENSOR_ID.")
+            ref = (_sensor_type(tokens[2], where, f"the REF_SENSOR_TYPE of rig {rid}"),
+                   _parse_int(tokens[3], where, f"the REF_SENSOR_ID of rig {rid}", 0, UINT32_MAX))
+            k = 4
+        for j in range(1, count):
+            what = f"sensor {j} of rig {rid}"
+            if len(tokens) < k + 3:
+                raise ValueError(f"{where}: rig {rid} has {count} sensors, but the line ends before "
+                                 f"{what} (SENSOR_TYPE SENSOR_ID HAS_POSE).")
+            kind = _sensor_type(tokens[k], where, f"the SENSOR_TYPE of {what}")
+            sid = _parse_int(tokens[k + 1], where, f"the SENSOR_ID of {what}", 0, UINT32_MAX)
+            has_pose = _parse_int(tokens[k + 2], where, f"HAS_POSE of {what}", 0, 1)
+            k += 3
+            pose = None
+            if has_pose:
+                if len(tokens) < k + 7:
+                    raise ValueError(f"{where}: {what} has HAS_POSE 1 but fewer than 7 pose values "
+                                     f"(QW QX QY QZ TX TY TZ) follow.")
+                pose = _parse_floats(tokens[k:k + 7], where, f"the sensor_from_rig pose of {what}")
+                if not np.linalg.norm(pose[:4]) > 0:
+                    raise ValueError(f"{where}: {what} has a zero quaternion.")
+                k += 7
+            sensors.append(RigSensor(kind, sid, *((pose[:4], pose[4:]) if has_pose else (None, None))))
+        if k != len(tokens):
+            raise ValueError(f"{where}: {len(tokens) - k} values after the {count} sensors of rig "
+                             f"{rid} (is NUM_SENSORS right?).")
+        locate.add("rigs", rid, line_no, where, f.where)
+        rigs[rid] = Rig(rid, ref, sensors)
+    f.check_count(len(rigs))
+    return rigs
+
+
+def _read_frames(path: Path, locate: Locator) -> dict:
+    f = _TextFile(path, "frames")
+    frames = {}
+    for line_no, tokens in f.records():
+        where = f.where(line_no)
+        if len(tokens) < 10:
+            raise ValueError(f"{where}: expected FRAME_ID RIG_ID QW QX QY QZ TX TY TZ NUM_DATA_IDS "
+                             f"then (SENSOR_TYPE SENSOR_ID DATA_ID) triples, found {len(tokens)} values.")
+        fid = _parse_int(tokens[0], where, "FRAME_ID", 0, UINT32_MAX)
+        rid = _parse_int(tokens[1], where, f"the RIG_ID of frame {fid}", 0, UINT32_MAX)
+        pose = _parse_floats(tokens[2:9], where, f"the rig_from_world pose of frame {fid}")
+        if not np.linalg.norm(pose[:4]) > 0:
+            raise ValueError(f"{where}: frame {fid} has a zero quaternion.")
+        count = _parse_int(tokens[9], where, f"NUM_DATA_IDS of frame {fid}", 0)
+        if len(tokens) != 10 + 3 * count:
+            raise ValueError(f"{where}: frame {fid} has NUM_DATA_IDS {count}, so {10 + 3 * count} "
+                             f"values, found {len(tokens)}.")
+        data = [(_sensor_type(tokens[k], where, f"a SENSOR_TYPE of frame {fid}"),
+                 _parse_int(tokens[k + 1], where, f"a SENSOR_ID of frame {fid}", 0, UINT32_MAX),
+                 _parse_int(tokens[k + 2], where, f"a DATA_ID of frame {fid}", 0))
+                for k in range(10, len(tokens), 3)]
+        locate.add("frames", fid, line_no, where, f.where)
+        frames[fid] = Frame(fid, rid, pose[:4], pose[4:], data)
+    f.check_count(len(frames))
+    return frames
+
+
+# The readers of rigs.txt and frames.txt, in the order of RIG_KINDS.
+RIG_READERS = (_read_rigs, _read_frames)
+
+
 def _comments(*lines) -> list:
     """The header lines of a file, as COLMAP writes them."""
     return [f"# {line}\n" for line in lines]
@@ -225,3 +309,28 @@ def contents(rec: Reconstruction) -> dict:
         "images": "".join(imgs).encode("utf-8"),
         "points3D": "".join(pts).encode("utf-8"),
     }
+
+def rig_contents(rec: Reconstruction) -> dict:
+    """``rigs.txt`` and ``frames.txt`` of `rec` as ``{kind: bytes}``."""
+    rigs = _comments("Rig calib list with one line of data per calib:",
+                     "  RIG_ID, NUM_SENSORS, REF_SENSOR_TYPE, REF_SENSOR_ID, SENSORS[] as (SENSOR_TYPE, "
+                     "SENSOR_ID, HAS_POSE, [QW, QX, QY, QZ, TX, TY, TZ])",
+                     f"Number of rigs: {len(rec.rigs)}")
+    for rig in rec.rigs.values():
+        fields = [str(rig.id), str(len(rig.sensors) + (rig.ref_sensor is not None))]
+        if rig.ref_sensor is not None:
+            fields += [rig.ref_sensor[0], str(rig.ref_sensor[1])]
+        for s in rig.sensors:
+            fields += [s.type, str(s.id), str(int(s.has_pose))]
+            if s.has_pose:
+                fields += map(repr, s.qvec.tolist() + s.tvec.tolist())
+        rigs.append(" ".join(fields) + "\n")
+    frames = _comments("Frame list with one line of data per frame:",
+                       "  FRAME_ID, RIG_ID, RIG_FROM_WORLD[QW, QX, QY, QZ, TX, TY, TZ], NUM_DATA_IDS, "
+                       "DATA_IDS[] as (SENSOR_TYPE, SENSOR_ID, DATA_ID)",
+                       f"Number of frames: {len(rec.frames)}")
+    for fr in rec.frames.values():
+        pose = " ".join(map(repr, fr.qvec.tolist() + fr.tvec.tolist()))
+        data = "".join(f" {t} {s} {d}" for t, s, d in fr.data_ids)
+        frames.append(f"{fr.id} {fr.rig_id} {pose} {len(fr.data_ids)}{data}\n")
+    return {"rigs": "".join(rigs).encode("utf-8"), "frames": "".join(frames).encode("utf-8")}
