@@ -121,6 +121,10 @@ def _parser():
                        help=f"COLMAP: hold {what} of every camera, as COLMAP's "
                             f"BundleAdjustmentOptions.refine_{kind.replace('-', '_')} = false does "
                             "(COLMAP's own default holds the principal point)")
+    p.add_argument("--fix-sensor-from-rig", action="store_true",
+                   help="COLMAP 3.12+ rigs: hold every camera's pose in its rig (a calibrated rig), as "
+                        "COLMAP's BundleAdjustmentOptions.refine_sensor_from_rig = false does; by default "
+                        "they are refined, shared by the rig's frames")
     p.add_argument("--normalize", action="store_true",
                    help="BAL: solve the scene moved and scaled as Ceres' BALProblem::Normalize does "
                         "(median point at the origin, points' median absolute deviation 100) and map "
@@ -348,7 +352,7 @@ def _load(args):
         problem, params, index = colmap.to_problem(
             rec, refine_intrinsics=not args.fix_intrinsics, refine_focal_length=not args.fix_focal_length,
             refine_principal_point=not args.fix_principal_point, refine_extra_params=not args.fix_extra_params,
-            camera_pairs=pairs, dtype=dtype,
+            refine_sensor_from_rig=not args.fix_sensor_from_rig, camera_pairs=pairs, dtype=dtype,
             loss=_loss_object(args.loss))
         used_cameras = {image.camera_id for image in rec.images.values()}
         counts = dict(images=len(rec.images), cameras=len(used_cameras), points=len(rec.points3D),
@@ -371,9 +375,10 @@ def _load(args):
 
         return problem, params, counts, write
 
-    colmap_only = [flag for flag, given in _intrinsics_flags(args) if given]
+    colmap_only = [flag for flag, given in _colmap_flags(args) if given]
     if colmap_only:
-        raise ValueError(f"{', '.join(colmap_only)}: COLMAP models only; BAL cameras hold f, k1, k2 in the camera rows.")
+        raise ValueError(f"{', '.join(colmap_only)}: COLMAP models only (BAL cameras hold f, k1, k2 in the "
+                         f"camera rows, and BAL has no rigs).")
     data = bal.read(path)
     ratio = bal.offset_ratio(data)
     if not args.normalize and ratio > _FAR_FROM_THE_ORIGIN:
@@ -404,10 +409,12 @@ def _load(args):
     return problem, params, counts, write
 
 
-def _intrinsics_flags(args):
-    """``(flag, given)`` of the options that hold COLMAP intrinsics, for refusing them elsewhere."""
+def _colmap_flags(args):
+    """``(flag, given)`` of the options for COLMAP models only (they hold intrinsics or rig
+    sensor poses), for refusing them elsewhere."""
     return (("--fix-intrinsics", args.fix_intrinsics), ("--fix-focal-length", args.fix_focal_length),
-            ("--fix-principal-point", args.fix_principal_point), ("--fix-extra-params", args.fix_extra_params))
+            ("--fix-principal-point", args.fix_principal_point), ("--fix-extra-params", args.fix_extra_params),
+            ("--fix-sensor-from-rig", args.fix_sensor_from_rig))
 
 
 def _load_g2o(args, path, dtype):
@@ -419,7 +426,7 @@ def _load_g2o(args, path, dtype):
     not_here = [flag for flag, given in (
         ("--normalize", args.normalize), ("--pose se3", args.pose != "angle-axis"),
         ("--perturb-rotation", args.perturb_rotation), ("--perturb-translation", args.perturb_translation),
-        ("--perturb-points", args.perturb_points), *_intrinsics_flags(args),
+        ("--perturb-points", args.perturb_points), *_colmap_flags(args),
         ("--loss", args.loss is not None)) if given]
     if not_here:
         raise ValueError(f"{', '.join(not_here)}: not for g2o pose graphs.")

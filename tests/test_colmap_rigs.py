@@ -2,6 +2,7 @@
 COLMAP wrote: tests/data/make_colmap_rigs.py), their checks, and rig problems, in which the
 images of one frame move together."""
 
+import copy
 import dataclasses
 import filecmp
 import json
@@ -153,7 +154,7 @@ def test_trivial_rigs_give_the_problem_of_a_model_without_rigs():
     trivial = colmap.read(TRIVIAL / "bin")
     assert not colmap.moves_images_together(trivial)
     plain = colmap.Reconstruction(trivial.cameras, trivial.images, trivial.points3D)
-    (problem, params, index), (_, plain_params, _) = colmap.to_problem(trivial), colmap.to_problem(plain)
+    (_, params, index), (_, plain_params, _) = colmap.to_problem(trivial), colmap.to_problem(plain)
     assert index.frame_ids is None and set(params.groups) == {"intrinsics"}
     for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(plain_params)):
         np.testing.assert_array_equal(a, b)
@@ -235,3 +236,89 @@ def test_cli_solves_a_rig_model_and_writes_its_rigs_and_frames(tmp_path, capsys)
     assert sorted(p.name for p in written.iterdir()) == ["cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]
     refined = colmap.read(written)
     assert set(refined.frames) == set(range(1, 7)) and refined.rigs[7].sensors[0].has_pose is False
+    # A calibrated rig: --fix-sensor-from-rig keeps every sensor pose as it was.
+    assert main(["solve", "--no-compilation-cache", str(model), "--json", "--quiet", "--max-iterations", "3",
+                 "--fix-sensor-from-rig", "--output", str(tmp_path / "held")]) == 0
+    held = colmap.read(json.loads(capsys.readouterr().out)["output_model"])
+    start = colmap.read(model)
+    for rig_id, rig in held.rigs.items():
+        for sensor, before in zip(rig.sensors, start.rigs[rig_id].sensors):
+            assert (sensor.qvec is None and before.qvec is None) or (
+                np.array_equal(sensor.qvec, before.qvec) and np.array_equal(sensor.tvec, before.tvec))
+    assert main(["solve", "data/problem-49-7776-pre.txt.bz2", "--fix-sensor-from-rig"]) == 2
+    assert "--fix-sensor-from-rig: COLMAP models only" in capsys.readouterr().err
+
+
+def _with_rig(rec, rig, frames=None):
+    return dataclasses.replace(rec, rigs={**rec.rigs, rig.id: rig}, frames=rec.frames if frames is None else frames)
+
+
+def test_one_sensor_row_is_held_per_set_of_cameras_that_frames_link(rigs):
+    # Rig 2 referenced by an IMU: its cameras 3 and 4 share frames, so only camera 3's row (the
+    # first) is held. Rig 1 split into frames of one image each: cameras 1 and 2 are not linked,
+    # so both rows are held (camera 2's pose in the rig cannot be observed).
+    identity = ([1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    imu_rig = colmap.Rig(2, ("IMU", 9), [colmap.RigSensor("CAMERA", 3, *identity), rigs.rigs[2].sensors[0]])
+    frames = dict(rigs.frames)
+    for fid in (1, 2, 3):
+        first, second = frames[fid].data_ids
+        frames[fid] = dataclasses.replace(frames[fid], data_ids=[first])
+        frames[10 + fid] = dataclasses.replace(frames[fid], id=10 + fid, data_ids=[second])
+    model = _with_rig(rigs, imu_rig, frames)
+    colmap.check(model)
+    problem, params, index = colmap.to_problem(model)
+    assert index.frame_ids.tolist() == [1, 2, 3, 4, 5, 6, 11, 12, 13]
+    mask = problem.fixed["sensor_from_rig"].resolve(4, 6, np.float64, xp=np)[:, 0]
+    assert index.sensors.tolist() == [[1, 1], [1, 2], [2, 3], [2, 4]] and mask.tolist() == [1, 1, 1, 0]
+    np.testing.assert_array_equal(params.groups["sensor_from_rig"][2], [1, 0, 0, 0, 0, 0, 0])
+
+
+def test_an_image_without_observations_follows_its_frame(rigs):
+    # Image 2 (camera 2, frame 1) loses its observations: no row, but its pose follows frame 1.
+    points = {}
+    for pid, p in rigs.points3D.items():
+        keep = p.image_ids != 2
+        points[pid] = dataclasses.replace(p, image_ids=p.image_ids[keep], point2D_idxs=p.point2D_idxs[keep])
+    images = {**rigs.images, 2: dataclasses.replace(rigs.images[2], point3D_ids=np.full_like(rigs.images[2].point3D_ids, -1))}
+    model = dataclasses.replace(rigs, images=images, points3D=points)
+    before = copy.deepcopy(model)
+    problem, params, index = colmap.to_problem(model)
+    assert 2 not in index.image_ids and index.frame_ids.tolist() == [1, 2, 3, 4, 5, 6]
+    moved = dataclasses.replace(params, cameras=params.cameras.at[0, 4].add(0.5))
+    out = colmap.from_params(model, index, moved)
+    colmap.check(out)  # image 2 moved with frame 1
+    assert out.images[2].tvec[0] != model.images[2].tvec[0]
+    assert colmap.differences(model, before) == []  # from_params left its input alone
+    plain = colmap.Reconstruction(model.cameras, model.images, model.points3D)
+    with pytest.raises(ValueError, match=r"image 2 \(camera000002_frame000000.png\) observes no point3D"):
+        colmap.to_problem(plain)  # without rigs, nothing would hold that image
+
+
+def test_mixed_camera_models_in_a_rig_solve(rigs):
+    # Camera 4 (rig 2's second) becomes a PINHOLE camera: a rig problem with two models.
+    cameras = {**rigs.cameras, 4: colmap.Camera(4, "PINHOLE", 1024, 768, [1280.0, 1280.0, 512.0, 384.0])}
+    model = dataclasses.replace(_perturbed(rigs, seed=2), cameras=cameras)
+    problem, params, index = colmap.to_problem(model)
+    assert isinstance(problem.residual.image_residual, colmap.MixedColmapReprojection)
+    assert index.model is None and index.camera_models == ("SIMPLE_RADIAL",) * 3 + ("PINHOLE",)
+    solution = solve(problem, params, solver=jaxba.LevenbergMarquardt(max_iterations=20))
+    # Down to what PINHOLE cannot fit of camera 4's distortion (k = 0.05): 0.45 of 1.6e5.
+    assert float(solution.initial_cost) > 1e4 and float(solution.final_cost) < 1.0
+    out = colmap.from_params(model, index, solution.value)
+    colmap.check(out)
+    assert out.cameras[4].model == "PINHOLE" and out.cameras[4].params.size == 4
+
+
+def test_header_counts_and_truncated_frames_are_refused(tmp_path):
+    model = _copy(RIGS / "txt", tmp_path)
+    _edit_line(model / "rigs.txt", 3, lambda s: s.replace("3", "4"))
+    with pytest.raises(ValueError, match=r"rigs\.txt:3: the header says 4 rigs but the file holds 3"):
+        colmap.read(model)
+    binary = _copy(RIGS / "bin", tmp_path / "b")
+    data = (binary / "frames.bin").read_bytes()
+    (binary / "frames.bin").write_bytes(data[:100])
+    with pytest.raises(ValueError, match=r"frames\.bin at byte \d+: the file is truncated"):
+        colmap.read(binary)
+    (binary / "frames.bin").write_bytes(data + b"\0")
+    with pytest.raises(ValueError, match=r"frames\.bin at byte 608: 1 trailing bytes after the last frame"):
+        colmap.read(binary)

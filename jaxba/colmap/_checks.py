@@ -11,6 +11,7 @@ from ._model import KINDS, RIG_KINDS, SENSOR_TYPES, Reconstruction, image_pose_i
 INT32_MAX = 2**31 - 1
 UINT32_MAX = 2**32 - 1
 INT64_MAX = 2**63 - 1
+UINT64_MAX = 2**64 - 1
 _SINGULAR = {"cameras": "camera", "images": "image", "points3D": "point3D", "rigs": "rig", "frames": "frame"}
 # How far an image's stored pose may lie from its frame's pose composed with its sensor's
 # (quaternion entries; translation relative to 1 + its size): COLMAP writes both from one
@@ -175,6 +176,8 @@ def _check_rigs(rec: Reconstruction, locate: Locator) -> None:
             if kind not in SENSOR_TYPES:
                 raise ValueError(f"{where}: rig {rig.id} has a sensor of type {kind!r}; COLMAP's are "
                                  f"{', '.join(SENSOR_TYPES)}.")
+            if not 0 <= sid <= UINT32_MAX:
+                raise ValueError(f"{where}: rig {rig.id} has {kind} id {sid}, outside 0..{UINT32_MAX}.")
             if kind == "CAMERA":
                 if sid not in rec.cameras:
                     raise ValueError(f"{where}: rig {rig.id} names camera {sid}, which is not in the cameras.")
@@ -201,6 +204,8 @@ def _check_rigs(rec: Reconstruction, locate: Locator) -> None:
                 and np.isfinite(fr.tvec).all() and np.linalg.norm(fr.qvec) > 0):
             raise ValueError(f"{where}: frame {fr.id} needs a non-zero qvec of 4 and a tvec of 3 finite numbers.")
         for kind, sid, data_id in fr.data_ids:
+            if not 0 <= data_id <= UINT64_MAX:
+                raise ValueError(f"{where}: frame {fr.id} has data id {data_id}, outside 0..{UINT64_MAX}.")
             if (kind, sid) != rig.ref_sensor and rig.sensor((kind, sid)) is None:
                 raise ValueError(f"{where}: frame {fr.id} holds data of {kind} {sid}, which is not a "
                                  f"sensor of its rig {rig.id}.")
@@ -214,8 +219,9 @@ def _check_rigs(rec: Reconstruction, locate: Locator) -> None:
                                  f"{sid}, but the image's camera is {image.camera_id} "
                                  f"({locate('images', data_id)}).")
             if data_id in frame_of_image:
-                raise ValueError(f"{where}: image {data_id} is in frame {fr.id} and in frame "
-                                 f"{frame_of_image[data_id]}; an image belongs to one frame.")
+                first = frame_of_image[data_id]
+                raise ValueError(f"{where}: image {data_id} is in frame {fr.id} and in frame {first} "
+                                 f"({locate('frames', first)}); an image belongs to one frame.")
             frame_of_image[data_id] = fr.id
     for im in rec.images.values():
         fid = frame_of_image.get(im.id)

@@ -106,7 +106,8 @@ def mean_reprojection_errors(rec: Reconstruction) -> dict:
 class ProblemIndex:
     """How the rows of a `to_problem` problem map to COLMAP ids.
 
-    - `image_ids[r]`: the COLMAP image of camera row ``r`` (sorted by id).
+    - `image_ids[r]`: the COLMAP image of camera row ``r`` (sorted by id); in a rig problem,
+      the images with observations, sorted.
     - `point_ids[r]`: the COLMAP point3D of point row ``r`` (sorted by id).
     - `camera_ids[r]`: the COLMAP camera of row ``r`` of the group ``"intrinsics"``.
     - `observations[k]`: ``(image_id, point2D_idx)`` of observation ``k``, in the order given
@@ -174,15 +175,16 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
 
     **Rigs** (COLMAP 3.12+): where a rig holds a camera besides its reference sensor
     (`moves_images_together`), the problem is a rig problem: one camera row per frame that
-    holds images, its ``rig_from_world``, and the group ``"sensor_from_rig"`` with one SE(3) row
-    per ``(rig, camera)`` that took an image, shared by all that rig's frames, so that the
-    images of one frame move together (residual `RigColmapReprojection`; the intrinsics are
-    then indexed per observation). The reference camera's row is the identity and held; for a
-    rig whose reference sensor is no camera of the problem (an IMU), its first camera's row is
-    held instead, since frame and sensor poses otherwise trade one rigid motion per rig. With
-    ``refine_sensor_from_rig=False`` every sensor pose is held. A camera whose
-    ``sensor_from_rig`` COLMAP does not know (``HAS_POSE 0``) and that took images is refused.
-    A model with trivial rigs gives the problem of a model without rigs.
+    holds observed images, its ``rig_from_world``, and the group ``"sensor_from_rig"`` with one
+    SE(3) row per ``(rig, camera)`` that took an observed image, shared by all that rig's
+    frames, so that the images of one frame move together (residual `RigColmapReprojection`;
+    the intrinsics are then indexed per observation). Images without observations are no
+    rows: their poses follow their frames. The reference camera's row is the identity; one row
+    is held per set of a rig's cameras that its frames link (`_gauge_rows`), since frame and
+    sensor poses otherwise trade a rigid motion. With ``refine_sensor_from_rig=False`` every
+    sensor pose is held. A camera whose ``sensor_from_rig`` COLMAP does not know (``HAS_POSE
+    0``) and that took observed images is refused. A model with trivial rigs gives the problem
+    of a model without rigs.
     """
     check(rec)
     image_ids = np.array(sorted(rec.images), dtype=np.int64)
@@ -190,20 +192,24 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     if not image_ids.size or not point_ids.size:
         raise ValueError(f"the reconstruction has {image_ids.size} images and {point_ids.size} points3D; "
                          f"a problem needs at least one of each.")
-    camera_ids = np.array(sorted({rec.images[i].camera_id for i in image_ids.tolist()}), dtype=np.int64)
-    camera_models = tuple(rec.cameras[cid].model for cid in camera_ids.tolist())
-    models = tuple(sorted(set(camera_models), key=list(COLMAP_CAMERA_MODELS).index))
     for pid in point_ids.tolist():
         if rec.points3D[pid].track_length == 0:
             raise ValueError(f"point3D {pid} has an empty track; an unobserved point cannot be adjusted.")
     obs_image, obs_idx, point_index = _observations(rec, point_ids.tolist())
-    image_row = {int(i): r for r, i in enumerate(image_ids.tolist())}
-    camera_index = np.array([image_row[i] for i in obs_image.tolist()], dtype=np.int64)
-    used = np.bincount(camera_index, minlength=image_ids.size)
-    if (used == 0).any():
-        i = int(image_ids[np.flatnonzero(used == 0)[0]])
+    rig_problem = moves_images_together(rec)
+    used = np.isin(image_ids, obs_image)
+    if not used.all() and not rig_problem:
+        i = int(image_ids[np.flatnonzero(~used)[0]])
         raise ValueError(f"image {i} ({rec.images[i].name}) observes no point3D; an image without "
                          f"observations cannot be adjusted.")
+    # In a rig problem an image without observations (a camera facing the sky) is no row: its
+    # pose follows its frame's and its sensor's.
+    image_ids = image_ids[used]
+    image_row = {int(i): r for r, i in enumerate(image_ids.tolist())}
+    camera_index = np.array([image_row[i] for i in obs_image.tolist()], dtype=np.int64)
+    camera_ids = np.array(sorted({rec.images[i].camera_id for i in image_ids.tolist()}), dtype=np.int64)
+    camera_models = tuple(rec.cameras[cid].model for cid in camera_ids.tolist())
+    models = tuple(sorted(set(camera_models), key=list(COLMAP_CAMERA_MODELS).index))
     pixels = _pixels(rec, obs_image, obs_idx)
 
     camera_row = {int(c): r for r, c in enumerate(camera_ids.tolist())}
@@ -228,7 +234,7 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     groups = {"intrinsics": ParameterGroup(intrinsics_index, per="camera")}
     group_rows = {"intrinsics": intrinsics}
     frame_ids = sensors = None
-    if moves_images_together(rec):
+    if rig_problem:
         layout = _rig_layout(rec, image_ids, obs_image)
         frame_ids, sensors, sensor_rows, sensor_index, held = layout
         residual = RigColmapReprojection(residual)
@@ -268,8 +274,8 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
 
 def _rig_layout(rec: Reconstruction, image_ids, obs_image):
     """The frames and sensors of a rig problem: ``(frame_ids, sensors, sensor_rows,
-    sensor_index, held)``: the frames that hold the problem's images (sorted by id), the
-    ``(rig_id, camera_id)`` of each row of ``"sensor_from_rig"`` (sorted), those rows (the
+    sensor_index, held)``: the frames that hold the observed images `image_ids` (sorted by id),
+    the ``(rig_id, camera_id)`` of each row of ``"sensor_from_rig"`` (sorted), those rows (the
     identity for a reference camera), each observation's row, and the rows held fixed."""
     frame_of_image = {d: f.id for f in rec.frames.values() for d in f.image_ids}
     frame_ids = np.array(sorted({frame_of_image[i] for i in image_ids.tolist()}), np.int64)
@@ -291,15 +297,40 @@ def _rig_layout(rec: Reconstruction, image_ids, obs_image):
     for rig_id, camera_id in sensors.tolist():
         sensor = rec.rigs[rig_id].sensor(("CAMERA", camera_id))
         rows.append(identity if sensor is None else compose_poses(identity, np.r_[sensor.qvec, sensor.tvec]))
-    # Each rig's own frame is held: its reference camera's row, or, where its reference took no
-    # image here (or is an IMU), its first camera's.
-    held = []
-    for rig_id in np.unique(sensors[:, 0]).tolist():
-        mine = [r for r, (rig, _) in enumerate(sensors.tolist()) if rig == rig_id]
-        reference = [r for r in mine if ("CAMERA", int(sensors[r, 1])) == rec.rigs[rig_id].ref_sensor]
-        held.append((reference or mine)[0])
     sensor_index = np.array([sensor_row[sensor_of_image[i]] for i in obs_image.tolist()], np.int64)
-    return frame_ids, sensors, np.stack(rows), sensor_index, held
+    return frame_ids, sensors, np.stack(rows), sensor_index, _gauge_rows(sensors, sensor_row, sensor_of_image,
+                                                                          frame_of_image, rec)
+
+
+def _gauge_rows(sensors, sensor_row, sensor_of_image, frame_of_image, rec) -> list:
+    """The rows of ``"sensor_from_rig"`` to hold: one per set of a rig's cameras that its frames
+    link (two cameras are linked when one frame holds images of both), its reference camera's
+    row where the set has it, else its first: within such a set, frame poses and sensor poses
+    trade one rigid motion that the images cannot see. COLMAP's rigs usually form one set per
+    rig, with the reference camera in it."""
+    parent = list(range(len(sensors)))
+
+    def root(r):
+        while parent[r] != r:
+            parent[r] = parent[parent[r]]
+            r = parent[r]
+        return r
+
+    rows_of_frame = {}
+    for image_id, key in sensor_of_image.items():
+        rows_of_frame.setdefault(frame_of_image[image_id], []).append(sensor_row[key])
+    for rows in rows_of_frame.values():
+        for r in rows[1:]:
+            parent[root(r)] = root(rows[0])
+    sets = {}
+    for r in range(len(sensors)):
+        sets.setdefault(root(r), []).append(r)
+    held = []
+    for members in sets.values():
+        rig = rec.rigs[int(sensors[members[0], 0])]
+        reference = [r for r in members if ("CAMERA", int(sensors[r, 1])) == rig.ref_sensor]
+        held.append((reference or members)[0])
+    return sorted(held)
 
 
 def _fixed_intrinsics(camera_models, width, refine_intrinsics, refine_focal_length, refine_principal_point,
@@ -357,6 +388,11 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
         missing = [int(i) for i in ids.tolist() if int(i) not in table]
         if missing:
             raise ValueError(f"the index names {what} {missing[0]}, which is not in the reconstruction.")
+    if rig_problem:
+        for what, ids, table in (("frame", index.frame_ids, rec.frames), ("rig", index.sensors[:, 0], rec.rigs)):
+            missing = [int(i) for i in ids.tolist() if int(i) not in table]
+            if missing:
+                raise ValueError(f"the index names {what} {missing[0]}, which is not in the reconstruction.")
 
     new_cameras = {cid: dataclasses.replace(c, params=c.params.copy()) for cid, c in rec.cameras.items()}
     for row, cid in enumerate(index.camera_ids.tolist()):
@@ -367,8 +403,9 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
     new_images = {iid: dataclasses.replace(im, qvec=im.qvec.copy(), tvec=im.tvec.copy(), xys=im.xys.copy(),
                                            point3D_ids=im.point3D_ids.copy())
                   for iid, im in rec.images.items()}
-    new_rigs = {rid: dataclasses.replace(rig, sensors=[dataclasses.replace(x) for x in rig.sensors])
-                for rid, rig in rec.rigs.items()}
+    new_rigs = {rid: dataclasses.replace(rig, sensors=[dataclasses.replace(
+        x, qvec=None if x.qvec is None else x.qvec.copy(), tvec=None if x.tvec is None else x.tvec.copy())
+        for x in rig.sensors]) for rid, rig in rec.rigs.items()}
     new_frames = {fid: dataclasses.replace(fr, qvec=fr.qvec.copy(), tvec=fr.tvec.copy(), data_ids=list(fr.data_ids))
                   for fid, fr in rec.frames.items()}
     frame_of_image = {d: fid for fid, fr in rec.frames.items() for d in fr.image_ids}
@@ -396,12 +433,13 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
                     raise ValueError(f"params.groups['sensor_from_rig'][{row}] (camera {camera_id} of "
                                      f"rig {rig_id}) has a zero quaternion.")
                 sensor.qvec, sensor.tvec = q / np.linalg.norm(q), sensor_rows[row, 4:7].copy()
-        for iid in index.image_ids.tolist():
+        # Every image of a frame follows it, those without observations (no rows) included.
+        for iid, image in new_images.items():
             frame = new_frames[frame_of_image[iid]]
-            rig = new_rigs[frame.rig_id]
-            sensor = rig.sensor(("CAMERA", new_images[iid].camera_id))
-            pose = image_pose_in_frame(frame, sensor)
-            new_images[iid].qvec, new_images[iid].tvec = pose[:4], pose[4:]
+            sensor = new_rigs[frame.rig_id].sensor(("CAMERA", image.camera_id))
+            if sensor is None or sensor.has_pose:  # no known sensor pose: the image keeps its own
+                pose = image_pose_in_frame(frame, sensor)
+                image.qvec, image.tvec = pose[:4], pose[4:]
     new_points = {pid: dataclasses.replace(p, xyz=p.xyz.copy(), rgb=p.rgb.copy(), image_ids=p.image_ids.copy(),
                                            point2D_idxs=p.point2D_idxs.copy())
                   for pid, p in rec.points3D.items()}
