@@ -1,6 +1,7 @@
 """Time and accuracy of `jaxba.covariance`: all camera blocks of a solved BAL problem and of a
-1M-observation synthetic one, and the blocks against Ceres' `Covariance` (pyceres) on one small
-problem, fixed gauge and free.
+1M-observation synthetic one, the blocks against Ceres' `Covariance` (pyceres) on one small
+problem, fixed gauge and free, and `jaxba.selected_covariance` (CG solves for chosen cameras)
+against the dense blocks on problem-49 in a fixed gauge.
 
     python bench/covariance.py                   # problem-49 (shipped), 1M synthetic, pyceres
     python bench/covariance.py --skip-large --json out.json
@@ -75,6 +76,28 @@ def synthetic_1m():
             "observations": problem.num_observations, "reduced_size": int(cov.reduced.shape[0]),
             "gauge_dimension": cov.gauge_dimension, "covariance_first_s": first, "covariance_warm_s": warm,
             "peak_rss_gb": peak_rss_gb()}
+
+
+def selected_49(rows=(5, 20, 40), rtol=1e-8):
+    """`selected_covariance` (CG solves, nothing n x n) for three cameras of problem-49 solved in
+    a fixed gauge (camera 0 and point 0 held), against `covariance`'s dense blocks of the same."""
+    path = ROOT / "data" / "problem-49-7776-pre.txt.bz2"
+    held = jaxba.bal.to_problem(jaxba.bal.read(path), camera_pairs=True, fixed={"cameras": [0], "points": [0]})[0]
+    _, params = jaxba.bal.load(path)
+    solution, _, _ = compile_and_solve(held, params, jaxba.LevenbergMarquardt())
+    rows = np.asarray(rows)
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        selected = jax.block_until_ready(jaxba.selected_covariance(held, solution.value, cameras=rows, rtol=rtol))
+        times.append(time.perf_counter() - t0)
+    dense, first, warm = timed_covariance(held, solution.value)
+    expected = np.asarray(dense.cameras)[rows]
+    return {"problem": "problem-49-7776, fixed gauge", "reduced_size": int(dense.reduced.shape[0]),
+            "selected_cameras": rows.tolist(), "rtol": rtol, "selected_first_s": times[0], "selected_warm_s": times[1],
+            "cg_iterations": int(selected.iterations), "cg_residual": float(selected.residual),
+            "dense_all_cameras_first_s": first, "dense_all_cameras_warm_s": warm,
+            "max_rel_diff": float(np.abs(np.asarray(selected.cameras) - expected).max() / np.abs(expected).max())}
 
 
 def against_ceres():
@@ -163,11 +186,14 @@ def main():
     args = parser.parse_args()
     out = {"device": jax.devices()[0].device_kind, "problem_49": bal_problem49()}
     print(json.dumps(out["problem_49"], indent=1), flush=True)
+    out["selected_49"] = selected_49()
+    print(json.dumps(out["selected_49"], indent=1), flush=True)
     out["ceres"] = against_ceres()
     print(json.dumps(out["ceres"], indent=1), flush=True)
     if not args.skip_large:
         out["synthetic_1m"] = synthetic_1m()
         print(json.dumps(out["synthetic_1m"], indent=1), flush=True)
+
     if args.json:
         with open(args.json, "x") as f:
             json.dump(out, f, indent=1)

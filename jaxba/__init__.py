@@ -69,7 +69,12 @@ from ._manifold import (
     SE3Prefix as SE3Prefix,
 )
 from ._chordal import chordal_poses as chordal_poses
-from ._covariance import Covariance as Covariance, covariance as covariance
+from ._covariance import (
+    Covariance as Covariance,
+    SelectedCovariance as SelectedCovariance,
+    covariance as covariance,
+    selected_covariance as selected_covariance,
+)
 from ._pose_graph import BetweenSE2 as BetweenSE2, BetweenSE3 as BetweenSE3, pose_graph_problem as pose_graph_problem, pose_graph_solver as pose_graph_solver, POSE_GRAPH_INITIAL_RADIUS as POSE_GRAPH_INITIAL_RADIUS
 from ._problem import (
     BAParams as BAParams,

@@ -268,3 +268,159 @@ def _point_blocks(V_inv, R, to_points, point_rows, point_chunk, gauge, masks):
         free_p = 1.0 - masks.points[point_rows]
         point_cov = point_cov * free_p[:, :, None] * free_p[:, None, :]
     return point_cov
+
+
+class SelectedCovariance(eqx.Module):
+    """Marginal covariances of chosen camera rows and point rows, from `selected_covariance`
+    (tangent coordinates, fixed coordinates zero, as in `Covariance`).
+
+    - `cameras`: ``(k, d, d)`` for the camera rows `camera_rows`.
+    - `points`: ``(m, 3, 3)`` for the point rows `point_rows`.
+    - `iterations`: the conjugate-gradient iterations the solves took (all together).
+    - `residual`: the largest relative residual ``‖S x - b‖ / ‖b‖`` the solves ended with
+      (recomputed; at least about ``eps·cond(S)``, whatever `rtol` asked).
+    - `converged`: whether every solve reached `rtol` (`selected_covariance` raises otherwise).
+    """
+
+    cameras: Float[Array, "k d d"]
+    camera_rows: Int[Array, " k"]
+    points: Float[Array, "m 3 3"]
+    point_rows: Int[Array, " m"]
+    iterations: Int[Array, ""]
+    residual: Float[Array, ""]
+    converged: Array
+
+
+def _rows(rows, count, what):
+    rows = np.zeros(0, np.int32) if rows is None else np.asarray(rows)
+    if rows.ndim != 1 or not (rows.size == 0 or np.issubdtype(rows.dtype, np.integer)):
+        raise ValueError(f"{what} must be None or a 1-D array of {what[:-1]} rows, got {rows!r}.")
+    bad = rows[(rows < 0) | (rows >= count)]
+    if bad.size:
+        raise ValueError(f"{what[:-1]} row {int(bad[0])} is out of range 0..{count - 1}.")
+    return rows.astype(np.int32)
+
+
+def selected_covariance(problem: Problem, params: BAParams, *, cameras=None, points=None, rtol: float = 1e-8,
+                        max_iterations: int = 2000) -> SelectedCovariance:
+    """The marginal covariances of the camera rows `cameras` and the point rows `points` only,
+    for reduced systems too large for `covariance` (which forms and diagonalises the reduced
+    matrix ``S``, ``n×n``): each block comes from conjugate-gradient solves with ``S``
+    (matrix-free, block-Jacobi preconditioned), ``d`` per camera (``S x = e_j``) and 3 per
+    point (``S x = W V⁻¹ e_j``, then ``V⁻¹ + (W V⁻¹ e)ᵀ x``), all batched in one loop. Memory
+    is that of the linearisation plus ``n`` per right-hand side.
+
+    The gauge must be fixed (``JᵀJ`` regular over the free coordinates: hold camera 0's pose
+    and one coordinate of another camera or point, say); in a free gauge ``S`` is singular and
+    the solves do not converge, which raises `ValueError`. The blocks then equal those of
+    `covariance` (whose fixed gauge is the inverse) to about `rtol` (or ``eps``, whichever is
+    larger) times the condition number of ``S``. `max_iterations` bounds the two passes of the
+    loop together; not reaching `rtol` in them raises.
+    """
+    _check_groups(problem, params)
+    structure = structure_of(problem, params)
+    camera_rows = _rows(cameras, problem.num_cameras, "cameras")
+    point_rows = _rows(points, problem.num_points, "points")
+    if camera_rows.size + point_rows.size == 0:
+        raise ValueError("selected_covariance needs camera rows or point rows (cameras=..., points=...).")
+    out = _selected(problem, params, structure, jnp.asarray(camera_rows), jnp.asarray(point_rows),
+                    rtol, int(max_iterations))
+    residual = float(out.residual)
+    if not bool(out.converged):
+        raise ValueError(f"the conjugate-gradient solves with the reduced matrix reached a relative residual of "
+                         f"{residual:.3g} in {int(out.iterations)} iterations (asked: {rtol:g}): the gauge is "
+                         f"probably free (S singular); fix parameters that hold it (camera 0's pose and one "
+                         f"coordinate of another camera or point), or use jaxba.covariance, which removes it.")
+    return out
+
+
+@eqx.filter_jit
+def _selected(problem, params, structure, camera_rows, point_rows, rtol, max_iterations):
+    masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+    system = _system(problem, params, structure, masks)
+    normal, incidence = system.normal, system.normal.incidence
+    dtype = system.V_inv.dtype
+    n = sum(block.size for block in structure.blocks)
+    camera_block = structure.blocks[0]
+    d = camera_block.dim
+
+    def to_points(x_flat):
+        return incidence.sum_points(normal.point_coupling(incidence.gather(_unflat(structure, x_flat))))
+
+    def to_reduced(z_points):
+        return _flat(normal.reduced_from_points(z_points[incidence.point_index]))
+
+    # Right-hand sides: the unit vectors of the chosen cameras' coordinates, then W V⁻¹ e_j of
+    # the chosen points' coordinates.
+    k, m = camera_rows.shape[0], point_rows.shape[0]
+    unit = (camera_block.offset + camera_rows[:, None] * d + jnp.arange(d)[None, :]).reshape(-1)
+    b_cameras = jax.nn.one_hot(unit, n, dtype=dtype)
+    V_inv_p = system.V_inv[point_rows]  # (m, 3, 3)
+
+    def point_rhs(row, column):
+        z = jnp.zeros((problem.num_points, 3), dtype).at[row].set(column)
+        return to_reduced(z)
+
+    b_points = jax.vmap(lambda row, V: jax.vmap(lambda c: point_rhs(row, c), in_axes=1)(V))(point_rows, V_inv_p)
+    b = jnp.concatenate([b_cameras, b_points.reshape(-1, n)], axis=0)
+
+    diagonal = system.diagonal_blocks()
+    precondition_blocks = tuple(jnp.linalg.inv(D) for D in diagonal)
+
+    def S_times(x):
+        return _flat(system.S_times(_unflat(structure, x)))
+
+    def precondition(r):
+        return _flat(tuple(jnp.einsum("rij,rj->ri", P, x) for P, x in zip(precondition_blocks, _unflat(structure, r))))
+
+    S_batch, M_batch = jax.vmap(S_times), jax.vmap(precondition)
+    b_norm = jnp.linalg.norm(b, axis=1)
+    target = rtol * jnp.where(b_norm > 0, b_norm, 1.0)
+
+    def cond(state):
+        _, r, _, _, _, it = state
+        return (it < max_iterations) & jnp.any(jnp.linalg.norm(r, axis=1) > target)
+
+    def body(state):
+        x, r, z, p, rz, it = state
+        Sp = S_batch(p)
+        active = jnp.linalg.norm(r, axis=1) > target
+        pSp = jnp.sum(p * Sp, axis=1)
+        alpha = jnp.where(active & (pSp > 0), rz / jnp.where(pSp > 0, pSp, 1.0), 0.0)
+        x = x + alpha[:, None] * p
+        r = r - alpha[:, None] * Sp
+        z = M_batch(r)
+        rz_new = jnp.sum(r * z, axis=1)
+        beta = jnp.where(active, rz_new / jnp.where(rz != 0, rz, 1.0), 0.0)
+        p = jnp.where(active[:, None], z + beta[:, None] * p, p)
+        return x, r, z, p, jnp.where(active, rz_new, rz), it + 1
+
+    def conjugate_gradients(x, iterations):
+        r = b - S_batch(x)
+        z = M_batch(r)
+        state = (x, r, z, z, jnp.sum(r * z, axis=1), iterations)
+        x, r, *_, iterations = jax.lax.while_loop(cond, body, state)
+        return x, iterations, jnp.all(jnp.linalg.norm(r, axis=1) <= target)
+
+    # On an ill-conditioned S the recurrence's residual drifts from the true one; a second
+    # pass from the true residual (iterative refinement) recovers what the first lost, down to
+    # the floor of about eps·cond(S) that rounding leaves.
+    x, iterations, _ = conjugate_gradients(jnp.zeros_like(b), jnp.zeros((), jnp.int32))
+    x, iterations, converged = conjugate_gradients(x, iterations)
+    true_residual = jnp.linalg.norm(b - S_batch(x), axis=1) / jnp.where(b_norm > 0, b_norm, 1.0)
+
+    free = 1.0 - _flat(tuple(jnp.zeros((blk.rows, blk.dim), dtype) if mask is None else mask
+                             for blk, mask in zip(structure.blocks, masks.reduced)))
+    X_cameras = x[:k * d].reshape(k, d, n)
+    camera_cov = jnp.take_along_axis(X_cameras, unit.reshape(k, 1, d), axis=2)  # (k, d, d): [c, j, i]
+    free_c = free[unit].reshape(k, d)
+    camera_cov = 0.5 * (camera_cov + jnp.swapaxes(camera_cov, 1, 2)) * free_c[:, :, None] * free_c[:, None, :]
+    B_points = b_points.reshape(m, 3, n)
+    X_points = x[k * d:].reshape(m, 3, n)
+    point_cov = V_inv_p + jnp.einsum("pin,pjn->pij", B_points, X_points)
+    point_cov = 0.5 * (point_cov + jnp.swapaxes(point_cov, 1, 2))
+    if masks.points is not None:
+        free_p = 1.0 - masks.points[point_rows]
+        point_cov = point_cov * free_p[:, :, None] * free_p[:, None, :]
+    return SelectedCovariance(camera_cov, camera_rows, point_cov, point_rows, iterations,
+                              jnp.max(true_residual, initial=0.0), converged)

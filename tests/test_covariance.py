@@ -198,3 +198,38 @@ def test_chosen_points_and_bad_arguments(bal_problem):
     d = 9
     assert np.all(np.asarray(every.cameras)[:, 6:, :] == 0)  # the held intrinsics
     np.testing.assert_array_equal(np.asarray(every.reduced)[d:2 * d, d:2 * d], np.asarray(every.cameras[1]))
+
+
+def test_selected_blocks_by_conjugate_gradients_equal_the_dense_ones():
+    """`selected_covariance` (matrix-free CG solves, for reduced systems too large to form)
+    against `covariance` on a fixed gauge, cameras and points in any order; a free gauge is
+    refused by name."""
+    problem, params = synthetic_problem(seed=3, num_cameras=4, num_points=25, pixel_noise=0.3)
+    held = jaxba.Problem.build(problem.residual, problem.camera_index, problem.point_index, problem.observations,
+                               fixed={"cameras": [0], "points": [0]}, camera_pairs=True)
+    dense = jaxba.covariance(held, params, points="all")
+    assert dense.gauge_dimension == 0
+    selected = jaxba.selected_covariance(held, params, cameras=[2, 0, 3], points=[5, 0, 24])
+    assert_close(selected.cameras, np.asarray(dense.cameras)[[2, 0, 3]])
+    assert_close(selected.points, np.asarray(dense.points)[[5, 0, 24]])
+    assert np.all(np.asarray(selected.cameras[1]) == 0) and np.all(np.asarray(selected.points[1]) == 0)
+    assert 0 < int(selected.iterations) < 200 and bool(selected.converged) and float(selected.residual) <= 1e-8
+    with pytest.raises(ValueError, match="the gauge is probably free"):
+        jaxba.selected_covariance(problem, params, cameras=[1], max_iterations=100)
+    with pytest.raises(ValueError, match="camera row 4 is out of range 0..3"):
+        jaxba.selected_covariance(held, params, cameras=[4])
+    with pytest.raises(ValueError, match="needs camera rows or point rows"):
+        jaxba.selected_covariance(held, params)
+
+
+def test_selected_blocks_with_parameter_groups():
+    scene = jaxba.synthetic.pinhole_scene(seed=2, num_cameras=6, num_points=60, num_intrinsics=1, pixel_noise=0.5)
+    problem, params = jaxba.synthetic.pinhole_problem(
+        scene, fixed={"cameras": [0], "points": jaxba.Fix(rows=jnp.array([0]), coordinates=(2,))})
+    dense = jaxba.covariance(problem, params, points=[1, 7])
+    assert dense.gauge_dimension == 0
+    spectrum = np.asarray(dense.spectrum)
+    selected = jaxba.selected_covariance(problem, params, cameras=[5, 1], points=[1, 7], rtol=1e-12)
+    rtol = max(1e-8, 1e-12 * spectrum[-1] / spectrum[0])
+    assert_close(selected.cameras, np.asarray(dense.cameras)[[5, 1]], rtol)
+    assert_close(selected.points, np.asarray(dense.points), rtol)
