@@ -113,18 +113,10 @@ def covariance(problem: Problem, params: BAParams, *, points=None, gauge="auto",
     _check_groups(problem, params)
     structure = structure_of(problem, params)
     n = sum(block.size for block in structure.blocks)
-    if points is None:
-        point_rows = np.zeros(0, np.int32)
-    elif isinstance(points, str) and points == "all":
+    if isinstance(points, str) and points == "all":
         point_rows = np.arange(problem.num_points, dtype=np.int32)
     else:
-        point_rows = np.asarray(points)
-        if point_rows.ndim != 1 or not np.issubdtype(point_rows.dtype, np.integer):
-            raise ValueError(f"points must be None, 'all' or a 1-D array of point rows, got {points!r}.")
-        bad = point_rows[(point_rows < 0) | (point_rows >= problem.num_points)]
-        if bad.size:
-            raise ValueError(f"point row {int(bad[0])} is out of range 0..{problem.num_points - 1}.")
-        point_rows = point_rows.astype(np.int32)
+        point_rows = _rows(points, problem.num_points, "points", "None, 'all'")
     spectrum, vectors, scale = _scaled_spectrum(problem, params, structure)
     spectrum_host = np.asarray(spectrum)
     if not np.isfinite(spectrum_host).all():
@@ -291,10 +283,13 @@ class SelectedCovariance(eqx.Module):
     converged: Array
 
 
-def _rows(rows, count, what):
+def _rows(rows, count, what, choices="None"):
+    """`rows` (``None``: none) as checked int32 row indices of `what` (``"cameras"``,
+    ``"points"``), of which there are `count`."""
+    given = rows
     rows = np.zeros(0, np.int32) if rows is None else np.asarray(rows)
     if rows.ndim != 1 or not (rows.size == 0 or np.issubdtype(rows.dtype, np.integer)):
-        raise ValueError(f"{what} must be None or a 1-D array of {what[:-1]} rows, got {rows!r}.")
+        raise ValueError(f"{what} must be {choices} or a 1-D array of {what[:-1]} rows, got {given!r}.")
     bad = rows[(rows < 0) | (rows >= count)]
     if bad.size:
         raise ValueError(f"{what[:-1]} row {int(bad[0])} is out of range 0..{count - 1}.")
