@@ -276,7 +276,7 @@ SHARED_BAL = ROOT.parent / "shared" / "data" / "bal"
                          ids=["problem-16", "problem-73"])
 def test_float32_converges_like_float64(name):
     """The default solver in float32 takes no non-finite step and ends within 0.1 % of the
-    float64 cost in at most 4 more iterations. Before the forcing tolerance followed the dtype
+    float64 cost in at most 4 more iterations, and at most 1.5 times its accepted ones. Before the forcing tolerance followed the dtype
     and the function tolerance was tested on rejected trials too, problem-16 took 14 iterations
     (float64: 7) and problem-73 stopped 0.33 % above. The path in float32 depends on the CPU and
     on XLA's pipeline: on an AMD EPYC with the suite's XLA flags problem-16 takes 11 (9 with
@@ -296,6 +296,9 @@ def test_float32_converges_like_float64(name):
     assert np.all(np.isfinite(np.asarray(sol.history.step_norm[1:n + 1])))
     assert bool(sol.converged), sol.message
     assert n <= float64_iterations + 4, (n, float64_iterations)
+    # The steps that count converge as fast as float64's: the original bound, on accepted ones.
+    accepted, float64_accepted = int(sol.stats.accepted_iterations), int(reference.stats.accepted_iterations)
+    assert accepted <= 1.5 * float64_accepted, (accepted, float64_accepted)
     assert abs(float(sol.final_cost) - float64_cost) <= 1e-3 * float64_cost, float(sol.final_cost)
 
 
