@@ -276,9 +276,9 @@ SHARED_BAL = ROOT.parent / "shared" / "data" / "bal"
                          ids=["problem-16", "problem-73"])
 def test_float32_converges_like_float64(name):
     """The default solver in float32 takes no non-finite step and ends within 0.1 % of the
-    float64 cost in at most 4 more iterations, and at most 1.5 times its accepted ones. Before the forcing tolerance followed the dtype
-    and the function tolerance was tested on rejected trials too, problem-16 took 14 iterations
-    (float64: 7) and problem-73 stopped 0.33 % above. The path in float32 depends on the CPU and
+    float64 cost in at most 4 more iterations, and at most 1.5 times its accepted ones. Before
+    the forcing tolerance followed the dtype and the function tolerance was tested on rejected
+    trials too, problem-16 took 14 iterations (float64: 7) and problem-73 stopped 0.33 % above. The path in float32 depends on the CPU and
     on XLA's pipeline: on an AMD EPYC with the suite's XLA flags problem-16 takes 11 (9 with
     XLA's defaults), the last 3 of them trials rejected 2e-6 of the cost above it, which is the
     noise of a float32 residual there (the summation itself is good to 5e-8)."""
