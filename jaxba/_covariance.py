@@ -184,21 +184,27 @@ def _unflat(structure, x):
     return tuple(out)
 
 
+def _couplings(system, structure):
+    """``(to_points, to_reduced)``: ``x ↦ Wᵀ x`` per point, ``(num_points, 3)``, for a flat
+    reduced vector, and ``z ↦ W z`` flat, for a point vector ``(num_points, 3)``."""
+    normal, incidence = system.normal, system.normal.incidence
+
+    def to_points(x_flat):
+        return incidence.sum_points(normal.point_coupling(incidence.gather(_unflat(structure, x_flat))))
+
+    def to_reduced(z_points):
+        return _flat(normal.reduced_from_points(z_points[incidence.point_index]))
+
+    return to_points, to_reduced
+
+
 @eqx.filter_jit
 def _blocks_of(problem, params, structure, spectrum, vectors, scale, point_rows, k, projected, point_chunk):
     """The blocks of ``G`` built on ``S⁻ = D (D S D)⁺ D`` without the `k` gauge eigenvalues,
     projected onto the complement of the null space when `projected` (the minimum-norm gauge)."""
     masks = fixed_masks(structure, problem.fixed, params.points.dtype)
     system = _system(problem, params, structure, masks)
-    normal, incidence = system.normal, system.normal.incidence
-
-    def to_points(x_flat):
-        """``Wᵀ x`` per point, ``(num_points, 3)``."""
-        return incidence.sum_points(normal.point_coupling(incidence.gather(_unflat(structure, x_flat))))
-
-    def to_reduced(z_points):
-        """``W z`` flat, for a point vector ``(num_points, 3)``."""
-        return _flat(normal.reduced_from_points(z_points[incidence.point_index]))
+    to_points, to_reduced = _couplings(system, structure)
 
     V_inv = system.V_inv
     # S⁻ = R Rᵀ over the kept eigenvectors; the gauge's give the null vectors m of S.
@@ -333,17 +339,11 @@ def selected_covariance(problem: Problem, params: BAParams, *, cameras=None, poi
 def _selected(problem, params, structure, camera_rows, point_rows, rtol, max_iterations):
     masks = fixed_masks(structure, problem.fixed, params.points.dtype)
     system = _system(problem, params, structure, masks)
-    normal, incidence = system.normal, system.normal.incidence
     dtype = system.V_inv.dtype
     n = sum(block.size for block in structure.blocks)
     camera_block = structure.blocks[0]
     d = camera_block.dim
-
-    def to_points(x_flat):
-        return incidence.sum_points(normal.point_coupling(incidence.gather(_unflat(structure, x_flat))))
-
-    def to_reduced(z_points):
-        return _flat(normal.reduced_from_points(z_points[incidence.point_index]))
+    to_points, to_reduced = _couplings(system, structure)
 
     # Right-hand sides: the unit vectors of the chosen cameras' coordinates, then W V⁻¹ e_j of
     # the chosen points' coordinates.

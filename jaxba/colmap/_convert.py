@@ -16,7 +16,7 @@ from .._geometry import se3_inverse
 from .._manifold import SE3Prefix
 from .._problem import BAParams, Fix, ParameterGroup, Problem, float_dtype
 from ._checks import check
-from ._model import Reconstruction, compose_poses, image_pose_in_frame
+from ._model import Reconstruction, image_pose_in_frame
 
 
 @functools.lru_cache(maxsize=64)
@@ -36,11 +36,15 @@ def _camera_centre(pose):
     return se3_inverse(pose)[4:]
 
 
+def _pose_row(record) -> np.ndarray:
+    """``(qw, qx, qy, qz, tx, ty, tz)`` of an image, frame or rig sensor, the quaternion
+    normalised."""
+    return np.concatenate([record.qvec / np.linalg.norm(record.qvec), record.tvec])
+
+
 def _poses(rec: Reconstruction, image_ids) -> np.ndarray:
-    """``(qw, qx, qy, qz, tx, ty, tz)`` = ``T_cam_world`` of the images `image_ids`, the
-    quaternions normalised: the camera rows of `to_problem`."""
-    rows = [np.concatenate([rec.images[i].qvec / np.linalg.norm(rec.images[i].qvec), rec.images[i].tvec])
-            for i in image_ids]
+    """``T_cam_world`` of the images `image_ids` (`_pose_row`): the camera rows of `to_problem`."""
+    rows = [_pose_row(rec.images[i]) for i in image_ids]
     return np.stack(rows) if rows else np.zeros((0, 7))
 
 
@@ -235,8 +239,9 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     group_rows = {"intrinsics": intrinsics}
     frame_ids = sensors = None
     if rig_problem:
-        layout = _rig_layout(rec, image_ids, obs_image)
-        frame_ids, sensors, sensor_rows, sensor_index, held = layout
+        frame_of_image = {d: f.id for f in rec.frames.values() for d in f.image_ids}
+        frame_ids, sensors, sensor_rows, sensor_index, held = _rig_layout(rec, image_ids, obs_image,
+                                                                          frame_of_image)
         residual = RigColmapReprojection(residual)
         # The image's intrinsics row, per observation now that camera rows are frames.
         groups = {"intrinsics": ParameterGroup(intrinsics_index[camera_index], per="observation"),
@@ -244,10 +249,8 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
         group_rows["sensor_from_rig"] = sensor_rows
         fixed["sensor_from_rig"] = True if not refine_sensor_from_rig else held
         frame_row = {int(f): r for r, f in enumerate(frame_ids.tolist())}
-        frame_of_image = {d: f.id for f in rec.frames.values() for d in f.image_ids}
         camera_index = np.array([frame_row[frame_of_image[i]] for i in obs_image.tolist()], np.int64)
-        poses = np.stack([np.r_[rec.frames[f].qvec / np.linalg.norm(rec.frames[f].qvec), rec.frames[f].tvec]
-                          for f in frame_ids.tolist()])
+        poses = np.stack([_pose_row(rec.frames[f]) for f in frame_ids.tolist()])
 
     params = BAParams(
         cameras=jnp.asarray(poses, dtype),
@@ -272,12 +275,11 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
     return problem, params, index
 
 
-def _rig_layout(rec: Reconstruction, image_ids, obs_image):
+def _rig_layout(rec: Reconstruction, image_ids, obs_image, frame_of_image):
     """The frames and sensors of a rig problem: ``(frame_ids, sensors, sensor_rows,
     sensor_index, held)``: the frames that hold the observed images `image_ids` (sorted by id),
     the ``(rig_id, camera_id)`` of each row of ``"sensor_from_rig"`` (sorted), those rows (the
     identity for a reference camera), each observation's row, and the rows held fixed."""
-    frame_of_image = {d: f.id for f in rec.frames.values() for d in f.image_ids}
     frame_ids = np.array(sorted({frame_of_image[i] for i in image_ids.tolist()}), np.int64)
     sensor_of_image = {}
     for i in image_ids.tolist():
@@ -296,7 +298,7 @@ def _rig_layout(rec: Reconstruction, image_ids, obs_image):
     rows = []
     for rig_id, camera_id in sensors.tolist():
         sensor = rec.rigs[rig_id].sensor(("CAMERA", camera_id))
-        rows.append(identity if sensor is None else compose_poses(identity, np.r_[sensor.qvec, sensor.tvec]))
+        rows.append(identity if sensor is None else _pose_row(sensor))
     sensor_index = np.array([sensor_row[sensor_of_image[i]] for i in obs_image.tolist()], np.int64)
     return frame_ids, sensors, np.stack(rows), sensor_index, _gauge_rows(sensors, sensor_row, sensor_of_image,
                                                                           frame_of_image, rec)
@@ -383,16 +385,14 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
             raise ValueError(f"params.{what} has shape {array.shape}, but the index expects {shape}.")
         if not np.isfinite(array).all():
             raise ValueError(f"params.{what} holds non-finite values.")
-    for what, ids, table in (("image", index.image_ids, rec.images), ("point3D", index.point_ids, rec.points3D),
-                             ("camera", index.camera_ids, rec.cameras)):
+    named = [("image", index.image_ids, rec.images), ("point3D", index.point_ids, rec.points3D),
+             ("camera", index.camera_ids, rec.cameras)]
+    if rig_problem:
+        named += [("frame", index.frame_ids, rec.frames), ("rig", index.sensors[:, 0], rec.rigs)]
+    for what, ids, table in named:
         missing = [int(i) for i in ids.tolist() if int(i) not in table]
         if missing:
             raise ValueError(f"the index names {what} {missing[0]}, which is not in the reconstruction.")
-    if rig_problem:
-        for what, ids, table in (("frame", index.frame_ids, rec.frames), ("rig", index.sensors[:, 0], rec.rigs)):
-            missing = [int(i) for i in ids.tolist() if int(i) not in table]
-            if missing:
-                raise ValueError(f"the index names {what} {missing[0]}, which is not in the reconstruction.")
 
     new_cameras = {cid: dataclasses.replace(c, params=c.params.copy()) for cid, c in rec.cameras.items()}
     for row, cid in enumerate(index.camera_ids.tolist()):

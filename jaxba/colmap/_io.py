@@ -24,7 +24,8 @@ def holds_model_files(directory) -> bool:
 def read(path, format: Optional[str] = None) -> Reconstruction:
     """Read a COLMAP model from a directory holding ``cameras``, ``images`` and ``points3D``
     as ``.bin`` or ``.txt``, and ``rigs`` and ``frames`` where it has them (COLMAP 3.12+; a
-    model without them reads with empty `Reconstruction.rigs` and `frames`). `format` is ``"binary"``, ``"text"`` or ``None`` (detect; binary
+    model without them reads with empty `Reconstruction.rigs` and `frames`). `format` is
+    ``"binary"``, ``"text"`` or ``None`` (detect; binary
     is preferred when both are complete)."""
     directory = Path(path)
     if not directory.is_dir():
@@ -87,17 +88,19 @@ def _read(path, suffix, readers, rig_readers) -> Reconstruction:
 
 def write_text(path, rec: Reconstruction, overwrite: bool = False) -> Path:
     """Write `rec` as ``cameras.txt``, ``images.txt`` and ``points3D.txt`` in directory `path`
-    (created if needed), and ``rigs.txt`` and ``frames.txt`` when it has rigs or frames. Floats are written with ``repr``, so reading back is exact. Records go
-    in the dicts' order (a model read from disk keeps its file order). Refuses to replace
-    existing files unless `overwrite`; `rec` is checked before anything is written."""
+    (created if needed), and ``rigs.txt`` and ``frames.txt`` when it has rigs or frames. Floats
+    are written with ``repr``, so reading back is exact. Records go in the dicts' order (a model
+    read from disk keeps its file order). Refuses to replace existing files unless `overwrite`;
+    `rec` is checked before anything is written."""
     return _write(path, rec, (_text.contents, _text.rig_contents), ".txt", overwrite)
 
 
 def write_binary(path, rec: Reconstruction, overwrite: bool = False) -> Path:
     """Write `rec` as ``cameras.bin``, ``images.bin`` and ``points3D.bin`` in directory `path`
-    (created if needed), and ``rigs.bin`` and ``frames.bin`` when it has rigs or frames. Records go in the dicts' order, so a model read from binary files is
-    written back byte for byte. Refuses to replace existing files unless `overwrite`; `rec` is
-    checked before anything is written."""
+    (created if needed), and ``rigs.bin`` and ``frames.bin`` when it has rigs or frames.
+    Records go in the dicts' order, so a model read from binary files is written back byte for
+    byte. Refuses to replace existing files unless `overwrite`; `rec` is checked before anything
+    is written."""
     return _write(path, rec, (_binary.contents, _binary.rig_contents), ".bin", overwrite)
 
 
