@@ -3,6 +3,7 @@ problem, jaxba (empty compilation cache, then warm) against Ceres on the same se
 
     python bench/incremental.py                       # problem-49 from ../shared/data/bal
     python bench/incremental.py problem-16-22106-pre --calls 30 --first-cameras 4
+    python bench/incremental.py --capacity size_class # each size rounded to its class on its own
     python bench/incremental.py --capacity none       # jaxba without size classes
 
 The sequence comes from a real BAL problem. Cameras enter in index order, starting with
@@ -24,7 +25,8 @@ Three runs, one after another:
    in its own process. It uses `SPARSE_SCHUR`, exact like jaxba's `DenseSchur` at these sizes.
 
 jaxba's time for a call is its wall time: `bal.to_problem` (checks, sort, pair lists), the
-padding to a size class (`--capacity size_class`, the default) and the solve, compilation
+padding (`--capacity growing`, the default: one `jaxba.GrowingCapacity` for the whole sequence;
+`size_class`: every size rounded up to its class on its own) and the solve, compilation
 included. Ceres' time is its `total_time_in_seconds`, which includes its preprocessing and
 excludes reading the file. Compilations are XLA backend compilations of at least 0.5 s (the
 solver takes 2-4 s; jaxba's small eager kernels take milliseconds).
@@ -112,6 +114,7 @@ def worker(args) -> None:
     calls = [stored[f"call_{i:03d}"] for i in range(len(stored.files))]
     cameras, points = data.cameras.copy(), data.points.copy()  # current values, file rows
     solver = jaxba.LevenbergMarquardt(max_iterations=args.max_iterations)
+    growing = jaxba.GrowingCapacity(**({} if args.growth is None else {"growth": args.growth}))
     rows = []
     for i, observations in enumerate(calls):
         cam_ids = np.unique(data.camera_index[observations])
@@ -127,6 +130,8 @@ def worker(args) -> None:
         problem, params = bal.to_problem(sub, fixed={"cameras": [0]} if args.fix_first_camera else None)
         if args.capacity == "none":
             capacity = None
+        elif args.capacity == "growing":
+            capacity = growing
         else:
             capacity = "size_class" if args.growth is None else jaxba.capacity_of(problem, args.growth)
         solution = jaxba.solve(problem, params, solver, capacity=capacity)
@@ -167,9 +172,11 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=45)
     parser.add_argument("--first-cameras", type=float, default=5)
     parser.add_argument("--max-iterations", type=int, default=20)
-    parser.add_argument("--capacity", default="size_class", help="jaxba.solve's capacity: size_class or none")
+    parser.add_argument("--capacity", default="growing", choices=["growing", "size_class", "none"],
+                        help="jaxba.solve's capacity: one jaxba.GrowingCapacity for the sequence (default), "
+                             "'size_class' or none")
     parser.add_argument("--growth", type=float, default=None,
-                        help="ratio of the size-class ladder (default jaxba's, 1.5)")
+                        help="ratio of the size-class ladder (default jaxba's: 1.25 for growing, 1.5 for size_class)")
     parser.add_argument("--free-gauge", dest="fix_first_camera", action="store_false",
                         help="do not hold the first camera fixed (by default it anchors the gauge, in "
                              "jaxba and Ceres alike, so that new rows' initial values stay in the frame "

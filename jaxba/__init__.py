@@ -7,6 +7,7 @@ from . import ply as ply
 from . import synthetic as synthetic
 from ._blas import limit_blas_threads as limit_blas_threads
 from ._batch import (
+    GrowingCapacity as GrowingCapacity,
     capacity_of as capacity_of,
     pad as pad,
     size_class as size_class,

@@ -202,29 +202,114 @@ def size_class(n: int, growth: float = SIZE_CLASS_GROWTH) -> int:
     return size
 
 
+def _counts(problem: Problem) -> dict:
+    """The least sizes `pad` accepts for `problem`, as its keyword arguments: every count as it
+    is, plus the padded observation and pair block that padded camera pairs point at."""
+    if problem.num_observations == 0:  # a pose graph: its cameras and term rows
+        return dict(num_observations=0, num_cameras=problem.num_cameras, group_rows=dict(problem.group_rows),
+                    term_rows={term.name: term.num_rows for term in problem.terms})
+    counts = dict(num_observations=problem.num_observations, num_cameras=problem.num_cameras,
+                  num_points=problem.num_points, group_rows=dict(problem.group_rows))
+    if problem.terms:
+        counts["term_rows"] = {term.name: term.num_rows for term in problem.terms}
+    pairs = problem.camera_pairs
+    if pairs is not None:
+        counts["num_observations"] = problem.num_observations + 1
+        counts["num_pairs"] = pairs.observation_a.shape[0]
+        counts["num_pair_blocks"] = pairs.num_blocks + 1
+    return counts
+
+
+def _map_counts(counts: dict, f) -> dict:
+    """`counts` with `f(key, n)` applied to every count, nested dicts (group and term rows) too."""
+    return {key: {name: f(key, n) for name, n in n_.items()} if isinstance(n_, dict) else f(key, n_)
+            for key, n_ in counts.items()}
+
+
+def _unless_no_observations(key: str, n: int, size: int) -> int:
+    """`size`, except that a pose graph (no observations) stays without observations."""
+    return 0 if key == "num_observations" and n == 0 else size
+
+
 def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
     """The sizes of `problem`'s size class, as keyword arguments of `pad`: every count
     (observations, cameras, points, group rows, camera pairs and their blocks) rounded up with
     `size_class`. Problems of one class share one compiled solver."""
-    if problem.num_observations == 0:  # a pose graph: its cameras and term rows
-        return dict(num_observations=0, num_cameras=size_class(problem.num_cameras, growth),
-                    group_rows={name: size_class(rows, growth) for name, rows in problem.group_rows},
-                    term_rows={term.name: size_class(term.num_rows, growth) for term in problem.terms})
-    sizes = dict(
-        num_observations=size_class(problem.num_observations, growth),
-        num_cameras=size_class(problem.num_cameras, growth),
-        num_points=size_class(problem.num_points, growth),
-        group_rows={name: size_class(rows, growth) for name, rows in problem.group_rows},
-    )
-    if problem.terms:
-        sizes["term_rows"] = {term.name: size_class(term.num_rows, growth) for term in problem.terms}
-    pairs = problem.camera_pairs
-    if pairs is not None:
-        # A padded pair points at a padded observation, so there must be one.
-        sizes["num_observations"] = size_class(problem.num_observations + 1, growth)
-        sizes["num_pairs"] = size_class(pairs.observation_a.shape[0], growth)
-        sizes["num_pair_blocks"] = size_class(pairs.num_blocks + 1, growth)
-    return sizes
+    return _map_counts(_counts(problem), lambda key, n: _unless_no_observations(key, n, size_class(n, growth)))
+
+
+# Counts whose padding costs next to nothing per iteration (a padded point is one 3x3 identity
+# block, a padded pair block one zero block of the reduced matrix, never touched by a product),
+# so `GrowingCapacity` gives them the square of its headroom. Padding observations, camera pairs
+# or cameras by 1.5x made a 29k-observation solve 16-28 % slower each (docs/performance.md).
+_CHEAP_COUNTS = ("num_points", "num_pair_blocks")
+
+
+class GrowingCapacity:
+    """The sizes to pad a growing problem to, so that a sequence of solves compiles few solvers.
+
+    An incremental reconstruction solves a problem that gains a few cameras, points and
+    observations each time. Pass one `GrowingCapacity` to every call of
+    ``jaxba.solve(..., capacity=capacity)``: while the problem fits the current sizes, it is
+    padded to them and the compiled solver is reused; once any count outgrows them, *every*
+    count moves up at once to its size class (`size_class` with ratio `growth`) of
+    ``headroom`` times its present value (``headroom²`` for points and pair blocks, whose
+    padding costs almost nothing). Rounding each count on its own, as ``capacity="size_class"``
+    does, changes class whenever any one of the five counts crosses a step: on the 45 solves of
+    `bench/incremental.py` that meant 22 compilations against 8.
+
+    The sizes only grow, and they lie on a ladder, so another process that grows a problem the
+    same way finds the same solvers in the persistent compilation cache. A problem with other
+    parameter groups, terms or pair lists than the last one starts afresh. `changes` counts how
+    often the sizes changed (each change is one solver to compile), `sizes` holds the current
+    ones (`jaxba.pad`'s keywords), and `fit(problem)` returns the sizes for `problem` without
+    solving.
+    """
+
+    def __init__(self, growth: float = 1.25, headroom: float = 1.25):
+        if not growth > 1:
+            raise ValueError(f"growth must be > 1, got {growth}.")
+        if not headroom >= 1:
+            raise ValueError(f"headroom must be >= 1, got {headroom}.")
+        self.growth = growth
+        self.headroom = headroom
+        self.sizes: Optional[dict] = None
+        self.changes = 0
+
+    def fit(self, problem: Problem) -> dict:
+        """The sizes to pad `problem` to: the current ones if it fits them, else larger ones
+        (which become the current ones)."""
+        counts = _counts(problem)
+        if self.sizes is not None and _fits(counts, self.sizes):
+            return self.sizes
+        previous = self.sizes if self.sizes is not None and _same_keys(counts, self.sizes) else None
+
+        def grown(key, n):
+            room = self.headroom ** 2 if key in _CHEAP_COUNTS else self.headroom
+            return _unless_no_observations(key, n, size_class(math.ceil(n * room), self.growth))
+
+        sizes = _map_counts(counts, grown)
+        if previous is not None:
+            sizes = {key: {name: max(m, previous[key][name]) for name, m in value.items()}
+                     if isinstance(value, dict) else max(value, previous[key]) for key, value in sizes.items()}
+        self.sizes = sizes
+        self.changes += 1
+        return sizes
+
+    def __repr__(self) -> str:
+        return f"GrowingCapacity(growth={self.growth}, headroom={self.headroom}, sizes={self.sizes}, changes={self.changes})"
+
+
+def _same_keys(counts: dict, sizes: dict) -> bool:
+    return counts.keys() == sizes.keys() and all(
+        counts[key].keys() == sizes[key].keys() for key in counts if isinstance(counts[key], dict))
+
+
+def _fits(counts: dict, sizes: dict) -> bool:
+    if not _same_keys(counts, sizes):
+        return False
+    return all(all(n <= sizes[key][name] for name, n in value.items()) if isinstance(value, dict)
+               else value <= sizes[key] for key, value in counts.items())
 
 
 def stack(problems: Sequence[Problem], params: Sequence[BAParams]):

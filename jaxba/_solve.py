@@ -18,7 +18,7 @@ import numpy as np
 from jax.experimental import io_callback
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batch import capacity_of, is_concrete, pad, unpad
+from ._batch import GrowingCapacity, capacity_of, is_concrete, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
@@ -497,7 +497,7 @@ def solve(
     *,
     throw: bool = True,
     blas_threads: Optional[int] = 1,
-    capacity: Optional[str | dict] = None,
+    capacity: Optional[str | dict | GrowingCapacity] = None,
 ) -> Solution:
     """Refine `params` by Levenberg-Marquardt; jit-compiled, and usable inside `jax.jit`.
 
@@ -528,7 +528,10 @@ def solve(
       per size. A dict gives the sizes (`jaxba.pad`'s keywords). The padding is exact: padded
       observations have weight zero and padded rows are fixed, so `value`, costs and
       derivatives are those of the unpadded problem; the history and iteration counts are the
-      padded solve's. ``None`` (the default) solves the problem as it is.
+      padded solve's. A `jaxba.GrowingCapacity`, passed to every solve of a growing problem,
+      keeps the sizes until the problem outgrows them and then raises all of them at once,
+      which compiles fewer solvers than rounding each size on its own. ``None`` (the default)
+      solves the problem as it is.
 
     **Returns:** a `Solution`: the refined `value` (also `params`), the `result` (see
     `RESULTS`), the initial and final cost ``0.5·Σ‖r‖²`` and the `stats` (iterations, history,
@@ -560,10 +563,13 @@ def _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacit
     """`solve` of `problem` padded to `capacity`, with the value cut back to its rows."""
     if capacity == "size_class":
         sizes = capacity_of(problem)
+    elif isinstance(capacity, GrowingCapacity):
+        sizes = capacity.fit(problem)
     elif isinstance(capacity, dict):
         sizes = capacity
     else:
-        raise ValueError(f"capacity must be None, 'size_class' or a dict of jaxba.pad's sizes, got {capacity!r}.")
+        raise ValueError("capacity must be None, 'size_class', a jaxba.GrowingCapacity or a dict of "
+                         f"jaxba.pad's sizes, got {capacity!r}.")
     if throw and is_concrete(problem, params):
         check(problem, params)  # before padding, so that a message names the user's rows
     _check_shapes(problem, params)

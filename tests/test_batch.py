@@ -146,6 +146,51 @@ def test_size_class_solve_equals_the_unpadded_solve_and_compiles_once_per_class(
     assert compilations == 0 and grown.value.points.shape == (large, 3)
 
 
+def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count():
+    capacity = jaxba.GrowingCapacity()
+    first = capacity.fit(_growing_scene(16)[0])
+    assert capacity.changes == 1 and capacity.sizes == first
+    problem = _growing_scene(17)[0]
+    assert capacity.fit(problem) == first and capacity.changes == 1  # fits: same sizes, same solver
+    counts = dict(num_observations=problem.num_observations + 1, num_cameras=problem.num_cameras,
+                  num_points=problem.num_points, num_pairs=problem.camera_pairs.observation_a.shape[0])
+    assert all(first[key] >= n for key, n in counts.items())
+    grown = next(n for n in range(18, 41) if _growing_scene(n)[0].num_observations + 1 > first["num_observations"])
+    bigger = _growing_scene(grown)[0]
+    second = capacity.fit(bigger)
+    assert capacity.changes == 2
+    # Every count that grew moved up in the same change, none came down, and each lies on the ladder.
+    assert second["num_observations"] >= 1.25 * (bigger.num_observations + 1) > first["num_observations"]
+    assert second["num_points"] >= 1.25 ** 2 * bigger.num_points
+    for key in ("num_observations", "num_cameras", "num_points", "num_pairs", "num_pair_blocks"):
+        assert second[key] >= first[key] and jaxba.size_class(second[key], 1.25) == second[key]
+    assert second["group_rows"]["intrinsics"] >= first["group_rows"]["intrinsics"]
+    # Other parameter groups start afresh instead of failing.
+    other, _ = small_problem(0, 3, 8)
+    assert set(capacity.fit(other)["group_rows"]) == set(dict(other.group_rows))
+    with pytest.raises(ValueError, match="growth must be"):
+        jaxba.GrowingCapacity(growth=1.0)
+    with pytest.raises(ValueError, match="headroom must be"):
+        jaxba.GrowingCapacity(headroom=0.5)
+
+
+def test_growing_capacity_solve_equals_the_unpadded_solve_and_compiles_once_per_change():
+    capacity = jaxba.GrowingCapacity()
+    problem, init = _growing_scene(16)
+    padded, first = _compilations(lambda: jaxba.solve(problem, init, GROWING_SOLVER, capacity=capacity))
+    assert first >= 1 and capacity.changes == 1
+    plain = jaxba.solve(problem, init, GROWING_SOLVER)
+    np.testing.assert_allclose(padded.final_cost, plain.final_cost, rtol=1e-10)
+    for got, want in zip(jax.tree_util.tree_leaves(padded.value), jax.tree_util.tree_leaves(plain.value)):
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-9)
+    # The next sizes of the growing scene fit: no compilation.
+    for n in (17, 18):
+        bigger, bigger_init = _growing_scene(n)
+        grown, compilations = _compilations(lambda: jaxba.solve(bigger, bigger_init, GROWING_SOLVER, capacity=capacity))
+        assert compilations == 0 and capacity.changes == 1 and grown.value.points.shape == (n, 3)
+
+
 def test_size_class_solve_has_the_unpadded_implicit_gradient():
     problem, init = _growing_scene(18)
 
