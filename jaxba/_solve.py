@@ -188,7 +188,8 @@ class LevenbergMarquardt(eqx.Module):
         return state.linearized & (state.result != RESULTS.running)
 
     def _try_step(self, ctx: "_Context", state: "_State"):
-        """Solve the damped step at `state` and evaluate the cost at the trial point."""
+        """Solve the damped step at `state`: the trial point, the step's norm, the decrease the
+        linear model predicts and the linear solver's iterations."""
         lin = state.lin
         monitor = self.callback if isinstance(self.callback, Monitor) else None
         if monitor is not None:
@@ -200,7 +201,7 @@ class LevenbergMarquardt(eqx.Module):
             jax.debug.callback(lambda _: monitor.linear_solve_finished(), step_norm, ordered=True)
         model_decrease = lin.model_decrease(step.delta)
         trial = retract(ctx.problem, ctx.structure, state.params, step.delta, ctx.masks)
-        return trial, cost(ctx.problem, trial), step_norm, model_decrease, step.linear_iterations
+        return trial, step_norm, model_decrease, step.linear_iterations
 
     def step(self, ctx: "_Context", state: "_State") -> "_State":
         """One pass of the loop. The first linearises the start and records it as entry 0 of
@@ -212,10 +213,17 @@ class LevenbergMarquardt(eqx.Module):
 
         def no_step():
             zero = jnp.zeros((), dtype)
-            return state.params, zero, zero, zero, jnp.asarray(0, jnp.int32)
+            return state.params, zero, zero, jnp.asarray(0, jnp.int32)
 
-        trial, trial_cost, step_norm, model_decrease, linear_iterations = jax.lax.cond(
+        trial, step_norm, model_decrease, linear_iterations = jax.lax.cond(
             first, no_step, lambda: self._try_step(ctx, state))
+        # The trial point is linearised whether or not it is accepted, and its cost taken from
+        # that linearisation. An accepted step (most of them) then evaluates its residuals once
+        # instead of twice (a cost, then a linearisation of the same point), and the program
+        # holds one residual evaluation instead of two: XLA:CPU compiles every kernel for
+        # 15-20 ms, and the second evaluation was about 20 of the solver's 150 kernels.
+        trial_lin = ctx.linearize(trial)
+        trial_cost = trial_lin.cost
         step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
         x_norm = _free_norm(ctx, state.params)
         tiny_step = ~first & step_valid & (
@@ -233,8 +241,8 @@ class LevenbergMarquardt(eqx.Module):
 
         moved = first | accepted
         new_params = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), trial, state.params)
-        new_lin = jax.lax.cond(moved, lambda: ctx.linearize(new_params), lambda: state.lin)
-        new_cost = jnp.where(first, new_lin.cost, jnp.where(accepted, trial_cost, state.cost))
+        new_lin = jax.lax.cond(moved, lambda: trial_lin, lambda: state.lin)
+        new_cost = jnp.where(moved, trial_cost, state.cost)
         new_g = _gradient_max_norm(new_lin)
 
         grown = state.radius / jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * relative_decrease - 1.0) ** 3)

@@ -254,6 +254,7 @@ def test_the_step_from_the_state_before_the_first_pass_is_zero_and_finite(scene,
     """Under vmap the loop's first pass (which linearises the start) also computes a step from
     the initial state and selects it away; a NaN there would poison the derivatives of a
     vmapped unrolled solve and trip jax_debug_nans."""
+    from jaxba._problem import cost
     from jaxba._solve import _Context
     from jaxba._structure import fixed_masks, structure_of
 
@@ -261,8 +262,11 @@ def test_the_step_from_the_state_before_the_first_pass_is_zero_and_finite(scene,
     structure = structure_of(problem, start)
     ctx = _Context(problem, structure, fixed_masks(structure, problem.fixed, start.points.dtype),
                    solver.linear_solver)
-    trial, trial_cost, step_norm, model_decrease, _ = eqx.filter_jit(
-        lambda state: solver._try_step(ctx, state))(solver.init(ctx, start))
+    def try_step(state):
+        trial, step_norm, model_decrease, _ = solver._try_step(ctx, state)
+        return trial, cost(problem, trial), step_norm, model_decrease
+
+    trial, trial_cost, step_norm, model_decrease = eqx.filter_jit(try_step)(solver.init(ctx, start))
     assert float(step_norm) == 0.0 and float(model_decrease) == 0.0 and np.isfinite(float(trial_cost))
     for got, want in zip(jax.tree_util.tree_leaves(trial), jax.tree_util.tree_leaves(start)):
         np.testing.assert_array_equal(got, want)
