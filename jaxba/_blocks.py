@@ -6,6 +6,8 @@ fuse and vectorise instead. Measured on jaxlib 0.10 (bench/micro.py): 2-3× fast
 ``einsum`` and than a broadcast-multiply followed by ``jnp.sum`` over the short axis.
 """
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -35,8 +37,23 @@ def matmul_at(A, B):
     return sum(A[:, k, :, None] * B[:, k, None, :] for k in range(A.shape[1]))
 
 
-# Items per chunk of `chunked_segment_sum`: 65536 9×9 blocks are 42 MB in float64.
+# Items per chunk of `chunked_segment_sum` on accelerators: 65536 9×9 blocks are 42 MB in float64.
 CHUNK_SIZE = 1 << 16
+# Bytes of blocks per chunk on CPU, where a chunk's blocks are written and then read back by
+# the scatter-add: while they fit in the L2 cache (1 MiB per core here) that costs little,
+# beyond it the sum runs at memory speed. The camera-pair blocks of coke-scene2mesh (422,256
+# 6×6 products) took 12 ms in chunks of 2048 against 30 ms in chunks of 65536.
+CPU_CHUNK_BYTES = 1 << 20
+
+
+def default_chunk_size(item_shape, dtype) -> int:
+    """`chunked_segment_sum`'s items per chunk for blocks of `item_shape`: `CHUNK_SIZE` on GPU and
+    TPU (few large kernels), on CPU the largest power of two (at least 256) whose blocks fit in
+    `CPU_CHUNK_BYTES`. Chosen at trace time from `jax.default_backend()`."""
+    if jax.default_backend() != "cpu":
+        return CHUNK_SIZE
+    item_bytes = max(1, math.prod(item_shape)) * jnp.dtype(dtype).itemsize
+    return max(256, 1 << max(0, (CPU_CHUNK_BYTES // item_bytes).bit_length() - 1))
 
 
 def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=False,
@@ -47,10 +64,12 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
     A sum over millions of per-item ``9×9`` blocks (the camera-pair products of the reduced camera
     matrix, ``W V⁻¹ Wᵀ`` per observation) would otherwise materialise every block at once:
     4.6 GB of temporaries on a 1M-observation problem. `block_of` maps an ``(m,)`` array of item
-    indices to ``(m, ...)`` blocks. `chunk_size` defaults to `CHUNK_SIZE`, read at trace time.
+    indices to ``(m, ...)`` blocks. `chunk_size` defaults to `default_chunk_size` of the blocks.
     """
-    chunk_size = CHUNK_SIZE if chunk_size is None else chunk_size
     n = segment_ids.shape[0]
+    if chunk_size is None:
+        item = jax.eval_shape(block_of, jax.ShapeDtypeStruct((1,), jnp.int32))
+        chunk_size = default_chunk_size(item.shape[1:], item.dtype)
     if n <= chunk_size:
         return jax.ops.segment_sum(
             block_of(jnp.arange(n)), segment_ids, num_segments=num_segments,

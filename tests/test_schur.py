@@ -117,10 +117,11 @@ def test_chunked_segment_sum_equals_segment_sum(sorted_ids):
 
 
 def test_schur_step_in_small_chunks_equals_dense_solve(setup, monkeypatch):
-    """The chunked sums of linearize and of the reduced camera matrix (used from 65536 items on),
-    here forced by a chunk of 7 items, give the same step as the dense solve."""
+    """The chunked sums of linearize and of the reduced camera matrix (on CPU from 1 MiB of
+    blocks on, on GPUs from 65536 items), here forced by a chunk of 7 items, give the same step
+    as the dense solve."""
     problem, lin, diagonal, H, g, D = setup
-    monkeypatch.setattr(blocks, "CHUNK_SIZE", 7)
+    monkeypatch.setattr(blocks, "default_chunk_size", lambda item_shape, dtype: 7)
     lam = 1e-2
     expected = np.linalg.solve(H + lam * np.diag(D), -g)
     params = perturbed(synthetic_problem(seed=1, num_cameras=5, num_points=30, obs_fraction=0.6)[1])
