@@ -249,7 +249,11 @@ def _point_summed_blocks(system: ReducedSystem, b: int, c: int, dtype):
     own = _summed_blocks([(lambda k: normal.cross_block(b, c, k), index[b], index[c])],
                          block_b.rows, R, block_b.dim, block_c.dim, dtype)
     W_V = blocks.matmul(normal.camera_point_blocks(b), system.V_inv[point])   # (n_obs, d_b, 3)
-    coupled = jnp.einsum("oik,orjk->orij", W_V, G[point])                 # (n_obs, R, d_b, d_c)
+    G_obs = G[point]                                                      # (n_obs, R, d_c, 3)
+    if R <= 8:  # unrolled: XLA:CPU runs an einsum over a batch of tiny matrices as tiny dots
+        coupled = jnp.stack([blocks.matmul_bt(W_V, G_obs[:, r]) for r in range(R)], axis=1)
+    else:
+        coupled = jnp.einsum("oik,orjk->orij", W_V, G_obs)                # (n_obs, R, d_b, d_c)
     key = (index[b][:, None] * R + jnp.arange(R)[None, :]).reshape(-1)
     summed = jax.ops.segment_sum(coupled.reshape(-1, block_b.dim, block_c.dim), key, block_b.rows * R)
     coupled = jnp.transpose(summed.reshape(block_b.rows, R, block_b.dim, block_c.dim), (0, 2, 1, 3))
