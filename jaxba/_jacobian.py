@@ -108,9 +108,12 @@ class BlockJacobian(eqx.Module):
 
     def rmv(self, y: Float[Array, "n_obs r"]) -> Tangent:
         """``Jᵀ y`` for one ``r``-vector per observation."""
-        per_observation = tuple(blocks.rmatvec(J, y) for J in self.reduced)
-        return Tangent(self.incidence.sum_reduced(per_observation),
-                       self.incidence.sum_points(blocks.rmatvec(self.points, y)))
+        # Summed a chunk at a time like the blocks of JᵀJ: as one segment_sum in the program of
+        # linearize, a group's gradient (coke-scene2mesh: all 30,249 observations into its one
+        # intrinsics row) made XLA:CPU's linearisation 7-10 ms slower, doubling it.
+        reduced = tuple(self.incidence.sum_block_products(b, lambda k, J=J: blocks.rmatvec(J[k], y[k]))
+                        for b, J in enumerate(self.reduced))
+        return Tangent(reduced, self.incidence.sum_points(blocks.rmatvec(self.points, y)))
 
 
 class NormalBlocks(eqx.Module):
