@@ -27,6 +27,10 @@ from pathlib import Path
 COLMAP = Path(__file__).resolve().parents[2] / "shared" / "data" / "colmap"
 MODELS = ["coke-scene2mesh", "mouse-myhan1023"]
 MAX_ITERATIONS = 100
+# Iterations of the second, forced solve of each library (every tolerance zero), whose time per
+# iteration does not depend on where each library's own stopping rules end the first one: jaxba
+# stops mouse-myhan1023 after one iteration, whose time is mostly the start's linearisation.
+FORCED_ITERATIONS = 10
 
 
 def common_cost(model_dir, refined_dir, refine_principal_point):
@@ -56,9 +60,13 @@ def run_jaxba(model_dir, refine_principal_point, out_dir):
     solver = jaxba.LevenbergMarquardt(max_iterations=MAX_ITERATIONS)
     sol, compile_s, seconds = compile_and_solve(problem, params, solver)
     jaxba.colmap.write_text(out_dir, jaxba.colmap.from_params(rec, index, sol.value))
+    forced = jaxba.LevenbergMarquardt(max_iterations=FORCED_ITERATIONS, function_tolerance=0.0,
+                                      gradient_tolerance=0.0, parameter_tolerance=0.0)
+    forced_sol, _, forced_seconds = compile_and_solve(problem, params, forced)
     return dict(linear_solver=type(sol.stats.linear_solver).__name__, iterations=int(sol.iterations),
                 initial_cost=float(sol.initial_cost), reported_final_cost=float(sol.final_cost),
-                result=sol.result_name, compile_s=compile_s, seconds=seconds)
+                result=sol.result_name, compile_s=compile_s, seconds=seconds,
+                forced_iterations=int(forced_sol.iterations), forced_seconds=forced_seconds)
 
 
 def run_pycolmap(model_dir, refine_principal_point, out_dir):
@@ -78,10 +86,21 @@ def run_pycolmap(model_dir, refine_principal_point, out_dir):
     os.makedirs(out_dir, exist_ok=True)
     rec.write_text(str(out_dir))
     ceres = summary.ceres_summary
+    # The forced solve starts again from the model as read.
+    rec = pycolmap.Reconstruction(str(model_dir))
+    solver_options = options.ceres.solver_options
+    solver_options.max_num_iterations = FORCED_ITERATIONS
+    solver_options.function_tolerance = solver_options.gradient_tolerance = solver_options.parameter_tolerance = 0.0
+    adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)
+    t0 = time.perf_counter()
+    forced = adjuster.solve().ceres_summary
+    forced_seconds = time.perf_counter() - t0
     return dict(version=pycolmap.__version__, linear_solver=str(ceres.linear_solver_type_used),
                 iterations=int(ceres.num_successful_steps + ceres.num_unsuccessful_steps),
                 initial_cost=float(ceres.initial_cost), reported_final_cost=float(ceres.final_cost),
-                result=str(ceres.termination_type), compile_s=0.0, seconds=seconds)
+                result=str(ceres.termination_type), compile_s=0.0, seconds=seconds,
+                forced_iterations=int(forced.num_successful_steps + forced.num_unsuccessful_steps),
+                forced_seconds=forced_seconds)
 
 
 def child(library, model, refine_principal_point, out_dir):
@@ -111,8 +130,8 @@ def main(argv=None):
     rows = []
     print(f"refine principal point: {args.refine_principal_point}; at most {MAX_ITERATIONS} iterations")
     print("| model | library | linear solver | iterations | initial cost | final cost (common) | solve s | s / iteration "
-          "| compile s | peak RSS MiB |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+          f"| s / iteration, {FORCED_ITERATIONS} forced | compile s | peak RSS MiB |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for model in args.models:
         for library in libraries:
             with tempfile.TemporaryDirectory() as tmp:
@@ -126,7 +145,8 @@ def main(argv=None):
             rows.append(row)
             print(f"| {model} | {library} | {row['linear_solver']} | {row['iterations']} ({row['result']}) | "
                   f"{row['initial_cost']:.8g} | {row['final_cost']:.10g} | {row['seconds']:.2f} | "
-                  f"{row['seconds'] / max(row['iterations'], 1):.3f} | {row['compile_s']:.2f} | "
+                  f"{row['seconds'] / max(row['iterations'], 1):.3f} | "
+                  f"{row['forced_seconds'] / max(row['forced_iterations'], 1):.3f} | {row['compile_s']:.2f} | "
                   f"{row['peak_rss_mib']:.0f} |", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
