@@ -31,6 +31,7 @@ MAX_ITERATIONS = 100
 # iteration does not depend on where each library's own stopping rules end the first one: jaxba
 # stops mouse-myhan1023 after one iteration, whose time is mostly the start's linearisation.
 FORCED_ITERATIONS = 10
+FORCED_REPEATS = 3  # the forced solve's time is the best of this many, each from the model as read
 
 
 def common_cost(model_dir, refined_dir, refine_principal_point):
@@ -63,6 +64,13 @@ def run_jaxba(model_dir, refine_principal_point, out_dir):
     forced = jaxba.LevenbergMarquardt(max_iterations=FORCED_ITERATIONS, function_tolerance=0.0,
                                       gradient_tolerance=0.0, parameter_tolerance=0.0)
     forced_sol, _, forced_seconds = compile_and_solve(problem, params, forced)
+    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=forced, throw=False).compile()
+    with jaxba.limit_blas_threads():
+        for _ in range(FORCED_REPEATS - 1):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(problem, params))
+            forced_seconds = min(forced_seconds, time.perf_counter() - t0)
     return dict(linear_solver=type(sol.stats.linear_solver).__name__, iterations=int(sol.iterations),
                 initial_cost=float(sol.initial_cost), reported_final_cost=float(sol.final_cost),
                 result=sol.result_name, compile_s=compile_s, seconds=seconds,
@@ -86,15 +94,17 @@ def run_pycolmap(model_dir, refine_principal_point, out_dir):
     os.makedirs(out_dir, exist_ok=True)
     rec.write_text(str(out_dir))
     ceres = summary.ceres_summary
-    # The forced solve starts again from the model as read.
-    rec = pycolmap.Reconstruction(str(model_dir))
     solver_options = options.ceres.solver_options
     solver_options.max_num_iterations = FORCED_ITERATIONS
     solver_options.function_tolerance = solver_options.gradient_tolerance = solver_options.parameter_tolerance = 0.0
-    adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)
-    t0 = time.perf_counter()
-    forced = adjuster.solve().ceres_summary
-    forced_seconds = time.perf_counter() - t0
+    forced_seconds = float("inf")
+    for _ in range(FORCED_REPEATS):
+        # Each forced solve starts again from the model as read.
+        rec = pycolmap.Reconstruction(str(model_dir))
+        adjuster = pycolmap.create_default_bundle_adjuster(options, config, rec)
+        t0 = time.perf_counter()
+        forced = adjuster.solve().ceres_summary
+        forced_seconds = min(forced_seconds, time.perf_counter() - t0)
     return dict(version=pycolmap.__version__, linear_solver=str(ceres.linear_solver_type_used),
                 iterations=int(ceres.num_successful_steps + ceres.num_unsuccessful_steps),
                 initial_cost=float(ceres.initial_cost), reported_final_cost=float(ceres.final_cost),
@@ -130,7 +140,7 @@ def main(argv=None):
     rows = []
     print(f"refine principal point: {args.refine_principal_point}; at most {MAX_ITERATIONS} iterations")
     print("| model | library | linear solver | iterations | initial cost | final cost (common) | solve s | s / iteration "
-          f"| s / iteration, {FORCED_ITERATIONS} forced | compile s | peak RSS MiB |")
+          f"| s / iteration, {FORCED_ITERATIONS} forced (best of {FORCED_REPEATS}) | compile s | peak RSS MiB |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for model in args.models:
         for library in libraries:
