@@ -68,7 +68,9 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
     """
     n = segment_ids.shape[0]
     if chunk_size is None:
-        item = jax.eval_shape(block_of, jax.ShapeDtypeStruct((1,), jnp.int32))
+        # The blocks' shape from no items: one item would be out of range in an empty problem
+        # (the observations of a pose graph).
+        item = jax.eval_shape(block_of, jax.ShapeDtypeStruct((0,), jnp.int32))
         chunk_size = default_chunk_size(item.shape[1:], item.dtype)
     if n <= chunk_size:
         return jax.ops.segment_sum(
