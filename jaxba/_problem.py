@@ -189,6 +189,9 @@ class Problem(eqx.Module):
     num_cameras: int = eqx.field(static=True)
     num_points: int = eqx.field(static=True)
     group_rows: tuple = eqx.field(static=True, default=())
+    # Groups declared with a row per camera (ParameterGroup(per="camera")): an observation's row
+    # is its camera's, so their pair products go with the cameras' (DenseSchur).
+    per_camera_groups: tuple = eqx.field(static=True, default=())
     # (camera_dim, ((group name, dim), ...)): stored dimensions, when Problem.build knew them.
     stored_dims: Optional[tuple] = eqx.field(static=True, default=None)
     # Further residual terms over cameras alone (priors, relative poses): `CameraTerm`s.
@@ -391,6 +394,7 @@ class Problem(eqx.Module):
             num_cameras=int(num_cameras),
             num_points=int(num_points),
             group_rows=tuple(group_rows),
+            per_camera_groups=tuple(name for name, group in sorted((groups or {}).items()) if group.per == "camera"),
             stored_dims=stored_dims,
             terms=terms,
         )

@@ -24,6 +24,7 @@ from typing import Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from . import _blocks as blocks
@@ -167,14 +168,15 @@ class ReducedSystem(eqx.Module):
         return jnp.concatenate(values), jnp.concatenate(rows), jnp.concatenate(cols)
 
 
-def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks):
+def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks, summed=None):
     """The explicit camera block of ``S`` as an ``(n_cam·dc, n_cam·dc)`` matrix, from the
-    camera-pair lists, the cameras' `diagonal_blocks` and the off-diagonal blocks of the
-    camera-only terms."""
+    camera-pair lists (or their blocks `summed`, when already formed), the cameras'
+    `diagonal_blocks` and the off-diagonal blocks of the camera-only terms."""
     pairs = system.camera_pairs
     n_cam, dc = system.blocks[0].rows, system.blocks[0].dim
     # The blocks of the pairs b > a are the transposes of those of a < b, so S = D - (X + Xᵀ).
-    summed = _camera_pair_blocks(system)
+    if summed is None:
+        summed = _camera_pair_blocks(system)
     X = jnp.zeros((n_cam, n_cam, dc, dc), diagonal_blocks.dtype)
     X = X.at[pairs.block_row, pairs.block_col].add(summed)
     S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
@@ -194,6 +196,38 @@ def _camera_pair_blocks(system: ReducedSystem):
         lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
         pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
     )
+
+
+def _with_cameras(system: ReducedSystem) -> tuple:
+    """The groups whose pair products are formed in one pass with the cameras': those with a row
+    per camera (so that a pair's camera block says which group rows it couples) whose blocks
+    are not summed per point, in a Gauss-Newton system. On mouse-myhan1023 (one intrinsics
+    row per image, 105,320 pairs) the pass over pairs of ``[W_cam; W_intrinsics]`` took 7.4 ms
+    against 3.8 ms for the cameras' alone plus 12 ms for the three passes of the group's
+    blocks."""
+    if system.normal.jacobian is None or system.camera_pairs is None:
+        return ()
+    return tuple(c for c in range(1, len(system.blocks))
+                 if system.blocks[c].per_camera and not _by_points(system, 0, c) and not _by_points(system, c, c))
+
+
+def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
+    """``Σ W_a V*⁻¹ W_bᵀ`` per camera block of the pair lists for the stacked rows ``W = [W_m]``
+    of the blocks `members` (the cameras first): ``(num_blocks, D, D)`` with ``D = Σ d_m``, and
+    the slice of each member in it."""
+    normal, pairs = system.normal, system.camera_pairs
+    J = normal.jacobian
+    J_stacked = jnp.concatenate([J.reduced[m] for m in members], axis=2)
+    point = normal.incidence.point_index
+
+    def block_of(k):
+        a, d = pairs.observation_a[k], pairs.observation_b[k]
+        middle = blocks.matmul_bt(blocks.matmul(J.points[a], system.V_inv[point[a]]), J.points[d])
+        return blocks.matmul(blocks.matmul_at(J_stacked[a], middle), J_stacked[d])
+
+    summed = blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=True)
+    starts = np.cumsum([0] + [system.blocks[m].dim for m in members])
+    return summed, {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
 
 
 def _pair_products(system: ReducedSystem, b, c, a, d):
@@ -268,7 +302,18 @@ def reduced_matrix(system: ReducedSystem):
     normal = system.normal
     incidence = normal.incidence
     diagonal = system.diagonal_blocks()
-    S_cc = reduced_camera_matrix(system, diagonal[0])
+    with_cameras = _with_cameras(system) if len(system.blocks) > 1 else ()
+    if with_cameras:
+        members = (0,) + with_cameras
+        stacked, slots = _stacked_pair_blocks(system, members)
+        S_cc = reduced_camera_matrix(system, diagonal[0], stacked[:, slots[0], slots[0]])
+        camera_of = incidence.reduced_index[0]
+        # Each member's row for each camera (a function of the camera, by `_with_cameras`).
+        row_of_camera = {m: jnp.zeros((system.blocks[0].rows,), jnp.int32).at[camera_of].set(incidence.reduced_index[m])
+                         for m in with_cameras} | {0: jnp.arange(system.blocks[0].rows, dtype=jnp.int32)}
+    else:
+        members = ()
+        S_cc = reduced_camera_matrix(system, diagonal[0])
     if len(system.blocks) == 1:
         return S_cc
     pairs = system.camera_pairs
@@ -284,7 +329,18 @@ def reduced_matrix(system: ReducedSystem):
     for b, block in enumerate(system.blocks):
         for c in range(max(b, 1), len(system.blocks)):
             other = system.blocks[c]
-            if _by_points(system, b, c):
+            if b in members and c in members:
+                # The pair terms from the stacked blocks: block (i, j) of camera pairs holds
+                # Σ W_b,a V⁻¹ W_c,dᵀ for rows (row_b(i), row_c(j)), and its (c, b) part
+                # transposed the pairs' other order, rows (row_b(j), row_c(i)).
+                rb, rc, i, j = row_of_camera[b], row_of_camera[c], pairs.block_row, pairs.block_col
+                sb, sc = slots[b], slots[c]
+                pieces = [(lambda k, sb=sb, sc=sc: -stacked[k][:, sb, sc], rb[i], rc[j])]
+                if b != c:
+                    own = lambda k, b=b, c=c: normal.cross_block(b, c, k) - _pair_products(system, b, c, k, k)
+                    pieces += [(own, index[b], index[c]),
+                               (lambda k, sb=sb, sc=sc: -jnp.swapaxes(stacked[k][:, sc, sb], 1, 2), rb[j], rc[i])]
+            elif _by_points(system, b, c):
                 M = _point_summed_blocks(system, b, c, S_cc.dtype)
                 if b == c:
                     S = place(S, b, b, M)
@@ -292,7 +348,7 @@ def reduced_matrix(system: ReducedSystem):
                     S = place(S, b, c, M)
                     S = place(S, c, b, M.T)
                 continue
-            if b == c:
+            elif b == c:
                 # Each pair a < d once; the diagonal blocks carry the observations' own terms.
                 pieces = [(lambda k, b=b: -_pair_products(system, b, b, a[k], d[k]), index[b][a], index[b][d])]
             else:

@@ -43,6 +43,8 @@ class ReducedBlock(eqx.Module):
     dim: int = eqx.field(static=True)  # tangent dimension of a row
     stored_dim: int = eqx.field(static=True)
     offset: int = eqx.field(static=True)
+    # A group whose row is a function of the observation's camera (declared per="camera").
+    per_camera: bool = eqx.field(static=True, default=False)
 
     @property
     def size(self) -> int:
@@ -127,14 +129,16 @@ class Structure(eqx.Module):
 
 def make_structure(*, num_cameras: int, num_points: int, num_observations: int, camera_manifold,
                    group_rows: tuple, group_manifolds: dict, has_camera_pairs: bool,
-                   camera_dim: int, group_dims: dict) -> Structure:
+                   camera_dim: int, group_dims: dict, per_camera_groups: tuple = ()) -> Structure:
     """A `Structure` from sizes, manifolds and stored dimensions (`group_rows`: ``((name,
-    rows), ...)``; `group_dims`: ``{name: stored dimension}``)."""
+    rows), ...)``; `group_dims`: ``{name: stored dimension}``; `per_camera_groups`: the names
+    of the groups with a row per camera)."""
     kinds = [("cameras", int(num_cameras), camera_manifold, int(camera_dim))]
     kinds += [(name, int(n), group_manifolds[name], int(group_dims[name])) for name, n in group_rows]
     blocks, offset = [], 0
     for name, rows, manifold, stored_dim in kinds:
-        block = ReducedBlock(name, rows, manifold.tangent_dim(stored_dim), stored_dim, offset)
+        block = ReducedBlock(name, rows, manifold.tangent_dim(stored_dim), stored_dim, offset,
+                             per_camera=name in per_camera_groups)
         blocks.append(block)
         offset += block.size
     return Structure(
@@ -158,6 +162,7 @@ def problem_structure(problem, camera_dim: int, group_dims: dict) -> Structure:
         has_camera_pairs=problem.camera_pairs is not None,
         camera_dim=camera_dim,
         group_dims=group_dims,
+        per_camera_groups=problem.per_camera_groups,
     )
 
 

@@ -464,7 +464,7 @@ def test_refinement_options_hold_the_kinds_of_intrinsics_colmap_holds():
 def test_group_blocks_summed_per_point_equal_those_summed_per_pair(monkeypatch):
     """One intrinsics row shared by images whose tracks are long: the reduced matrix's group
     blocks summed per point (`_point_summed_blocks`, chosen since observations × rows < pairs)
-    equal the pair-by-pair sums."""
+    equal the pair-by-pair sums (formed with the cameras' pairs, the row being per camera)."""
     from jaxba import _schur
     from jaxba._structure import no_fixed
 
@@ -482,7 +482,7 @@ def test_group_blocks_summed_per_point_equal_those_summed_per_pair(monkeypatch):
     by_points = _schur._by_points
     monkeypatch.setattr(_schur, "_by_points", lambda *args: chosen.append(by_points(*args)) or chosen[-1])
     per_point = matrix()
-    assert chosen == [True, True]
+    assert len(chosen) >= 2 and all(chosen)  # (0, 1) and (1, 1) per point
     monkeypatch.setattr(_schur, "_by_points", lambda *args: False)
     np.testing.assert_allclose(per_point, matrix(), rtol=1e-10, atol=1e-10 * np.abs(per_point).max())
 

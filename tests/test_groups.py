@@ -173,3 +173,32 @@ def test_missing_group_in_params_is_reported(scene):
     problem, exact = pinhole_problem(scene)
     with pytest.raises(ValueError, match="params.groups has"):
         jaxba.solve(problem, jaxba.BAParams(exact.cameras, exact.points))
+
+
+def test_per_camera_group_pairs_formed_with_the_cameras_equal_the_generic_path():
+    """A group with a row per camera (one intrinsics row per image, as in most COLMAP models)
+    has its pair products formed in one pass with the cameras' (`_schur._with_cameras`); the
+    reduced matrix equals the one formed group block by group block. (The scene of the dense
+    oracle tests above, two rows for five cameras, takes the same path.)"""
+    import dataclasses
+
+    from jaxba._schur import ReducedSystem, _with_cameras, reduced_matrix
+
+    scene = synthetic_pinhole(seed=4, num_cameras=5, num_points=24, num_intrinsics=5, radial=True)
+    problem, exact = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": jaxba.Fix(rows=[2], coordinates=(1,))})
+    assert problem.per_camera_groups == ("intrinsics",)
+    params = perturb_pinhole(exact)
+    generic = dataclasses.replace(problem, per_camera_groups=())
+
+    def matrix(problem):
+        structure = structure_of(problem, params)
+        masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+        lin = linearize(problem, params)
+        diagonal = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
+        system = ReducedSystem.build(structure, problem.camera_pairs, lin.normal, lin.gradient, diagonal, 1e-2, masks)
+        return len(_with_cameras(system)), reduced_matrix(system)
+
+    (stacked, S), (none, S_generic) = jax.jit(lambda p, q: (matrix(p), matrix(q)))(problem, generic)
+    assert stacked == 1 and none == 0
+    np.testing.assert_allclose(S, S_generic, rtol=1e-12, atol=1e-12 * np.abs(S_generic).max())
+    assert np.abs(S - S.T).max() <= 1e-12 * np.abs(S).max()
