@@ -220,10 +220,12 @@ def _counts(problem: Problem) -> dict:
     return counts
 
 
-def _map_counts(counts: dict, f) -> dict:
-    """`counts` with `f(key, n)` applied to every count, nested dicts (group and term rows) too."""
-    return {key: {name: f(key, n) for name, n in n_.items()} if isinstance(n_, dict) else f(key, n_)
-            for key, n_ in counts.items()}
+def _map_counts(counts: dict, f, *others) -> dict:
+    """`counts` with ``f(key, n, *same count of each of others)`` applied to every count, nested
+    dicts (group and term rows) too."""
+    return {key: {name: f(key, n, *(o[key][name] for o in others)) for name, n in value.items()}
+            if isinstance(value, dict) else f(key, value, *(o[key] for o in others))
+            for key, value in counts.items()}
 
 
 def _unless_no_observations(key: str, n: int, size: int) -> int:
@@ -290,8 +292,7 @@ class GrowingCapacity:
 
         sizes = _map_counts(counts, grown)
         if previous is not None:
-            sizes = {key: {name: max(m, previous[key][name]) for name, m in value.items()}
-                     if isinstance(value, dict) else max(value, previous[key]) for key, value in sizes.items()}
+            sizes = _map_counts(sizes, lambda _, m, before: max(m, before), previous)
         self.sizes = sizes
         self.changes += 1
         return sizes
@@ -306,10 +307,8 @@ def _same_keys(counts: dict, sizes: dict) -> bool:
 
 
 def _fits(counts: dict, sizes: dict) -> bool:
-    if not _same_keys(counts, sizes):
-        return False
-    return all(all(n <= sizes[key][name] for name, n in value.items()) if isinstance(value, dict)
-               else value <= sizes[key] for key, value in counts.items())
+    return _same_keys(counts, sizes) and all(jax.tree_util.tree_leaves(
+        _map_counts(counts, lambda _, n, size: n <= size, sizes)))
 
 
 def stack(problems: Sequence[Problem], params: Sequence[BAParams]):

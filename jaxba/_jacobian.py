@@ -116,6 +116,13 @@ class BlockJacobian(eqx.Module):
         return Tangent(reduced, self.incidence.sum_points(blocks.rmatvec(self.points, y)))
 
 
+def gauss_newton_coupling(J_left, J_right, J_pt, V_inv, a, d):
+    """``(J_leftᵀ J_pt)_a M (J_rightᵀ J_pt)_dᵀ`` for observations `a`, `d` with `M` the per-pair
+    ``3×3`` matrices `V_inv`, through the ``r×r`` middle factor ``J_pt,a M J_pt,dᵀ``."""
+    middle = blocks.matmul_bt(blocks.matmul(J_pt[a], V_inv), J_pt[d])
+    return blocks.matmul(blocks.matmul_at(J_left[a], middle), J_right[d])
+
+
 class NormalBlocks(eqx.Module):
     """A symmetric matrix with the structure of ``JᵀJ`` (see the module docstring).
 
@@ -226,9 +233,8 @@ class NormalBlocks(eqx.Module):
         Gauss-Newton: ``J_b,aᵀ (J_pt,a M J_pt,dᵀ) J_c,d``, whose middle factor is ``r×r`` (2×2
         for reprojections), and nothing per observation is stored."""
         if self.jacobian is not None:
-            J, J_pt = self.jacobian.reduced, self.jacobian.points
-            middle = blocks.matmul_bt(blocks.matmul(J_pt[a], V_inv), J_pt[d])
-            return blocks.matmul(blocks.matmul_at(J[b][a], middle), J[c][d])
+            J = self.jacobian.reduced
+            return gauss_newton_coupling(J[b], J[c], self.jacobian.points, V_inv, a, d)
         return blocks.matmul_bt(blocks.matmul(self.W[b][a], V_inv), self.W[c][d])
 
     def camera_point_blocks(self, b: int = 0):

@@ -28,7 +28,7 @@ import numpy as np
 from jaxtyping import Array
 
 from . import _blocks as blocks
-from ._jacobian import NormalBlocks
+from ._jacobian import NormalBlocks, gauss_newton_coupling
 from ._linear_solvers import AbstractReducedSolver
 from ._structure import FixedMasks, Structure, Tangent, no_fixed
 
@@ -222,8 +222,7 @@ def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
 
     def block_of(k):
         a, d = pairs.observation_a[k], pairs.observation_b[k]
-        middle = blocks.matmul_bt(blocks.matmul(J.points[a], system.V_inv[point[a]]), J.points[d])
-        return blocks.matmul(blocks.matmul_at(J_stacked[a], middle), J_stacked[d])
+        return gauss_newton_coupling(J_stacked, J_stacked, J.points, system.V_inv[point[a]], a, d)
 
     summed = blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=True)
     starts = np.cumsum([0] + [system.blocks[m].dim for m in members])
@@ -302,7 +301,7 @@ def reduced_matrix(system: ReducedSystem):
     normal = system.normal
     incidence = normal.incidence
     diagonal = system.diagonal_blocks()
-    with_cameras = _with_cameras(system) if len(system.blocks) > 1 else ()
+    with_cameras = _with_cameras(system)
     if with_cameras:
         members = (0,) + with_cameras
         stacked, slots = _stacked_pair_blocks(system, members)
@@ -337,9 +336,7 @@ def reduced_matrix(system: ReducedSystem):
                 sb, sc = slots[b], slots[c]
                 pieces = [(lambda k, sb=sb, sc=sc: -stacked[k][:, sb, sc], rb[i], rc[j])]
                 if b != c:
-                    own = lambda k, b=b, c=c: normal.cross_block(b, c, k) - _pair_products(system, b, c, k, k)
-                    pieces += [(own, index[b], index[c]),
-                               (lambda k, sb=sb, sc=sc: -jnp.swapaxes(stacked[k][:, sc, sb], 1, 2), rb[j], rc[i])]
+                    pieces.append((lambda k, sb=sb, sc=sc: -jnp.swapaxes(stacked[k][:, sc, sb], 1, 2), rb[j], rc[i]))
             elif _by_points(system, b, c):
                 M = _point_summed_blocks(system, b, c, S_cc.dtype)
                 if b == c:
@@ -348,14 +345,15 @@ def reduced_matrix(system: ReducedSystem):
                     S = place(S, b, c, M)
                     S = place(S, c, b, M.T)
                 continue
-            elif b == c:
-                # Each pair a < d once; the diagonal blocks carry the observations' own terms.
-                pieces = [(lambda k, b=b: -_pair_products(system, b, b, a[k], d[k]), index[b][a], index[b][d])]
             else:
+                # Each pair a < d once (for b == c the diagonal blocks carry the observations'
+                # own terms), and for b != c the pairs' other order too.
+                pieces = [(lambda k, b=b, c=c: -_pair_products(system, b, c, a[k], d[k]), index[b][a], index[c][d])]
+                if b != c:
+                    pieces.append((lambda k, b=b, c=c: -_pair_products(system, b, c, d[k], a[k]), index[b][d], index[c][a]))
+            if b != c:
                 own = lambda k, b=b, c=c: normal.cross_block(b, c, k) - _pair_products(system, b, c, k, k)
-                pieces = [(own, index[b], index[c]),
-                          (lambda k, b=b, c=c: -_pair_products(system, b, c, a[k], d[k]), index[b][a], index[c][d]),
-                          (lambda k, b=b, c=c: -_pair_products(system, b, c, d[k], a[k]), index[b][d], index[c][a])]
+                pieces.append((own, index[b], index[c]))
             M = _summed_blocks(pieces, block.rows, other.rows, block.dim, other.dim, S_cc.dtype)
             if b == c:
                 rows = jnp.arange(block.rows)
