@@ -63,14 +63,7 @@ def run_jaxba(model_dir, refine_principal_point, out_dir):
     jaxba.colmap.write_text(out_dir, jaxba.colmap.from_params(rec, index, sol.value))
     forced = jaxba.LevenbergMarquardt(max_iterations=FORCED_ITERATIONS, function_tolerance=0.0,
                                       gradient_tolerance=0.0, parameter_tolerance=0.0)
-    forced_sol, _, forced_seconds = compile_and_solve(problem, params, forced)
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=forced, throw=False).compile()
-    with jaxba.limit_blas_threads():
-        for _ in range(FORCED_REPEATS - 1):
-            t0 = time.perf_counter()
-            jax.block_until_ready(compiled(problem, params))
-            forced_seconds = min(forced_seconds, time.perf_counter() - t0)
+    forced_sol, _, forced_seconds = compile_and_solve(problem, params, forced, repeats=FORCED_REPEATS)
     return dict(linear_solver=type(sol.stats.linear_solver).__name__, iterations=int(sol.iterations),
                 initial_cost=float(sol.initial_cost), reported_final_cost=float(sol.final_cost),
                 result=sol.result_name, compile_s=compile_s, seconds=seconds,
