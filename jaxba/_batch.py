@@ -157,6 +157,10 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         num_cameras=num_cameras,
         num_points=num_points,
         group_rows=tuple((name, group_rows[name]) for name, _ in problem.group_rows),
+        # A padded observation repeats the last one and padded rows serve no observation, so
+        # what the groups' rows are a function of is unchanged.
+        per_camera_groups=problem.per_camera_groups,
+        camera_owned_groups=problem.camera_owned_groups,
         stored_dims=problem.stored_dims,
         terms=tuple(_pad_term(term, (term_rows or {}).get(term.name, term.num_rows), dtype)
                     for term in problem.terms),

@@ -359,14 +359,13 @@ def _selected(problem, params, structure, camera_rows, point_rows, rtol, max_ite
     b_points = jax.vmap(lambda row, V: jax.vmap(lambda c: point_rhs(row, c), in_axes=1)(V))(point_rows, V_inv_p)
     b = jnp.concatenate([b_cameras, b_points.reshape(-1, n)], axis=0)
 
-    diagonal = system.diagonal_blocks()
-    precondition_blocks = tuple(jnp.linalg.inv(D) for D in diagonal)
+    block_jacobi = system.block_jacobi()
 
     def S_times(x):
         return _flat(system.S_times(_unflat(structure, x)))
 
     def precondition(r):
-        return _flat(tuple(jnp.einsum("rij,rj->ri", P, x) for P, x in zip(precondition_blocks, _unflat(structure, r))))
+        return _flat(block_jacobi(_unflat(structure, r)))
 
     S_batch, M_batch = jax.vmap(S_times), jax.vmap(precondition)
     b_norm = jnp.linalg.norm(b, axis=1)

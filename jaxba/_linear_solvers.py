@@ -2,8 +2,8 @@
 
 A solver sees the reduced system only through its interface (`_schur.ReducedSystem`): ``b``
 and ``x`` are tuples with one ``(rows, d)`` array per reduced block (cameras, then parameter
-groups), ``S_times(x)``, ``diagonal_blocks()`` (one ``d×d`` block per row of every reduced block)
-and ``matrix()`` (the explicit ``S``, in `ReducedBlock.offset` order). A new solver (a sparse factorisation, a
+groups), ``S_times(x)``, ``diagonal_blocks()`` (one ``d×d`` block per row of every reduced block),
+``block_jacobi()`` (PCG's preconditioner, ``r ↦ P⁻¹ r``) and ``matrix()`` (the explicit ``S``, in `ReducedBlock.offset` order). A new solver (a sparse factorisation, a
 multi-device PCG) is one more final subclass of `AbstractReducedSolver`; nothing else changes.
 """
 
@@ -15,7 +15,6 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 
-from . import _blocks as blocks
 from ._static import require_python_numbers
 
 FLOAT64_ETA = 0.1
@@ -48,7 +47,8 @@ class SchurPCG(AbstractReducedSolver):
     """Preconditioned conjugate gradients on the reduced camera system, never forming ``S``.
 
     The preconditioner is block Jacobi: the inverses of the diagonal ``d×d`` blocks of ``S``, one
-    per camera and per parameter-group row (`ReducedSystem.diagonal_blocks`).
+    per camera and per parameter-group row (`ReducedSystem.diagonal_blocks`), a camera joined
+    with its own rows of groups that give each image a row of its own (`_schur.BlockJacobi`).
     The iteration stops, as Ceres' does inside Levenberg-Marquardt, when the quadratic model
     ``Q(x) = ½xᵀSx - bᵀx`` stalls: ``i·(Q_i - Q_{i-1})/Q_i < eta`` (Nash and Sofer's forcing
     test), or after `max_iterations`.
@@ -74,12 +74,8 @@ class SchurPCG(AbstractReducedSolver):
 
     def solve(self, system) -> tuple:
         eta = self.forcing_tolerance(system.b[0].dtype)
-        P_inv = tuple(jnp.linalg.inv(D) for D in system.diagonal_blocks())
+        precondition = system.block_jacobi()
         b = system.b
-
-        def precondition(r):
-            return tuple(blocks.matvec(P, r_b) for P, r_b in zip(P_inv, r))
-
         dot = _tree_dot
         x0 = jax.tree_util.tree_map(jnp.zeros_like, b)
         z0 = precondition(b)

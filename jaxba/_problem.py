@@ -192,6 +192,10 @@ class Problem(eqx.Module):
     # Groups declared with a row per camera (ParameterGroup(per="camera")): an observation's row
     # is its camera's, so their pair products go with the cameras' (DenseSchur).
     per_camera_groups: tuple = eqx.field(static=True, default=())
+    # Groups each of whose rows serves the observations of one camera alone, which use no other
+    # row (one intrinsics row per image, whatever `per` declared): PCG's preconditioner joins
+    # each camera with its row (`_schur.BlockJacobi`).
+    camera_owned_groups: tuple = eqx.field(static=True, default=())
     # (camera_dim, ((group name, dim), ...)): stored dimensions, when Problem.build knew them.
     stored_dims: Optional[tuple] = eqx.field(static=True, default=None)
     # Further residual terms over cameras alone (priors, relative poses): `CameraTerm`s.
@@ -327,6 +331,8 @@ class Problem(eqx.Module):
             group_index[name] = index
             group_manifolds[name] = Euclidean() if group.manifold is None else group.manifold
             group_rows.append((name, rows))
+        camera_owned_groups = tuple(name for name in sorted(group_index)
+                                    if _owned_by_cameras(camera_index, group_index[name], dict(group_rows)[name]))
         sizes = {"cameras": num_cameras, "points": num_points, **dict(group_rows)}
         fixed = {name: _as_fix(name, spec, sizes) for name, spec in (fixed or {}).items()}
 
@@ -395,6 +401,7 @@ class Problem(eqx.Module):
             num_points=int(num_points),
             group_rows=tuple(group_rows),
             per_camera_groups=tuple(name for name, group in sorted((groups or {}).items()) if group.per == "camera"),
+            camera_owned_groups=camera_owned_groups,
             stored_dims=stored_dims,
             terms=terms,
         )
@@ -527,6 +534,15 @@ def _check_term_shapes(term: CameraTerm, stored_dims):
     if not hasattr(out, "shape") or len(out.shape) != 1:
         raise ValueError(f"the residual of term {term.name!r} must return one vector per row (shape (r,)), "
                          f"got {getattr(out, 'shape', type(out).__name__)}.")
+
+
+def _owned_by_cameras(camera_index, row_index, rows: int) -> bool:
+    """Whether the observations of each camera use one row of a group and each row serves one
+    camera: then the distinct (camera, row) pairs are as many as the cameras and as the rows."""
+    if camera_index.shape[0] == 0:
+        return False
+    pairs = np.unique(camera_index.astype(np.int64) * rows + row_index)
+    return pairs.size == np.unique(camera_index).size == np.unique(row_index).size
 
 
 def _group_index(name, group, camera_index, num_cameras):

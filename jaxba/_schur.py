@@ -135,6 +135,41 @@ class ReducedSystem(eqx.Module):
             for b in range(len(self.blocks))
         )
 
+    def block_jacobi(self) -> "BlockJacobi":
+        """PCG's preconditioner (see `BlockJacobi`)."""
+        diagonal = self.diagonal_blocks()
+        joined = tuple(b for b in range(1, len(self.blocks)) if self.blocks[b].camera_owned)
+        if not joined:
+            return BlockJacobi(tuple(jnp.linalg.inv(D) for D in diagonal))
+        normal = self.normal
+        incidence = normal.incidence
+        camera_of = incidence.reduced_index[0]
+        n_cam = self.blocks[0].rows
+        members = (0,) + joined
+        starts = np.cumsum([0] + [self.blocks[m].dim for m in members])
+        slot = {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
+        # A camera without observations keeps row 0 here and no cross blocks, so its own block
+        # is unaffected; only a row's owner writes that row's result.
+        row_of_camera = {m: jnp.zeros((n_cam,), jnp.int32).at[camera_of].set(incidence.reduced_index[m])
+                         for m in joined}
+        owner_of_row = tuple(jnp.full((self.blocks[m].rows,), n_cam, jnp.int32).at[incidence.reduced_index[m]].set(camera_of)
+                             for m in joined)
+        own = jnp.zeros((n_cam, int(starts[-1]), int(starts[-1])), diagonal[0].dtype)
+        own = own.at[:, slot[0], slot[0]].set(diagonal[0])
+        for i, b in enumerate(members):
+            if b:
+                own = own.at[:, slot[b], slot[b]].set(diagonal[b][row_of_camera[b]])
+            for c in members[i + 1:]:
+                # S_bc between a camera's rows: each of its observations' own cross block less
+                # its W_b V*⁻¹ W_cᵀ (a camera sees a point once, so no pair of observations of
+                # one point meets two of these rows).
+                cross = incidence.sum_block_products(
+                    0, lambda k, b=b, c=c: normal.cross_block(b, c, k) - _pair_products(self, b, c, k, k))
+                own = own.at[:, slot[b], slot[c]].set(cross).at[:, slot[c], slot[b]].set(jnp.swapaxes(cross, 1, 2))
+        inverses = tuple(None if b == 0 else jnp.linalg.inv(D) for b, D in enumerate(diagonal))
+        return BlockJacobi(inverses, joined, jnp.linalg.inv(own), tuple(row_of_camera[m] for m in joined),
+                           owner_of_row, tuple(slot[m] for m in members))
+
     def matrix(self):
         """The explicit reduced matrix (see `reduced_matrix`)."""
         return reduced_matrix(self)
@@ -166,6 +201,37 @@ class ReducedSystem(eqx.Module):
             rows.append(r.reshape(-1))
             cols.append(c.reshape(-1))
         return jnp.concatenate(values), jnp.concatenate(rows), jnp.concatenate(cols)
+
+
+class BlockJacobi(eqx.Module):
+    """The preconditioner of PCG: ``r ↦ P⁻¹ r`` with ``P`` the diagonal blocks of ``S``, one
+    ``d×d`` block per row of every reduced block (`ReducedSystem.diagonal_blocks`), except that
+    each camera is joined with its rows of the camera-owned groups (`ReducedBlock.camera_owned`,
+    one intrinsics row per image) in one block of ``S``. Pose and intrinsics of one image
+    couple strongly (focal length against depth along the optical axis), which separate
+    blocks leave to the iteration: on mouse-myhan1023 (56 images, one PINHOLE camera each)
+    joined blocks took PCG from 1,085 iterations in 10 Levenberg-Marquardt steps to 131
+    (docs/performance.md)."""
+
+    inverses: tuple  # per reduced block, (rows, d, d); None for the cameras when joined
+    joined: tuple = eqx.field(static=True, default=())  # the camera-owned groups' block indices
+    joined_inverse: Optional[Array] = None  # (n_cam, D, D), D the dimensions of a camera and its rows
+    row_of_camera: tuple = ()  # per joined group, each camera's row
+    owner_of_row: tuple = ()  # per joined group, each row's camera (n_cam for a row no camera uses)
+    slots: tuple = eqx.field(static=True, default=())  # where the cameras, then each group, lie in D
+
+    def __call__(self, r: tuple) -> tuple:
+        z = [None if P is None else blocks.matvec(P, r_b) for P, r_b in zip(self.inverses, r)]
+        if not self.joined:
+            return tuple(z)
+        n_cam = r[0].shape[0]
+        stacked = jnp.concatenate([r[0]] + [r[m][row] for m, row in zip(self.joined, self.row_of_camera)], axis=1)
+        y = blocks.matvec(self.joined_inverse, stacked)
+        z[0] = y[:, self.slots[0]]
+        for m, owner, slot in zip(self.joined, self.owner_of_row, self.slots[1:]):
+            owned = y[jnp.minimum(owner, n_cam - 1), slot]
+            z[m] = jnp.where((owner < n_cam)[:, None], owned, z[m])
+        return tuple(z)
 
 
 def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks, summed=None):

@@ -45,6 +45,9 @@ class ReducedBlock(eqx.Module):
     offset: int = eqx.field(static=True)
     # A group whose row is a function of the observation's camera (declared per="camera").
     per_camera: bool = eqx.field(static=True, default=False)
+    # A group each of whose rows serves one camera alone, which uses no other row (one
+    # intrinsics row per image): PCG's preconditioner joins each camera with its row.
+    camera_owned: bool = eqx.field(static=True, default=False)
 
     @property
     def size(self) -> int:
@@ -129,16 +132,18 @@ class Structure(eqx.Module):
 
 def make_structure(*, num_cameras: int, num_points: int, num_observations: int, camera_manifold,
                    group_rows: tuple, group_manifolds: dict, has_camera_pairs: bool,
-                   camera_dim: int, group_dims: dict, per_camera_groups: tuple = ()) -> Structure:
+                   camera_dim: int, group_dims: dict, per_camera_groups: tuple = (),
+                   camera_owned_groups: tuple = ()) -> Structure:
     """A `Structure` from sizes, manifolds and stored dimensions (`group_rows`: ``((name,
     rows), ...)``; `group_dims`: ``{name: stored dimension}``; `per_camera_groups`: the names
-    of the groups with a row per camera)."""
+    of the groups with a row per camera; `camera_owned_groups`: those whose every row serves
+    one camera alone)."""
     kinds = [("cameras", int(num_cameras), camera_manifold, int(camera_dim))]
     kinds += [(name, int(n), group_manifolds[name], int(group_dims[name])) for name, n in group_rows]
     blocks, offset = [], 0
     for name, rows, manifold, stored_dim in kinds:
         block = ReducedBlock(name, rows, manifold.tangent_dim(stored_dim), stored_dim, offset,
-                             per_camera=name in per_camera_groups)
+                             per_camera=name in per_camera_groups, camera_owned=name in camera_owned_groups)
         blocks.append(block)
         offset += block.size
     return Structure(
@@ -163,6 +168,7 @@ def problem_structure(problem, camera_dim: int, group_dims: dict) -> Structure:
         camera_dim=camera_dim,
         group_dims=group_dims,
         per_camera_groups=problem.per_camera_groups,
+        camera_owned_groups=problem.camera_owned_groups,
     )
 
 

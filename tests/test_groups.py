@@ -76,7 +76,19 @@ FIXED_CASES = {
 @pytest.mark.parametrize("which", ["dense", "pcg"])
 @pytest.mark.parametrize("case", sorted(FIXED_CASES))
 def test_step_with_groups_and_fixed_equals_dense_solve(scene, case, which):
+    check_step_equals_dense_solve(scene, case, which)
+
+
+def test_pcg_step_with_camera_owned_intrinsics_equals_dense_solve():
+    """One intrinsics row per image: PCG preconditioned by each camera's block joined with its
+    row's (`_schur.BlockJacobi`) reaches the same step."""
+    scene = synthetic_pinhole(seed=4, num_cameras=5, num_points=24, num_intrinsics=5, radial=True)
+    check_step_equals_dense_solve(scene, "mixed", "pcg", owned=True)
+
+
+def check_step_equals_dense_solve(scene, case, which, owned=False):
     problem, exact = pinhole_problem(scene, fixed=FIXED_CASES[case])
+    assert bool(problem.camera_owned_groups) == owned
     params = perturb_pinhole(exact)
     lin = linearize(problem, params)
     structure = structure_of(problem, params)
@@ -202,3 +214,79 @@ def test_per_camera_group_pairs_formed_with_the_cameras_equal_the_generic_path()
     assert stacked == 1 and none == 0
     np.testing.assert_allclose(S, S_generic, rtol=1e-12, atol=1e-12 * np.abs(S_generic).max())
     assert np.abs(S - S.T).max() <= 1e-12 * np.abs(S).max()
+
+
+def test_groups_owned_by_cameras_are_detected_and_survive_padding():
+    """A group whose every row serves one camera alone (one intrinsics row per image, however
+    `per` declares it) is camera-owned; rows shared by cameras are not; padding keeps both
+    static properties of the groups."""
+    owned_scene = synthetic_pinhole(seed=4, num_cameras=5, num_points=24, num_intrinsics=5)
+    problem, exact = pinhole_problem(owned_scene)
+    assert problem.camera_owned_groups == ("intrinsics",) == problem.per_camera_groups
+    per_observation = jaxba.Problem.build(
+        jaxba.synthetic.PinholeIntrinsicsReprojection(), owned_scene["camera_index"], owned_scene["point_index"],
+        owned_scene["observations"],
+        groups={"intrinsics": jaxba.ParameterGroup(owned_scene["camera_intrinsics"][owned_scene["camera_index"]])},
+        camera_pairs=False)
+    assert per_observation.camera_owned_groups == ("intrinsics",) and per_observation.per_camera_groups == ()
+    shared, _ = pinhole_problem(synthetic_pinhole(seed=4, num_cameras=5, num_points=24, num_intrinsics=2))
+    assert shared.camera_owned_groups == () and shared.per_camera_groups == ("intrinsics",)
+    padded, _ = jaxba.pad(problem, exact, num_observations=problem.num_observations + 3, num_cameras=7,
+                          group_rows={"intrinsics": 6})
+    assert padded.camera_owned_groups == ("intrinsics",) == padded.per_camera_groups
+    assert structure_of(padded, jaxba.BAParams(jnp.zeros((7, 6)), exact.points, {"intrinsics": jnp.zeros((6, 4))})
+                        ).blocks[1].camera_owned
+
+
+@pytest.mark.parametrize("owned", [True, False])
+def test_block_jacobi_inverts_blocks_of_the_reduced_matrix(owned):
+    """Against the explicit reduced matrix: each camera's block joined with its own intrinsics
+    row's (camera-owned groups), or every row's block alone; with fixed coordinates, a padded
+    camera without observations and a padded group row that no camera uses. (The block of a
+    row shared by cameras leaves out the pair terms of its observations of one point, see
+    `ReducedSystem.diagonal_blocks`, so only the cameras' are S's exactly there.)"""
+    from jaxba._schur import ReducedSystem, reduced_matrix
+
+    scene = synthetic_pinhole(seed=4, num_cameras=5, num_points=24, num_intrinsics=5 if owned else 2, radial=True)
+    problem, exact = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": jaxba.Fix(rows=[1], coordinates=(1,))})
+    params = perturb_pinhole(exact)
+    rows = params.groups["intrinsics"].shape[0]
+    problem, params = jaxba.pad(problem, params, num_observations=problem.num_observations + 2, num_cameras=6,
+                                group_rows={"intrinsics": rows + 1})
+    structure = structure_of(problem, params)
+    assert structure.blocks[1].camera_owned == owned
+
+    @jax.jit
+    def preconditioned(problem, params, r):
+        masks = fixed_masks(structure, problem.fixed, params.points.dtype)
+        lin = jaxba.linearize(problem, params)
+        diagonal = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
+        system = ReducedSystem.build(structure, problem.camera_pairs, lin.normal, lin.gradient, diagonal, 1e-2, masks)
+        z = system.block_jacobi()(tuple(r[b.offset:b.offset + b.size].reshape(b.rows, b.dim)
+                                        for b in structure.blocks))
+        return reduced_matrix(system), jnp.concatenate([z_b.reshape(-1) for z_b in z])
+
+    n = structure.reduced_size
+    r = jnp.asarray(np.random.default_rng(0).standard_normal(n))
+    assert n == 6 * 6 + (rows + 1) * 6
+    S, z = map(np.asarray, preconditioned(problem, params, r))
+    # The blocks of the oracle: a camera's coordinates, with its intrinsics row's when owned.
+    cameras, intrinsics = structure.blocks
+    camera_of_observation = np.asarray(problem.camera_index)
+    row_of_observation = np.asarray(problem.group_index["intrinsics"])
+    coordinates = lambda block, row: list(range(block.offset + row * block.dim, block.offset + (row + 1) * block.dim))
+    groups = [coordinates(cameras, c) for c in range(cameras.rows)]
+    owner = {row: None for row in range(intrinsics.rows)}
+    if owned:
+        for c, row in set(zip(camera_of_observation.tolist(), row_of_observation.tolist())):
+            groups[c] += coordinates(intrinsics, row)
+            owner[row] = c
+    if owned:
+        groups += [coordinates(intrinsics, row) for row, c in owner.items() if c is None]
+        assert sorted(sum(groups, [])) == list(range(n))
+    checked = sum(groups, [])
+    expected = np.zeros(n)
+    for g in groups:
+        expected[g] = np.linalg.solve(S[np.ix_(g, g)], np.asarray(r)[g])
+    np.testing.assert_allclose(z[checked], expected[checked], rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+
