@@ -278,12 +278,13 @@ int main(int argc, char** argv) {
        << ", \"message\": \"" << JsonEscape(summary.message) << "\""
        << ", \"peak_rss_kib\": " << PeakRssKib()
        << ", \"usable\": " << (summary.IsSolutionUsable() ? "true" : "false");
-  // Per iteration (0: the initial state): seconds since Solve() was called, cost, accepted.
+  // Per iteration (0: the initial state): seconds since Solve() was called, cost, accepted,
+  // linear-solver iterations (CG steps for ITERATIVE_SCHUR).
   json << ", \"trace\": [";
   for (size_t i = 0; i < summary.iterations.size(); ++i) {
     const ceres::IterationSummary& it = summary.iterations[i];
     json << (i ? ", " : "") << "[" << Number(it.cumulative_time_in_seconds) << ", " << Number(it.cost) << ", "
-         << (it.step_is_successful ? "true" : "false") << "]";
+         << (it.step_is_successful ? "true" : "false") << ", " << it.linear_solver_iterations << "]";
   }
   json << "]}";
   std::cout << json.str() << std::endl;
