@@ -108,6 +108,7 @@ from ._report import (
     full_report as full_report,
     print_history as print_history,
 )
+from ._shard import ShardedProblem as ShardedProblem, shard as shard
 from ._solve import (
     IterationInfo as IterationInfo,
     LevenbergMarquardt as LevenbergMarquardt,

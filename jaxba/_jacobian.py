@@ -29,7 +29,7 @@ from jaxtyping import Array, Float
 
 from . import _blocks as blocks
 from ._loss import robustify
-from ._problem import BAParams, Problem, _check_groups, is_plain_least_squares
+from ._problem import BAParams, Problem, _check_groups, across_shards, is_plain_least_squares
 from ._terms import linearize_term, zero_term_linearization
 from ._structure import (
     FixedMasks,
@@ -51,11 +51,30 @@ class Incidence(eqx.Module):
     point_index: Array
     rows: tuple = eqx.field(static=True)
     num_points: int = eqx.field(static=True)
+    # In a sharded solve, the mesh axis of the shards: sums into the reduced rows (cameras and
+    # groups, whole on every shard) are completed across it; sums into points stay local.
+    axis_name: Optional[str] = eqx.field(static=True, default=None)
 
     @staticmethod
     def of(problem: Problem, structure: Structure) -> "Incidence":
         return Incidence(block_indices(problem, structure), problem.point_index,
-                         tuple(b.rows for b in structure.blocks), structure.num_points)
+                         tuple(b.rows for b in structure.blocks), structure.num_points, problem.axis_name)
+
+    def across_shards(self, x):
+        """`x` (a sum over this shard's observations) summed over the shards."""
+        return across_shards(x, self.axis_name)
+
+    def row_of_camera(self, b: int, num_cameras: int):
+        """Each camera's row of block `b`, whose row is a function of the camera (``-1`` for a
+        camera without observations), the same on every shard."""
+        local = jnp.full((num_cameras,), -1, jnp.int32).at[self.reduced_index[0]].set(self.reduced_index[b])
+        return local if self.axis_name is None else jax.lax.pmax(local, self.axis_name)
+
+    def camera_of_row(self, b: int):
+        """Each row's camera, for a block `b` whose every row serves one camera (``-1`` for a row
+        without observations), the same on every shard."""
+        local = jnp.full((self.rows[b],), -1, jnp.int32).at[self.reduced_index[b]].set(self.reduced_index[0])
+        return local if self.axis_name is None else jax.lax.pmax(local, self.axis_name)
 
     @property
     def num_observations(self) -> int:
@@ -67,8 +86,8 @@ class Incidence(eqx.Module):
 
     def sum_reduced(self, values: tuple) -> tuple:
         """Per-observation values of each reduced block summed into its rows."""
-        return tuple(jax.ops.segment_sum(v, index, num_segments=n)
-                     for v, index, n in zip(values, self.reduced_index, self.rows))
+        return self.across_shards(tuple(jax.ops.segment_sum(v, index, num_segments=n)
+                                        for v, index, n in zip(values, self.reduced_index, self.rows)))
 
     def sum_points(self, values):
         return jax.ops.segment_sum(values, self.point_index, num_segments=self.num_points,
@@ -78,7 +97,7 @@ class Incidence(eqx.Module):
         """``Σ_k block_of(k)`` into block `b`'s rows, a chunk of observations at a time: the
         per-observation ``9×9`` products of a 1M-observation problem alone would be 650 MB
         (see `_blocks.chunked_segment_sum`)."""
-        return blocks.chunked_segment_sum(block_of, self.reduced_index[b], self.rows[b])
+        return self.across_shards(blocks.chunked_segment_sum(block_of, self.reduced_index[b], self.rows[b]))
 
     def sum_point_products(self, block_of):
         return blocks.chunked_segment_sum(block_of, self.point_index, self.num_points,
@@ -281,7 +300,7 @@ class Linearization(eqx.Module):
         """The decrease of the Gauss-Newton model ``½‖r + Jδ‖²`` from ``½‖r‖²`` for the step
         `delta`, over the reprojections and every camera-only term."""
         Jd = self.jacobian.mv(delta)
-        total = -jnp.sum(self.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
+        total = self.jacobian.incidence.across_shards(-jnp.sum(self.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd))
         for term in self.terms:
             Jd = term.mv(delta.reduced[0])
             total = total - jnp.sum(term.residuals * Jd) - 0.5 * jnp.sum(Jd * Jd)
@@ -381,6 +400,7 @@ def linearize(problem: Problem, params: BAParams, structure: Optional[Structure]
                                                          J.points, *J.reduced)
         J = BlockJacobian(tuple(J_reduced), J_pt, J.incidence)
         total = jnp.sum(per_observation)
+    total = J.incidence.across_shards(total)
     normal = NormalBlocks.gauss_newton(J)
     gradient = J.rmv(r)
     term_linearizations = []

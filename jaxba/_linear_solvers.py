@@ -121,11 +121,16 @@ class DenseSchur(AbstractReducedSolver):
     def solve(self, system) -> tuple:
         S = system.matrix()
         b = jnp.concatenate([b_block.reshape(-1) for b_block in system.b])
-        operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
-        solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
-        # A failed factorisation (S not positive definite) leaves non-finite values, which the
-        # trust-region loop treats as a failed step.
-        x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
+        if system.normal.incidence.axis_name is None:
+            operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
+            solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
+            # A failed factorisation (S not positive definite) leaves non-finite values, which
+            # the trust-region loop treats as a failed step.
+            x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
+        else:
+            # Inside shard_map lineax refuses the vector: its structure carries the manual mesh
+            # and the operator's does not. The same factorisation, by hand; a failed one is NaN.
+            x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(S), b)
         parts, start = [], 0
         for b_block in system.b:
             parts.append(x[start:start + b_block.size].reshape(b_block.shape))

@@ -198,6 +198,9 @@ class Problem(eqx.Module):
     camera_owned_groups: tuple = eqx.field(static=True, default=())
     # (camera_dim, ((group name, dim), ...)): stored dimensions, when Problem.build knew them.
     stored_dims: Optional[tuple] = eqx.field(static=True, default=None)
+    # Inside a sharded solve (`jaxba.shard`), the mesh axis over which this problem's points and
+    # their observations are split: every sum over observations or points is completed across it.
+    axis_name: Optional[str] = eqx.field(static=True, default=None)
     # Further residual terms over cameras alone (priors, relative poses): `CameraTerm`s.
     terms: tuple = ()
 
@@ -776,6 +779,12 @@ def _check_groups(problem: Problem, params: BAParams):
             raise ValueError(f"params.groups[{name!r}] must have shape ({rows}, d), got {shape}.")
 
 
+def across_shards(x, axis_name: Optional[str]):
+    """`x`, a sum over this shard's observations or points, summed over every shard of a
+    sharded solve (itself where the problem is not sharded)."""
+    return x if axis_name is None else jax.lax.psum(x, axis_name)
+
+
 def is_plain_least_squares(problem: Problem) -> bool:
     return isinstance(problem.loss, TrivialLoss) and problem.weights is None
 
@@ -791,6 +800,8 @@ def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
         rho, _, _ = problem.loss(jnp.sum(r * r, axis=-1))
         w = 1.0 if problem.weights is None else problem.weights
         total = 0.5 * jnp.sum(w * rho)
+    total = across_shards(total, problem.axis_name)
+    # The cameras' terms are whole on every shard: added once, after the sum.
     for term in problem.terms:
         total = total + term.cost(params.cameras)
     return total

@@ -143,17 +143,15 @@ class ReducedSystem(eqx.Module):
             return BlockJacobi(tuple(jnp.linalg.inv(D) for D in diagonal))
         normal = self.normal
         incidence = normal.incidence
-        camera_of = incidence.reduced_index[0]
         n_cam = self.blocks[0].rows
         members = (0,) + joined
         starts = np.cumsum([0] + [self.blocks[m].dim for m in members])
         slot = {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
-        # A camera without observations keeps row 0 here and no cross blocks, so its own block
-        # is unaffected; only a row's owner writes that row's result.
-        row_of_camera = {m: jnp.zeros((n_cam,), jnp.int32).at[camera_of].set(incidence.reduced_index[m])
-                         for m in joined}
-        owner_of_row = tuple(jnp.full((self.blocks[m].rows,), n_cam, jnp.int32).at[incidence.reduced_index[m]].set(camera_of)
-                             for m in joined)
+        # A camera without observations takes row 0 here and has no cross blocks, so its own
+        # block is unaffected; only a row's owner writes that row's result.
+        row_of_camera = {m: jnp.maximum(incidence.row_of_camera(m, n_cam), 0) for m in joined}
+        owner_of_row = tuple(jnp.where(owner < 0, n_cam, owner)
+                             for owner in (incidence.camera_of_row(m) for m in joined))
         own = jnp.zeros((n_cam, int(starts[-1]), int(starts[-1])), diagonal[0].dtype)
         own = own.at[:, slot[0], slot[0]].set(diagonal[0])
         for i, b in enumerate(members):
@@ -258,10 +256,10 @@ def _camera_pair_blocks(system: ReducedSystem):
     """``Σ W_a V*⁻¹ W_bᵀ`` per camera block ``(block_row, block_col)`` of the pair lists: one
     dc×dc product per pair a < b of observations of the same point, ``(num_blocks, dc, dc)``."""
     pairs = system.camera_pairs
-    return blocks.chunked_segment_sum(
+    return system.normal.incidence.across_shards(blocks.chunked_segment_sum(
         lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
         pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
-    )
+    ))
 
 
 def _with_cameras(system: ReducedSystem) -> tuple:
@@ -290,7 +288,8 @@ def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
         a, d = pairs.observation_a[k], pairs.observation_b[k]
         return gauss_newton_coupling(J_stacked, J_stacked, J.points, system.V_inv[point[a]], a, d)
 
-    summed = blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=True)
+    summed = normal.incidence.across_shards(
+        blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=True))
     starts = np.cumsum([0] + [system.blocks[m].dim for m in members])
     return summed, {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
 
@@ -301,15 +300,21 @@ def _pair_products(system: ReducedSystem, b, c, a, d):
     return system.normal.coupling_products(b, c, V_inv, a, d)
 
 
-def _summed_blocks(pieces, rows_b, rows_c, d_b, d_c, dtype):
+def _summed_blocks(pieces, rows_b, rows_c, d_b, d_c, dtype, incidence, whole=()):
     """``Σ`` of per-item ``d_b×d_c`` blocks into the dense ``(rows_b·d_b, rows_c·d_c)`` matrix of
     block rows and columns: `pieces` are ``(block_of, row, col)`` with `row`, `col` arrays of
-    block indices. The blocks are first summed per (row, col) by `chunked_segment_sum` (whole
-    blocks per index: an entry-by-entry scatter-add of blocks that mostly hit the same entries,
-    as a group row shared by every observation does, is several times slower on CPU)."""
-    total = jnp.zeros((rows_b * rows_c, d_b, d_c), dtype)
-    for block_of, row, col in pieces:
-        total = total + blocks.chunked_segment_sum(block_of, row * rows_c + col, rows_b * rows_c)
+    block indices, over this shard's observations or pairs (summed across shards); `whole` are
+    pieces of blocks already summed over every shard. The blocks are first summed per (row,
+    col) by `chunked_segment_sum` (whole blocks per index: an entry-by-entry scatter-add of
+    blocks that mostly hit the same entries, as a group row shared by every observation does,
+    is several times slower on CPU)."""
+    def summed(pieces):
+        total = jnp.zeros((rows_b * rows_c, d_b, d_c), dtype)
+        for block_of, row, col in pieces:
+            total = total + blocks.chunked_segment_sum(block_of, row * rows_c + col, rows_b * rows_c)
+        return total
+
+    total = incidence.across_shards(summed(pieces)) + summed(whole)
     return jnp.transpose(total.reshape(rows_b, rows_c, d_b, d_c), (0, 2, 1, 3)).reshape(rows_b * d_b, rows_c * d_c)
 
 
@@ -342,11 +347,11 @@ def _point_summed_blocks(system: ReducedSystem, b: int, c: int, dtype):
     if b == c:
         # The damped U* of each row, minus Σ_p G_p,r V⁻¹ G_p,sᵀ.
         rows = jnp.arange(R)
-        M = -jnp.einsum("prik,pkl,psjl->rsij", G, system.V_inv, G)
+        M = -incidence.across_shards(jnp.einsum("prik,pkl,psjl->rsij", G, system.V_inv, G))
         M = M.at[rows, rows].add(_add_to_diagonal(normal.reduced_diagonal_blocks(c), system.damping[c]))
         return jnp.transpose(M, (0, 2, 1, 3)).reshape(block_c.size, block_c.size)
     own = _summed_blocks([(lambda k: normal.cross_block(b, c, k), index[b], index[c])],
-                         block_b.rows, R, block_b.dim, block_c.dim, dtype)
+                         block_b.rows, R, block_b.dim, block_c.dim, dtype, incidence)
     W_V = blocks.matmul(normal.camera_point_blocks(b), system.V_inv[point])   # (n_obs, d_b, 3)
     G_obs = G[point]                                                      # (n_obs, R, d_c, 3)
     if R <= 8:  # unrolled: XLA:CPU runs an einsum over a batch of tiny matrices as tiny dots
@@ -354,7 +359,8 @@ def _point_summed_blocks(system: ReducedSystem, b: int, c: int, dtype):
     else:
         coupled = jnp.einsum("oik,orjk->orij", W_V, G_obs)                # (n_obs, R, d_b, d_c)
     key = (index[b][:, None] * R + jnp.arange(R)[None, :]).reshape(-1)
-    summed = jax.ops.segment_sum(coupled.reshape(-1, block_b.dim, block_c.dim), key, block_b.rows * R)
+    summed = incidence.across_shards(
+        jax.ops.segment_sum(coupled.reshape(-1, block_b.dim, block_c.dim), key, block_b.rows * R))
     coupled = jnp.transpose(summed.reshape(block_b.rows, R, block_b.dim, block_c.dim), (0, 2, 1, 3))
     return own - coupled.reshape(block_b.size, block_c.size)
 
@@ -372,9 +378,9 @@ def reduced_matrix(system: ReducedSystem):
         members = (0,) + with_cameras
         stacked, slots = _stacked_pair_blocks(system, members)
         S_cc = reduced_camera_matrix(system, diagonal[0], stacked[:, slots[0], slots[0]])
-        camera_of = incidence.reduced_index[0]
-        # Each member's row for each camera (a function of the camera, by `_with_cameras`).
-        row_of_camera = {m: jnp.zeros((system.blocks[0].rows,), jnp.int32).at[camera_of].set(incidence.reduced_index[m])
+        # Each member's row for each camera (a function of the camera, by `_with_cameras`); a
+        # camera without observations has no pair blocks, so its row does not matter.
+        row_of_camera = {m: jnp.maximum(incidence.row_of_camera(m, system.blocks[0].rows), 0)
                          for m in with_cameras} | {0: jnp.arange(system.blocks[0].rows, dtype=jnp.int32)}
     else:
         members = ()
@@ -400,9 +406,9 @@ def reduced_matrix(system: ReducedSystem):
                 # transposed the pairs' other order, rows (row_b(j), row_c(i)).
                 rb, rc, i, j = row_of_camera[b], row_of_camera[c], pairs.block_row, pairs.block_col
                 sb, sc = slots[b], slots[c]
-                pieces = [(lambda k, sb=sb, sc=sc: -stacked[k][:, sb, sc], rb[i], rc[j])]
+                pieces, whole = [], [(lambda k, sb=sb, sc=sc: -stacked[k][:, sb, sc], rb[i], rc[j])]
                 if b != c:
-                    pieces.append((lambda k, sb=sb, sc=sc: -jnp.swapaxes(stacked[k][:, sc, sb], 1, 2), rb[j], rc[i]))
+                    whole.append((lambda k, sb=sb, sc=sc: -jnp.swapaxes(stacked[k][:, sc, sb], 1, 2), rb[j], rc[i]))
             elif _by_points(system, b, c):
                 M = _point_summed_blocks(system, b, c, S_cc.dtype)
                 if b == c:
@@ -414,13 +420,14 @@ def reduced_matrix(system: ReducedSystem):
             else:
                 # Each pair a < d once (for b == c the diagonal blocks carry the observations'
                 # own terms), and for b != c the pairs' other order too.
+                whole = []
                 pieces = [(lambda k, b=b, c=c: -_pair_products(system, b, c, a[k], d[k]), index[b][a], index[c][d])]
                 if b != c:
                     pieces.append((lambda k, b=b, c=c: -_pair_products(system, b, c, d[k], a[k]), index[b][d], index[c][a]))
             if b != c:
                 own = lambda k, b=b, c=c: normal.cross_block(b, c, k) - _pair_products(system, b, c, k, k)
                 pieces.append((own, index[b], index[c]))
-            M = _summed_blocks(pieces, block.rows, other.rows, block.dim, other.dim, S_cc.dtype)
+            M = _summed_blocks(pieces, block.rows, other.rows, block.dim, other.dim, S_cc.dtype, incidence, whole)
             if b == c:
                 rows = jnp.arange(block.rows)
                 diag = jnp.zeros((block.rows, block.rows, block.dim, block.dim), S_cc.dtype)

@@ -16,16 +16,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import io_callback
+from jax.sharding import PartitionSpec
 from jaxtyping import Array, Bool, Float, Int
 
 from ._batch import GrowingCapacity, capacity_of, is_concrete, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
-from ._linear_solvers import AbstractReducedSolver, DenseSchur
+from ._linear_solvers import AbstractReducedSolver, DenseSchur, SparseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
-from ._problem import BAParams, Problem, _check_groups, check, cost, retract
+from ._problem import BAParams, Problem, _check_groups, across_shards, check, cost, retract
 from ._schur import schur_solve
+from ._shard import AXIS_NAME as SHARD_AXIS, ShardedProblem
 from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, Tangent, block_values, fixed_masks, structure_of
 
@@ -196,7 +198,7 @@ class LevenbergMarquardt(eqx.Module):
             jax.debug.callback(lambda _: monitor.iteration_started(), state.cost, ordered=True)
         step = schur_solve(ctx.structure, ctx.problem.camera_pairs, lin.normal, lin.gradient,
                            state.diagonal, 1.0 / state.radius, ctx.linear_solver, ctx.masks)
-        step_norm = _norm(step.delta)
+        step_norm = _norm(step.delta, ctx.problem.axis_name)
         if monitor is not None:
             jax.debug.callback(lambda _: monitor.linear_solve_finished(), step_norm, ordered=True)
         model_decrease = lin.model_decrease(step.delta)
@@ -443,7 +445,14 @@ def _clock(*after) -> Float[Array, ""]:
 
 def _gradient_max_norm(lin: Linearization):
     # Empty leaves (the points of a pose graph) have no maximum.
-    return jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in jax.tree_util.tree_leaves(lin.gradient) if g.size]))
+    gradient = lin.gradient
+    norm = jnp.max(jnp.stack([jnp.max(jnp.abs(g)) for g in gradient.reduced if g.size]
+                             + [jnp.zeros((), gradient.points.dtype)]))
+    if gradient.points.size:
+        points = jnp.max(jnp.abs(gradient.points))
+        axis_name = lin.jacobian.incidence.axis_name
+        norm = jnp.maximum(norm, points if axis_name is None else jax.lax.pmax(points, axis_name))
+    return norm
 
 
 def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt) -> Tangent:
@@ -451,8 +460,10 @@ def _marquardt_diagonal(lin: Linearization, solver: LevenbergMarquardt) -> Tange
     return jax.tree_util.tree_map(clamp, lin.normal.diagonal())
 
 
-def _norm(tree) -> Float[Array, ""]:
-    return jnp.sqrt(sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(tree)))
+def _norm(delta: Tangent, axis_name: Optional[str]) -> Float[Array, ""]:
+    """``‖δ‖``, the points' part summed across the shards of a sharded solve."""
+    squares = sum(jnp.sum(x * x) for x in delta.reduced) + across_shards(jnp.sum(delta.points ** 2), axis_name)
+    return jnp.sqrt(squares)
 
 
 def _free_norm(ctx: "_Context", params: BAParams) -> Float[Array, ""]:
@@ -463,17 +474,18 @@ def _free_norm(ctx: "_Context", params: BAParams) -> Float[Array, ""]:
     before the plain one (tests/test_batch.py), and a large fixed map would loosen the test of
     a motion-only solve the same way. A row stored in more numbers than its tangent (a
     quaternion) counts whole when any of its coordinates is free."""
-    kinds = zip(block_values(params, ctx.structure) + (params.points,),
-                ctx.masks.reduced + (ctx.masks.points,))
-    total = jnp.zeros((), params.points.dtype)
-    for values, fixed in kinds:
+    def free_squares(values, fixed):
         squares = values * values
         if fixed is not None:
             free = 1.0 - fixed
             if free.shape[1] != values.shape[1]:
                 free = jnp.max(free, axis=1, keepdims=True)
             squares = squares * free
-        total = total + jnp.sum(squares)
+        return jnp.sum(squares)
+
+    total = sum((free_squares(values, fixed) for values, fixed
+                 in zip(block_values(params, ctx.structure), ctx.masks.reduced)), jnp.zeros((), params.points.dtype))
+    total = total + across_shards(free_squares(params.points, ctx.masks.points), ctx.problem.axis_name)
     return jnp.sqrt(total)
 
 
@@ -545,6 +557,11 @@ def solve(
     `RESULTS`), the initial and final cost ``0.5·Σ‖r‖²`` and the `stats` (iterations, history,
     the linear solver used).
     """
+    if isinstance(problem, ShardedProblem):
+        if capacity is not None:
+            raise ValueError("capacity= pads a problem before solving it; pad it (jaxba.pad) before "
+                             "jaxba.shard instead.")
+        return _solve_sharded(problem, params, solver, adjoint, throw, blas_threads)
     if capacity is not None:
         return _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacity)
     if not is_concrete(problem, params):
@@ -585,6 +602,91 @@ def _solve_padded(problem, params, solver, adjoint, throw, blas_threads, capacit
     padded_problem, padded_params = pad(problem, params, **sizes)
     solution = solve(padded_problem, padded_params, solver, adjoint, throw=throw, blas_threads=blas_threads)
     return eqx.tree_at(lambda s: s.value, solution, unpad(solution.value, params))
+
+
+def _solve_sharded(sharded: ShardedProblem, params: BAParams, solver, adjoint, throw, blas_threads) -> Solution:
+    """`solve` of a problem split over devices (`jaxba.shard`)."""
+    if solver is None:
+        solver = LevenbergMarquardt()
+    if not isinstance(solver, LevenbergMarquardt):
+        raise TypeError(f"solver must be a jaxba.LevenbergMarquardt, got {type(solver).__name__}.")
+    if isinstance(solver.linear_solver, SparseSchur):
+        raise ValueError("SparseSchur factorises on the host and does not run on a sharded problem; "
+                         "use SchurPCG or DenseSchur.")
+    if solver.time_limit is not None:
+        # Each shard would read its own clock, and shards that stopped at different
+        # iterations would no longer agree on the step.
+        raise ValueError("a sharded solve has no time_limit; limit max_iterations instead.")
+    if adjoint is not None and not isinstance(adjoint, ImplicitAdjoint):
+        raise ValueError("a sharded solve is not differentiable yet, so it takes no adjoint= other than the default.")
+    _check_sharded_params(sharded, params)
+    if not is_concrete(params):
+        return _run_sharded(sharded, params, solver, throw)
+    with limit_blas_threads(blas_threads):
+        solution = jax.block_until_ready(_run_sharded(sharded, params, solver, False))
+    if throw and bool(solution.failed):
+        raise ValueError(f"jaxba.solve: {solution.message}.")
+    return solution
+
+
+@eqx.filter_jit
+def _run_sharded(sharded: ShardedProblem, params: BAParams, solver: LevenbergMarquardt, throw: bool) -> Solution:
+    """Every shard runs the loop of `_run` on its part (`_shard`'s module docstring)."""
+    points = sharded.shard_points(_no_derivative(params.points))
+    split, whole = PartitionSpec(SHARD_AXIS), PartitionSpec()
+
+    def per_shard(problem, cameras, points, groups):
+        local = BAParams(cameras, points, groups)
+        solution = _run(problem, structure_of(problem, local), local, solver)
+        value = solution.value
+        return value.cameras, value.points, value.groups, (solution.result, solution.initial_cost,
+                                                           solution.final_cost, solution.stats)
+
+    # Only sums completed across the shards reach the cameras, groups and scalars, so every
+    # shard holds the same values of them (not checked: check_vma would need every sum in
+    # the loop typed as varying or not).
+    run = jax.shard_map(per_shard, mesh=sharded.mesh, in_specs=(sharded.specs(), whole, split, whole),
+                        out_specs=(whole, split, whole, whole), check_vma=False)
+    local = jax.tree_util.tree_map(
+        lambda x: _no_derivative(x) if eqx.is_inexact_array(x) else x, sharded.local)
+    cameras, points, groups, (result, initial_cost, final_cost, stats) = run(
+        local, _no_derivative(params.cameras), points, _no_derivative(params.groups))
+    solution = Solution(BAParams(cameras, sharded.unshard_points(points), groups), result, initial_cost,
+                        final_cost, stats)
+    if throw:
+        solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
+    return solution
+
+
+@jax.custom_jvp
+def _no_derivative(x):
+    return x
+
+
+@_no_derivative.defjvp
+def _no_derivative_jvp(primals, tangents):
+    raise NotImplementedError("jaxba.solve of a sharded problem (jaxba.shard) is not differentiable yet; "
+                              "differentiate the unsharded solve.")
+
+
+def _check_sharded_params(sharded: ShardedProblem, params: BAParams):
+    if not isinstance(params, BAParams):
+        raise TypeError(f"params must be a jaxba.BAParams, got {type(params).__name__}.")
+    camera_dim, group_dims = sharded.local.stored_dims
+    expected = {"cameras": (sharded.num_cameras, camera_dim), "points": (sharded.num_points, 3)}
+    expected |= {f"groups[{name!r}]": (rows, dict(group_dims)[name]) for name, rows in sharded.group_rows}
+    if set(params.groups) != {name for name, _ in sharded.group_rows}:
+        raise ValueError(f"params.groups has {sorted(params.groups)} but the problem's parameter groups are "
+                         f"{sorted(name for name, _ in sharded.group_rows)}.")
+    got = {"cameras": params.cameras.shape, "points": params.points.shape}
+    got |= {f"groups[{name!r}]": x.shape for name, x in params.groups.items()}
+    for name, shape in expected.items():
+        if tuple(got[name]) != shape:
+            raise ValueError(f"params.{name} must have shape {shape} for this problem, got {tuple(got[name])}.")
+    dtype = jax.tree_util.tree_leaves(sharded.local.observations)[0].dtype
+    for leaf in jax.tree_util.tree_leaves(params):
+        if leaf.dtype != dtype:
+            raise ValueError(f"the observations are {dtype} but the parameters hold {leaf.dtype}; use one dtype.")
 
 
 @eqx.filter_jit

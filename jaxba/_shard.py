@@ -1,0 +1,244 @@
+"""One problem split over the devices of a mesh by its points (`shard`), and its solve.
+
+Each device (a *shard*) holds a contiguous run of the points, with all of their observations
+and camera pairs: a track never spans two shards. The cameras and the parameter groups are
+whole on every shard. The solve is the single-device loop, run by every shard on its part
+under `jax.shard_map`: every sum over observations into the cameras' or groups' rows (the
+gradient, ``JᵀJ``'s blocks, ``S·x``, the reduced matrix) and every sum of a cost, a model
+decrease or a norm over observations or points is completed across the shards
+(`_problem.across_shards`), so every shard computes the same reduced system, takes the same
+step and makes the same accept/reject and stopping decisions. Points, their ``3×3`` blocks
+and the back-substitution stay local. PCG communicates one camera-sized vector per iteration.
+
+Shards are padded to equal sizes exactly as `jaxba.pad` pads a problem: padded observations
+repeat the shard's last one with weight zero and padded points are fixed.
+"""
+
+import dataclasses
+from typing import Optional
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._batch import is_concrete, pad
+from ._problem import BAParams, CameraPairs, Fix, Problem
+
+AXIS_NAME = "points"
+
+
+class ShardedProblem(eqx.Module):
+    """A `Problem` split over the devices of a one-axis `mesh` by its points (see `shard`).
+
+    `local` holds the shards' problems: every per-observation and per-point array is the
+    concatenation of the shards' (padded to equal lengths), the cameras' and groups' arrays are
+    those of the whole problem. `point_starts` and `point_counts` are each shard's run of the
+    problem's points, `observation_counts` its observations before padding."""
+
+    local: Problem
+    mesh: Mesh = eqx.field(static=True)
+    sharded_leaves: tuple = eqx.field(static=True)  # per leaf of `local`: split over the mesh or whole
+    point_starts: tuple = eqx.field(static=True)
+    point_counts: tuple = eqx.field(static=True)
+    observation_counts: tuple = eqx.field(static=True)
+    num_points: int = eqx.field(static=True)
+
+    @property
+    def num_shards(self) -> int:
+        return len(self.point_counts)
+
+    @property
+    def num_cameras(self) -> int:
+        return self.local.num_cameras
+
+    @property
+    def group_rows(self) -> tuple:
+        return self.local.group_rows
+
+    @property
+    def points_per_shard(self) -> int:
+        """Each shard's padded number of points."""
+        return self.local.num_points
+
+    @property
+    def balance(self) -> float:
+        """The largest shard's observations over the mean (1.0: perfectly balanced)."""
+        counts = np.asarray(self.observation_counts)
+        return float(counts.max() / counts.mean())
+
+    def specs(self):
+        """The `PartitionSpec` of every leaf of `local`, as a pytree of its shape."""
+        leaves, treedef = jax.tree_util.tree_flatten(self.local)
+        return jax.tree_util.tree_unflatten(
+            treedef, [PartitionSpec(AXIS_NAME) if split else PartitionSpec() for split in self.sharded_leaves])
+
+    def shard_points(self, points):
+        """The problem's ``(num_points, ...)`` array laid out by shards: each shard's run, padded
+        with copies of its last row."""
+        return points[jnp.asarray(self._gather_index())]
+
+    def unshard_points(self, points):
+        """The inverse of `shard_points`: the problem's rows from the shards' layout."""
+        n = self.points_per_shard
+        index = np.concatenate([k * n + np.arange(count) for k, count in enumerate(self.point_counts)])
+        return points[jnp.asarray(index)]
+
+    def _gather_index(self):
+        n = self.points_per_shard
+        return np.concatenate([start + np.minimum(np.arange(n), count - 1)
+                               for start, count in zip(self.point_starts, self.point_counts)])
+
+
+def shard(problem: Problem, mesh: Optional[Mesh] = None, *, params: Optional[BAParams] = None) -> ShardedProblem:
+    """Split `problem` over the devices of `mesh` (default: every device, ``jax.devices()``) by its
+    points, for `jaxba.solve` (``jaxba.solve(jaxba.shard(problem), params)`` takes and returns
+    the problem's parameters, as the unsharded solve does).
+
+    The points are cut into one contiguous run per device, each with as nearly the same number
+    of observations as whole tracks allow (`ShardedProblem.balance`); then the shards are padded
+    to equal sizes exactly (see the module docstring). `mesh` has one axis. A problem without
+    points (a pose graph) is not sharded. `params` (any parameters of the problem) give the
+    parameter dimensions where `Problem.build` did not record them.
+    """
+    if not isinstance(problem, Problem):
+        raise TypeError(f"jaxba.shard takes a jaxba.Problem, got {type(problem).__name__}.")
+    if not is_concrete(problem):
+        raise ValueError("jaxba.shard splits a problem on the host: call it outside jax.jit, on concrete arrays.")
+    if problem.axis_name is not None:
+        raise ValueError("this problem is already one shard of a sharded problem.")
+    if mesh is None:
+        mesh = Mesh(np.asarray(jax.devices()), (AXIS_NAME,))
+    if not isinstance(mesh, Mesh) or len(mesh.axis_names) != 1:
+        raise ValueError(f"mesh must be a jax.sharding.Mesh with one axis, got {mesh!r}.")
+    if mesh.axis_names[0] != AXIS_NAME:
+        mesh = Mesh(mesh.devices, (AXIS_NAME,))
+    num_shards = mesh.size
+    if problem.num_observations == 0 or problem.num_points < num_shards:
+        raise ValueError(f"a problem with {problem.num_points} points cannot be split over {num_shards} devices "
+                         "(each shard needs at least one point; a pose graph has none).")
+    if params is not None:
+        stored_dims = (int(params.cameras.shape[-1]),
+                       tuple((name, int(params.groups[name].shape[-1])) for name, _ in problem.group_rows))
+        if problem.stored_dims not in (None, stored_dims):
+            raise ValueError(f"params have the dimensions {stored_dims} but the problem was built for "
+                             f"{problem.stored_dims}.")
+        problem = dataclasses.replace(problem, stored_dims=stored_dims)
+    if problem.stored_dims is None:
+        raise ValueError("jaxba.shard needs the parameter dimensions: pass params=, or build the problem "
+                         "with params= (or camera_dim= and group_dims=).")
+    starts = _point_runs(np.asarray(problem.point_index), problem.num_points, num_shards)
+    counts = np.diff(np.append(starts, problem.num_points))
+    point_index = np.asarray(problem.point_index)
+    first_observation = np.searchsorted(point_index, starts)
+    observation_ends = np.append(first_observation[1:], problem.num_observations)
+    shards = [_shard_problem(problem, int(o0), int(o1), int(p0), int(p1))
+              for o0, o1, p0, p1 in zip(first_observation, observation_ends, starts, starts + counts)]
+    sizes = dict(num_observations=max(s.num_observations for s in shards) + 1, num_points=int(counts.max()))
+    if problem.camera_pairs is not None:
+        sizes |= dict(num_pairs=max(s.camera_pairs.observation_a.shape[0] for s in shards) + 1,
+                      num_pair_blocks=problem.camera_pairs.num_blocks)
+    padded = [pad(s, _placeholder_params(s), **sizes)[0] for s in shards]
+    padded = [dataclasses.replace(p, axis_name=AXIS_NAME) for p in padded]
+    flat = [jax.tree_util.tree_flatten(p) for p in padded]
+    treedef = flat[0][1]
+    if any(t != treedef for _, t in flat):
+        raise AssertionError("the shards of a problem differ in structure")  # pad makes them alike
+    split = _split_leaves(padded[0])
+    leaves = []
+    for i, is_split in enumerate(split):
+        parts = [np.asarray(f[0][i]) for f in flat]
+        value = np.concatenate(parts) if is_split else parts[0]
+        spec = PartitionSpec(AXIS_NAME) if is_split else PartitionSpec()
+        leaves.append(jax.device_put(value, NamedSharding(mesh, spec)))
+    return ShardedProblem(
+        local=jax.tree_util.tree_unflatten(treedef, leaves), mesh=mesh, sharded_leaves=tuple(split),
+        point_starts=tuple(int(s) for s in starts), point_counts=tuple(int(c) for c in counts),
+        observation_counts=tuple(int(o1 - o0) for o0, o1 in zip(first_observation, observation_ends)),
+        num_points=problem.num_points,
+    )
+
+
+def _point_runs(point_index, num_points: int, num_shards: int):
+    """The first point of each shard: cuts between points (the observations are sorted by
+    point) nearest to equal shares of the observations, each shard keeping at least one point."""
+    observations_before = np.concatenate([[0], np.cumsum(np.bincount(point_index, minlength=num_points))])
+    targets = np.arange(1, num_shards) * (point_index.shape[0] / num_shards)
+    right = np.clip(np.searchsorted(observations_before, targets), 1, num_points)
+    left = right - 1
+    nearer = np.where(np.abs(observations_before[left] - targets) <= np.abs(observations_before[right] - targets),
+                      left, right)
+    starts = [0]
+    for k, cut in enumerate(nearer, start=1):
+        # At least one point per shard, and room for one in each of the shards after it.
+        starts.append(int(min(max(cut, starts[-1] + 1), num_points - (num_shards - k))))
+    return np.asarray(starts)
+
+
+def _shard_problem(problem: Problem, o0: int, o1: int, p0: int, p1: int) -> Problem:
+    """The problem of observations ``o0:o1`` and points ``p0:p1`` (whole tracks), indexed
+    locally; cameras, groups and camera-pair blocks as in `problem`."""
+    rows = lambda x: jnp.asarray(np.asarray(x)[o0:o1])
+    fixed = dict(problem.fixed)
+    if "points" in fixed:
+        mask = fixed["points"].resolve(problem.num_points, 3, bool, xp=np)
+        fixed["points"] = Fix(mask=jnp.asarray(mask[p0:p1]))
+    pairs = problem.camera_pairs
+    if pairs is not None:
+        a = np.asarray(pairs.observation_a)
+        mine = (a >= o0) & (a < o1)
+        pairs = CameraPairs(
+            observation_a=jnp.asarray(a[mine] - o0),
+            observation_b=jnp.asarray(np.asarray(pairs.observation_b)[mine] - o0),
+            block_index=jnp.asarray(np.asarray(pairs.block_index)[mine]),
+            block_row=pairs.block_row, block_col=pairs.block_col, num_blocks=pairs.num_blocks,
+        )
+    return Problem(
+        residual=problem.residual,
+        camera_index=rows(problem.camera_index),
+        point_index=jnp.asarray(np.asarray(problem.point_index)[o0:o1] - p0),
+        observations=jax.tree_util.tree_map(rows, problem.observations),
+        observation_order=rows(problem.observation_order),
+        camera_manifold=problem.camera_manifold,
+        camera_pairs=pairs,
+        loss=problem.loss,
+        weights=None if problem.weights is None else rows(problem.weights),
+        group_index={name: rows(index) for name, index in problem.group_index.items()},
+        group_manifolds=problem.group_manifolds,
+        fixed=fixed,
+        num_cameras=problem.num_cameras,
+        num_points=p1 - p0,
+        group_rows=problem.group_rows,
+        per_camera_groups=problem.per_camera_groups,
+        camera_owned_groups=problem.camera_owned_groups,
+        stored_dims=problem.stored_dims,
+        terms=problem.terms,
+    )
+
+
+def _placeholder_params(problem: Problem) -> BAParams:
+    """Zero parameters of the problem's recorded dimensions and its observations' dtype (what
+    `pad` reads from parameters)."""
+    dtype = jax.tree_util.tree_leaves(problem.observations)[0].dtype
+    camera_dim, group_dims = problem.stored_dims
+    groups = {name: np.zeros((rows, dict(group_dims)[name]), dtype) for name, rows in problem.group_rows}
+    return BAParams(np.zeros((problem.num_cameras, camera_dim), dtype), np.zeros((problem.num_points, 3), dtype),
+                    groups)
+
+
+def _split_leaves(problem: Problem) -> list:
+    """For every leaf of `problem`: whether it is per observation or per point (split over the
+    shards) rather than whole on every shard."""
+    marks = jax.tree_util.tree_map(lambda _: False, problem)
+    split = lambda node: jax.tree_util.tree_map(lambda _: True, node)
+
+    def per_shard(p):
+        nodes = [p.camera_index, p.point_index, p.observations, p.observation_order, p.weights,
+                 p.fixed["points"].mask, *p.group_index.values()]
+        if p.camera_pairs is not None:
+            nodes += [p.camera_pairs.observation_a, p.camera_pairs.observation_b, p.camera_pairs.block_index]
+        return nodes
+
+    marks = eqx.tree_at(per_shard, marks, replace_fn=split)
+    return jax.tree_util.tree_leaves(marks)

@@ -1,0 +1,69 @@
+"""Solves of small problems, unsharded and sharded over 4 emulated CPU devices, printed as one
+JSON line each; run by tests/test_shard.py in a process of its own (the device count is fixed
+when jax starts, and the rest of the suite runs on one device)."""
+
+import json
+import os
+import sys
+
+os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"),
+                                                 "--xla_force_host_platform_device_count=4"]))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import jaxba  # noqa: E402
+
+
+def cases():
+    """(name, problem, start, solver): the linear solvers with groups (shared and one per image,
+    whose preconditioner joins each camera with its row), fixed parameters, weights and a
+    robust loss."""
+    owned = jaxba.synthetic.pinhole_scene(seed=4, num_cameras=6, num_points=80, num_intrinsics=6, radial=True)
+    shared = jaxba.synthetic.pinhole_scene(seed=3, num_cameras=6, num_points=80, num_intrinsics=2, radial=True)
+    fixed = {"cameras": [0], "points": [3, 17], "intrinsics": jaxba.Fix(rows=[1], coordinates=(0,))}
+    rng = np.random.default_rng(0)
+    for scene_name, scene in (("owned", owned), ("shared", shared)):
+        weights = rng.uniform(0.5, 2.0, scene["camera_index"].shape[0])
+        problem, truth = jaxba.synthetic.pinhole_problem(scene, fixed=fixed, loss=jaxba.HuberLoss(2.0),
+                                                         weights=weights)
+        # Near enough to the optimum that both solves converge there: far from it, truncated PCG
+        # steps amplify the rounding differences of sums taken in another order, and the two
+        # trajectories part at the 1e-8 level within tens of iterations.
+        start = jaxba.synthetic.perturb(truth, pose_sigma=(0.002,) * 3 + (0.01,) * 3, point_sigma=0.01,
+                                        intrinsics_sigma=(2.0, 2.0, 0.5, 0.5, 0.002, 0.0002))
+        for solver_name, linear_solver in (("pcg", jaxba.SchurPCG(eta=1e-8)), ("dense", jaxba.DenseSchur())):
+            solver = jaxba.LevenbergMarquardt(max_iterations=50, linear_solver=linear_solver)
+            yield f"{scene_name}-{solver_name}", problem, start, solver
+
+
+def bal_cases(path):
+    """The shipped Ladybug problem (49 cameras, 31,843 observations) with camera 0 held and a
+    Huber loss, PCG at its default forcing tolerance."""
+    data = jaxba.bal.read(path)
+    problem, start = jaxba.bal.to_problem(data, fixed={"cameras": [0]}, loss=jaxba.HuberLoss(1.0))
+    yield "bal-pcg", problem, start, jaxba.LevenbergMarquardt(max_iterations=10, linear_solver=jaxba.SchurPCG())
+
+
+def main():
+    assert len(jax.devices()) == 4, jax.devices()
+    for name, problem, start, solver in [*cases(), *bal_cases(sys.argv[1])]:
+        sharded = jaxba.shard(problem, params=start)
+        one = jaxba.solve(problem, start, solver)
+        many = jaxba.solve(sharded, start, solver)
+        fixed_points = np.asarray(many.value.points)[[3, 17]]
+        print(json.dumps(dict(
+            name=name, shards=sharded.num_shards, balance=sharded.balance,
+            single=[float(one.initial_cost), float(one.final_cost), int(one.iterations), int(one.stats.linear_iterations)],
+            sharded=[float(many.initial_cost), float(many.final_cost), int(many.iterations),
+                     int(many.stats.linear_iterations)],
+            cameras=float(np.abs(np.asarray(one.value.cameras) - np.asarray(many.value.cameras)).max()),
+            points=float(np.abs(np.asarray(one.value.points) - np.asarray(many.value.points)).max()),
+            fixed_points_kept=bool(np.array_equal(fixed_points, np.asarray(start.points)[[3, 17]])),
+        )), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""One problem split over devices (`jaxba.shard`): the sharded solve against the unsharded one on
+4 emulated CPU devices (in a process of its own), and on this process's one device; the
+partition; the refusals."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxba
+from jaxba._shard import _point_runs
+from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
+
+HERE = Path(__file__).resolve().parent
+SHIPPED_BAL = HERE.parent / "data" / "problem-49-7776-pre.txt.bz2"
+
+
+@pytest.mark.slow
+def test_sharded_solves_on_four_devices_equal_the_unsharded_ones():
+    """Groups shared and one per image, fixed cameras, points and group coordinates, weights and
+    a Huber loss, with PCG and DenseSchur; and the shipped Ladybug problem with PCG at its
+    default forcing tolerance. Final costs agree to 1e-10 (the sums run in another order) and
+    the iteration counts are equal."""
+    done = subprocess.run([sys.executable, str(HERE / "sharded_solves.py"), str(SHIPPED_BAL)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
+    assert [row["name"] for row in rows] == ["owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
+    for row in rows:
+        single, sharded = row["single"], row["sharded"]
+        assert row["shards"] == 4 and row["balance"] < 1.1, row
+        assert single[0] == pytest.approx(sharded[0], rel=1e-13), row
+        assert single[1] == pytest.approx(sharded[1], rel=1e-10), row
+        assert single[2] == sharded[2], row  # LM iterations
+        # PCG's totals may differ by a step where a forcing test lands on its threshold.
+        assert abs(single[3] - sharded[3]) <= 0.01 * single[3], row
+        if row["name"] != "bal-pcg":
+            assert row["fixed_points_kept"], row
+
+
+@pytest.fixture(scope="module")
+def small():
+    scene = synthetic_pinhole(seed=5, num_cameras=4, num_points=20, num_intrinsics=4)
+    problem, truth = pinhole_problem(scene, fixed={"cameras": [0], "points": [2]})
+    return problem, perturb_pinhole(truth)
+
+
+def test_sharded_solve_on_one_device_equals_the_unsharded_one(small):
+    """The sharded program on this process's single device: the same solution, in the
+    problem's own layout of points."""
+    problem, start = small
+    sharded = jaxba.shard(problem, params=start)
+    assert sharded.num_shards == len(jax.devices()) == 1 and sharded.balance == 1.0
+    solver = jaxba.LevenbergMarquardt(max_iterations=8, linear_solver=jaxba.DenseSchur())
+    one = jaxba.solve(problem, start, solver)
+    many = jaxba.solve(sharded, start, solver)
+    assert int(many.iterations) == int(one.iterations)
+    np.testing.assert_allclose(float(many.final_cost), float(one.final_cost), rtol=1e-9,
+                               atol=1e-14 * float(one.initial_cost))
+    np.testing.assert_allclose(many.value.points, one.value.points, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(many.value.points[2], start.points[2])
+
+
+def test_points_are_cut_into_runs_of_equal_observations():
+    """Each cut between points nearest to its equal share (ties to the left); every shard keeps
+    a point."""
+    counts = np.array([5, 1, 1, 1, 4, 4, 1, 1, 1, 1])  # 20 observations: shares at 5, 10, 15
+    point_index = np.repeat(np.arange(10), counts)
+    starts = _point_runs(point_index, 10, 4)
+    np.testing.assert_array_equal(starts, [0, 1, 4, 6])  # cuts after 5, 8 (8 and 12 tie), 16
+    per_shard = [counts[a:b].sum() for a, b in zip(starts, list(starts[1:]) + [10])]
+    assert per_shard == [5, 3, 8, 4]
+    np.testing.assert_array_equal(_point_runs(np.arange(4), 4, 4), [0, 1, 2, 3])
+    np.testing.assert_array_equal(_point_runs(np.array([0] * 9 + [1, 2]), 3, 3), [0, 1, 2])
+
+
+def test_points_are_laid_out_by_shards_and_back(small):
+    problem, start = small
+    sharded = jaxba.shard(problem, params=start)
+    laid_out = sharded.shard_points(start.points)
+    assert laid_out.shape == (sharded.num_shards * sharded.points_per_shard, 3)
+    np.testing.assert_array_equal(sharded.unshard_points(laid_out), start.points)
+
+
+def test_sharding_refusals(small):
+    problem, start = small
+    with pytest.raises(ValueError, match="one axis"):
+        jaxba.shard(problem, jax.sharding.Mesh(np.asarray(jax.devices()).reshape(1, 1), ("a", "b")), params=start)
+    with pytest.raises(ValueError, match="parameter dimensions"):
+        jaxba.shard(problem)
+    with pytest.raises(TypeError, match="jaxba.Problem"):
+        jaxba.shard(start)
+    sharded = jaxba.shard(problem, params=start)
+    with pytest.raises(ValueError, match=r"params.points must have shape \(20, 3\)"):
+        jaxba.solve(sharded, jaxba.BAParams(start.cameras, start.points[:5], start.groups))
+    with pytest.raises(ValueError, match="time_limit"):
+        jaxba.solve(sharded, start, jaxba.LevenbergMarquardt(time_limit=1.0))
+    with pytest.raises(ValueError, match="SparseSchur"):
+        jaxba.solve(sharded, start, jaxba.LevenbergMarquardt(linear_solver=jaxba.SparseSchur()))
+    with pytest.raises(ValueError, match="capacity"):
+        jaxba.solve(sharded, start, capacity="size_class")
+    with pytest.raises(ValueError, match="already one shard"):
+        jaxba.shard(sharded.local, params=start)
+
+
+def test_a_sharded_solve_says_it_is_not_differentiable_yet(small):
+    problem, start = small
+    sharded = jaxba.shard(problem, params=start)
+    solver = jaxba.LevenbergMarquardt(max_iterations=2, linear_solver=jaxba.DenseSchur())
+    loss = lambda points: jaxba.solve(sharded, jaxba.BAParams(start.cameras, points, start.groups), solver).final_cost
+    with pytest.raises(NotImplementedError, match="not differentiable yet"):
+        jax.grad(loss)(start.points)
+    assert jnp.isfinite(jax.jit(loss)(start.points))
+
+
+def test_a_sharded_solve_compiles_inside_jit(small):
+    problem, start = small
+    sharded = jaxba.shard(problem, params=start)
+    solver = jaxba.LevenbergMarquardt(max_iterations=3, linear_solver=jaxba.SchurPCG())
+    solve = jax.jit(lambda sharded, params: jaxba.solve(sharded, params, solver))
+    solution = solve(sharded, start)
+    assert solution.value.points.shape == start.points.shape and bool(solution.final_cost < solution.initial_cost)
+    observations = lambda s: jaxba.solve(s, start, solver).final_cost
+    with pytest.raises(NotImplementedError, match="not differentiable yet"):
+        jax.grad(lambda obs: observations(eqx.tree_at(lambda s: s.local.observations, sharded, obs)))(
+            sharded.local.observations)
