@@ -118,6 +118,8 @@ from ._solve import (
     Stats as Stats,
     solve as solve,
 )
+from ._device_batch import solve_batch as solve_batch
+
 
 def _version() -> str:
     from importlib.metadata import PackageNotFoundError, version

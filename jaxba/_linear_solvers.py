@@ -13,7 +13,6 @@ from typing import ClassVar, Optional
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 
 from ._static import require_python_numbers
 
@@ -110,7 +109,7 @@ class SchurPCG(AbstractReducedSolver):
 
 
 class DenseSchur(AbstractReducedSolver):
-    """Forms the reduced camera matrix ``S`` explicitly and solves it by Cholesky (lineax).
+    """Forms the reduced camera matrix ``S`` explicitly and solves it by Cholesky.
 
     Needs the camera-pair lists of `Problem.build(..., camera_pairs=True)`. Exact, and the
     fastest choice while ``num_cameras × dc`` is small (up to a few thousand).
@@ -121,16 +120,11 @@ class DenseSchur(AbstractReducedSolver):
     def solve(self, system) -> tuple:
         S = system.matrix()
         b = jnp.concatenate([b_block.reshape(-1) for b_block in system.b])
-        if system.normal.incidence.axis_name is None:
-            operator = lx.MatrixLinearOperator(S, lx.positive_semidefinite_tag)
-            solution = lx.linear_solve(operator, b, lx.Cholesky(), throw=False)
-            # A failed factorisation (S not positive definite) leaves non-finite values, which
-            # the trust-region loop treats as a failed step.
-            x = jnp.where(solution.result == lx.RESULTS.successful, solution.value, jnp.nan)
-        else:
-            # Inside shard_map lineax refuses the vector: its structure carries the manual mesh
-            # and the operator's does not. The same factorisation, by hand; a failed one is NaN.
-            x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(S), b)
+        # The Cholesky factorisation lineax's Cholesky runs, called directly: inside shard_map
+        # (a sharded solve, a batch over devices) lineax refuses the vector, whose structure
+        # carries the manual mesh while the operator's does not. A failed factorisation (S not
+        # positive definite) is NaN, which the trust-region loop treats as a failed step.
+        x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(S), b)
         parts, start = [], 0
         for b_block in system.b:
             parts.append(x[start:start + b_block.size].reshape(b_block.shape))

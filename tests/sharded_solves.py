@@ -46,8 +46,32 @@ def bal_cases(path):
     yield "bal-pcg", problem, start, jaxba.LevenbergMarquardt(max_iterations=10, linear_solver=jaxba.SchurPCG())
 
 
+def batch_check():
+    """Six problems of different sizes stacked, solved over 4 devices (padded to 8) and by the
+    vmapped solve on one device."""
+    import equinox as eqx
+
+    items = []
+    for seed in range(6):
+        scene = jaxba.synthetic.pinhole_scene(seed=seed, num_cameras=4 + seed % 3, num_points=20 + 3 * seed,
+                                              pixel_noise=0.5)
+        problem, truth = jaxba.synthetic.pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": True})
+        items.append((problem, jaxba.synthetic.perturb(truth, seed=seed, intrinsics_sigma=(0.0,) * 4)))
+    problems, params = jaxba.stack([p for p, _ in items], [x for _, x in items])
+    solver = jaxba.LevenbergMarquardt(max_iterations=30)
+    many = jaxba.solve_batch(problems, params, solver)
+    one = eqx.filter_vmap(lambda p, x: jaxba.solve(p, x, solver, throw=False))(problems, params)
+    print(json.dumps(dict(
+        name="batch", shards=4, balance=1.0,
+        single=np.asarray(one.final_cost).tolist(), sharded=np.asarray(many.final_cost).tolist(),
+        single_iterations=np.asarray(one.iterations).tolist(), sharded_iterations=np.asarray(many.iterations).tolist(),
+        points=float(np.abs(np.asarray(one.value.points) - np.asarray(many.value.points)).max()),
+    )), flush=True)
+
+
 def main():
     assert len(jax.devices()) == 4, jax.devices()
+    batch_check()
     for name, problem, start, solver in [*cases(), *bal_cases(sys.argv[1])]:
         sharded = jaxba.shard(problem, params=start)
         one = jaxba.solve(problem, start, solver)

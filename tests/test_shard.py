@@ -26,12 +26,16 @@ def test_sharded_solves_on_four_devices_equal_the_unsharded_ones():
     """Groups shared and one per image, fixed cameras, points and group coordinates, weights and
     a Huber loss, with PCG and DenseSchur; and the shipped Ladybug problem with PCG at its
     default forcing tolerance. Final costs agree to 1e-10 (the sums run in another order) and
-    the iteration counts are equal."""
+    the iteration counts are equal. And a batch over the devices (`jaxba.solve_batch`)."""
     done = subprocess.run([sys.executable, str(HERE / "sharded_solves.py"), str(SHIPPED_BAL)],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     rows = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
-    assert [row["name"] for row in rows] == ["owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
+    assert [row["name"] for row in rows] == ["batch", "owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
+    batch = rows.pop(0)
+    # jaxba.solve_batch: six problems over 4 devices (padded to 8), each as its own vmapped solve.
+    np.testing.assert_allclose(batch["sharded"], batch["single"], rtol=1e-10)
+    assert batch["sharded_iterations"] == batch["single_iterations"] and min(batch["single"]) > 0
     for row in rows:
         single, sharded = row["single"], row["sharded"]
         assert row["shards"] == 4 and row["balance"] < 1.1, row
@@ -130,3 +134,20 @@ def test_a_sharded_solve_compiles_inside_jit(small):
     with pytest.raises(NotImplementedError, match="not differentiable yet"):
         jax.grad(lambda obs: observations(eqx.tree_at(lambda s: s.local.observations, sharded, obs)))(
             sharded.local.observations)
+
+
+def test_a_batch_over_one_device_equals_the_vmapped_solve():
+    """`solve_batch` on this process's one device, with a batch that is not a stack refused."""
+    items = []
+    for seed in range(3):
+        scene = synthetic_pinhole(seed=seed, num_cameras=4, num_points=20 + 2 * seed, pixel_noise=0.5)
+        problem, truth = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": True})
+        items.append((problem, perturb_pinhole(truth, seed=seed, intrinsics_sigma=(0.0,) * 4)))
+    problems, params = jaxba.stack([p for p, _ in items], [x for _, x in items])
+    solver = jaxba.LevenbergMarquardt(max_iterations=20)
+    many = jaxba.solve_batch(problems, params, solver)
+    one = eqx.filter_vmap(lambda p, x: jaxba.solve(p, x, solver, throw=False))(problems, params)
+    np.testing.assert_allclose(many.final_cost, one.final_cost, rtol=1e-12)
+    np.testing.assert_array_equal(many.iterations, one.iterations)
+    with pytest.raises(ValueError, match="stacked along a leading axis"):
+        jaxba.solve_batch(*items[0], solver)
