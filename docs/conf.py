@@ -34,7 +34,7 @@ html_theme = "alabaster"
 html_title = f"jaxba {release}"
 
 PAGES = ["getting-started", "concepts", "solvers", "differentiation", "batching", "performance",
-         "uncertainty", "file-formats", "api"]
+         "scaling", "uncertainty", "file-formats", "api"]
 NOTEBOOKS = ["/notebooks/README"] + sorted(f"/notebooks/{path.stem}" for path in (ROOT / "notebooks").glob("*.ipynb"))
 
 

@@ -21,7 +21,7 @@ PAGES = sorted(DOCS.glob("*.md"))
 SLOW = {"getting-started", "concepts", "solvers", "differentiation", "batching", "performance",
         "file-formats", "uncertainty"}
 EXPECTED = {"index", "getting-started", "concepts", "solvers", "differentiation", "batching",
-            "performance", "file-formats", "api", "uncertainty"}
+            "performance", "scaling", "file-formats", "api", "uncertainty"}
 
 
 def python_blocks(text):
