@@ -151,3 +151,28 @@ def test_a_batch_over_one_device_equals_the_vmapped_solve():
     np.testing.assert_array_equal(many.iterations, one.iterations)
     with pytest.raises(ValueError, match="stacked along a leading axis"):
         jaxba.solve_batch(*items[0], solver)
+
+
+@pytest.mark.slow
+def test_two_processes_on_localhost_solve_as_one():
+    """`jax.distributed` on CPU: two processes of 2 emulated devices each solve the shipped
+    problem as one mesh of 4, through gloo's CPU collectives, and agree with each other and with
+    the unsharded solve."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = str(s.getsockname()[1])
+    script = str(HERE / "multihost_solve.py")
+    processes = [subprocess.Popen([sys.executable, script, str(k), port, str(SHIPPED_BAL)], stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True) for k in (0, 1)]
+    outputs = [p.communicate(timeout=600) for p in processes]
+    for p, (out, err) in zip(processes, outputs):
+        assert p.returncode == 0, err[-3000:]
+    rows = [json.loads([line for line in out.splitlines() if line.startswith("{")][-1]) for out, _ in outputs]
+    single = rows[0].pop("single")
+    for row in rows:
+        assert row["iterations"] == single["iterations"] and row["pcg"] == single["pcg"], (row, single)
+        assert row["cost"] == pytest.approx(single["cost"], rel=1e-10)
+        np.testing.assert_allclose(row["points"], single["points"], rtol=1e-6, atol=1e-8)
+    assert rows[0]["cost"] == rows[1]["cost"] and rows[0]["points"] == rows[1]["points"]
