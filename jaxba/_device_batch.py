@@ -14,6 +14,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from ._problem import BAParams, Problem
+from ._shard import one_axis_mesh
 from ._solve import LevenbergMarquardt, Solution, _solve
 
 BATCH_AXIS = "batch"
@@ -32,12 +33,7 @@ def solve_batch(problems: Problem, params: BAParams, solver: Optional[LevenbergM
     """
     if not isinstance(problems, Problem):
         raise TypeError(f"solve_batch takes stacked jaxba.Problems, got {type(problems).__name__}.")
-    if mesh is None:
-        mesh = Mesh(np.asarray(jax.devices()), (BATCH_AXIS,))
-    if not isinstance(mesh, Mesh) or len(mesh.axis_names) != 1:
-        raise ValueError(f"mesh must be a jax.sharding.Mesh with one axis, got {mesh!r}.")
-    if mesh.axis_names[0] != BATCH_AXIS:
-        mesh = Mesh(mesh.devices, (BATCH_AXIS,))
+    mesh = one_axis_mesh(mesh, BATCH_AXIS)
     batch = problems.camera_index.shape[0] if problems.camera_index.ndim == 2 else None
     if batch is None:
         raise ValueError("solve_batch takes a batch: problems stacked along a leading axis (jaxba.stack), got one "

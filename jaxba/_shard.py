@@ -108,12 +108,7 @@ def shard(problem: Problem, mesh: Optional[Mesh] = None, *, params: Optional[BAP
         raise ValueError("jaxba.shard splits a problem on the host: call it outside jax.jit, on concrete arrays.")
     if problem.axis_name is not None:
         raise ValueError("this problem is already one shard of a sharded problem.")
-    if mesh is None:
-        mesh = Mesh(np.asarray(jax.devices()), (AXIS_NAME,))
-    if not isinstance(mesh, Mesh) or len(mesh.axis_names) != 1:
-        raise ValueError(f"mesh must be a jax.sharding.Mesh with one axis, got {mesh!r}.")
-    if mesh.axis_names[0] != AXIS_NAME:
-        mesh = Mesh(mesh.devices, (AXIS_NAME,))
+    mesh = one_axis_mesh(mesh, AXIS_NAME)
     num_shards = mesh.size
     if problem.num_observations == 0 or problem.num_points < num_shards:
         raise ValueError(f"a problem with {problem.num_points} points cannot be split over {num_shards} devices "
@@ -158,6 +153,16 @@ def shard(problem: Problem, mesh: Optional[Mesh] = None, *, params: Optional[BAP
         observation_counts=tuple(int(o1 - o0) for o0, o1 in zip(first_observation, observation_ends)),
         num_points=problem.num_points,
     )
+
+
+def one_axis_mesh(mesh: Optional[Mesh], axis_name: str) -> Mesh:
+    """`mesh` (default: every device of ``jax.devices()``), checked to have one axis, with that
+    axis named `axis_name` (the name jaxba's collectives use)."""
+    if mesh is None:
+        return Mesh(np.asarray(jax.devices()), (axis_name,))
+    if not isinstance(mesh, Mesh) or len(mesh.axis_names) != 1:
+        raise ValueError(f"mesh must be a jax.sharding.Mesh with one axis, got {mesh!r}.")
+    return mesh if mesh.axis_names[0] == axis_name else Mesh(mesh.devices, (axis_name,))
 
 
 def _point_runs(point_index, num_points: int, num_shards: int):

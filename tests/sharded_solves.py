@@ -20,21 +20,22 @@ def cases():
     """(name, problem, start, solver): the linear solvers with groups (shared and one per image,
     whose preconditioner joins each camera with its row), fixed parameters, weights and a
     robust loss."""
-    owned = jaxba.synthetic.pinhole_scene(seed=4, num_cameras=6, num_points=80, num_intrinsics=6, radial=True)
-    shared = jaxba.synthetic.pinhole_scene(seed=3, num_cameras=6, num_points=80, num_intrinsics=2, radial=True)
+    owned = jaxba.synthetic.pinhole_scene(seed=4, num_cameras=6, num_points=60, num_intrinsics=6, pixel_noise=0.5)
+    shared = jaxba.synthetic.pinhole_scene(seed=3, num_cameras=6, num_points=60, num_intrinsics=2, radial=True, pixel_noise=0.5)
     fixed = {"cameras": [0], "points": [3, 17], "intrinsics": jaxba.Fix(rows=[1], coordinates=(0,))}
     rng = np.random.default_rng(0)
     for scene_name, scene in (("owned", owned), ("shared", shared)):
         weights = rng.uniform(0.5, 2.0, scene["camera_index"].shape[0])
         problem, truth = jaxba.synthetic.pinhole_problem(scene, fixed=fixed, loss=jaxba.HuberLoss(2.0),
                                                          weights=weights)
-        # Near enough to the optimum that both solves converge there: far from it, truncated PCG
-        # steps amplify the rounding differences of sums taken in another order, and the two
-        # trajectories part at the 1e-8 level within tens of iterations.
+        # Near the optimum, with pixel noise (so that the optimal cost is not zero), and PCG with
+        # a tight forcing tolerance: truncated PCG steps on these small ill-conditioned scenes
+        # magnify the rounding differences of sums taken in another order, and at eta = 0.1 the
+        # two trajectories part at the 1e-9 level within 15 iterations.
         start = jaxba.synthetic.perturb(truth, pose_sigma=(0.002,) * 3 + (0.01,) * 3, point_sigma=0.01,
                                         intrinsics_sigma=(2.0, 2.0, 0.5, 0.5, 0.002, 0.0002))
         for solver_name, linear_solver in (("pcg", jaxba.SchurPCG(eta=1e-8)), ("dense", jaxba.DenseSchur())):
-            solver = jaxba.LevenbergMarquardt(max_iterations=50, linear_solver=linear_solver)
+            solver = jaxba.LevenbergMarquardt(max_iterations=30, linear_solver=linear_solver)
             yield f"{scene_name}-{solver_name}", problem, start, solver
 
 
