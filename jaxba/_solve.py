@@ -523,7 +523,9 @@ def solve(
 
     **Arguments:**
 
-    - `problem`: a `Problem` (from `Problem.build` or `jaxba.bal.load`).
+    - `problem`: a `Problem` (from `Problem.build` or `jaxba.bal.load`), or a `ShardedProblem`
+      (`jaxba.shard`), solved over the devices of its mesh with the same `params` and result
+      (see docs/scaling.md; not differentiable yet).
     - `params`: the initial `BAParams`.
     - `solver`: a `LevenbergMarquardt`; its settings are static.
     - `adjoint`: how `jax.grad`/`jax.vjp`/`jax.jvp` differentiate the solution:
