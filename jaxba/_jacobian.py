@@ -29,7 +29,7 @@ from jaxtyping import Array, Float
 
 from . import _blocks as blocks
 from ._loss import robustify
-from ._problem import BAParams, Problem, _check_groups, across_shards, is_plain_least_squares
+from ._problem import BAParams, Problem, _check_groups, across_shards, is_plain_least_squares, max_across_shards
 from ._terms import linearize_term, zero_term_linearization
 from ._structure import (
     FixedMasks,
@@ -65,16 +65,20 @@ class Incidence(eqx.Module):
         return across_shards(x, self.axis_name)
 
     def row_of_camera(self, b: int, num_cameras: int):
-        """Each camera's row of block `b`, whose row is a function of the camera (``-1`` for a
+        """Each camera's row of block `b`, whose row is a function of the camera (row 0 for a
         camera without observations), the same on every shard."""
-        local = jnp.full((num_cameras,), -1, jnp.int32).at[self.reduced_index[0]].set(self.reduced_index[b])
-        return local if self.axis_name is None else jax.lax.pmax(local, self.axis_name)
+        return jnp.maximum(self._index_map(num_cameras, self.reduced_index[0], self.reduced_index[b]), 0)
 
     def camera_of_row(self, b: int):
         """Each row's camera, for a block `b` whose every row serves one camera (``-1`` for a row
         without observations), the same on every shard."""
-        local = jnp.full((self.rows[b],), -1, jnp.int32).at[self.reduced_index[b]].set(self.reduced_index[0])
-        return local if self.axis_name is None else jax.lax.pmax(local, self.axis_name)
+        return self._index_map(self.rows[b], self.reduced_index[b], self.reduced_index[0])
+
+    def _index_map(self, size: int, keys, values):
+        """``m[keys] = values`` over `size` entries, ``-1`` where no observation says; the
+        shards' maps merged (each says only what its observations say, and they agree)."""
+        local = jnp.full((size,), -1, jnp.int32).at[keys].set(values)
+        return max_across_shards(local, self.axis_name)
 
     @property
     def num_observations(self) -> int:

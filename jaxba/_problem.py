@@ -785,6 +785,11 @@ def across_shards(x, axis_name: Optional[str]):
     return x if axis_name is None else jax.lax.psum(x, axis_name)
 
 
+def max_across_shards(x, axis_name: Optional[str]):
+    """`x`, a maximum over this shard's observations or points, the maximum over every shard."""
+    return x if axis_name is None else jax.lax.pmax(x, axis_name)
+
+
 def is_plain_least_squares(problem: Problem) -> bool:
     return isinstance(problem.loss, TrivialLoss) and problem.weights is None
 

@@ -145,14 +145,13 @@ class ReducedSystem(eqx.Module):
         incidence = normal.incidence
         n_cam = self.blocks[0].rows
         members = (0,) + joined
-        starts = np.cumsum([0] + [self.blocks[m].dim for m in members])
-        slot = {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
+        size, slot = _member_slots(self.blocks, members)
         # A camera without observations takes row 0 here and has no cross blocks, so its own
         # block is unaffected; only a row's owner writes that row's result.
-        row_of_camera = {m: jnp.maximum(incidence.row_of_camera(m, n_cam), 0) for m in joined}
+        row_of_camera = {m: incidence.row_of_camera(m, n_cam) for m in joined}
         owner_of_row = tuple(jnp.where(owner < 0, n_cam, owner)
                              for owner in (incidence.camera_of_row(m) for m in joined))
-        own = jnp.zeros((n_cam, int(starts[-1]), int(starts[-1])), diagonal[0].dtype)
+        own = jnp.zeros((n_cam, size, size), diagonal[0].dtype)
         own = own.at[:, slot[0], slot[0]].set(diagonal[0])
         for i, b in enumerate(members):
             if b:
@@ -290,8 +289,14 @@ def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
 
     summed = normal.incidence.across_shards(
         blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=True))
-    starts = np.cumsum([0] + [system.blocks[m].dim for m in members])
-    return summed, {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
+    return summed, _member_slots(system.blocks, members)[1]
+
+
+def _member_slots(reduced_blocks, members: tuple):
+    """The size of the stacked rows of the blocks `members` (in that order) and each member's
+    slice of them."""
+    starts = np.cumsum([0] + [reduced_blocks[m].dim for m in members])
+    return int(starts[-1]), {m: slice(int(starts[i]), int(starts[i + 1])) for i, m in enumerate(members)}
 
 
 def _pair_products(system: ReducedSystem, b, c, a, d):
@@ -380,7 +385,7 @@ def reduced_matrix(system: ReducedSystem):
         S_cc = reduced_camera_matrix(system, diagonal[0], stacked[:, slots[0], slots[0]])
         # Each member's row for each camera (a function of the camera, by `_with_cameras`); a
         # camera without observations has no pair blocks, so its row does not matter.
-        row_of_camera = {m: jnp.maximum(incidence.row_of_camera(m, system.blocks[0].rows), 0)
+        row_of_camera = {m: incidence.row_of_camera(m, system.blocks[0].rows)
                          for m in with_cameras} | {0: jnp.arange(system.blocks[0].rows, dtype=jnp.int32)}
     else:
         members = ()

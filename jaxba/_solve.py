@@ -25,7 +25,7 @@ from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur, SparseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
-from ._problem import BAParams, Problem, _check_groups, across_shards, check, cost, retract
+from ._problem import BAParams, Problem, _check_groups, across_shards, check, cost, max_across_shards, retract
 from ._schur import schur_solve
 from ._shard import AXIS_NAME as SHARD_AXIS, ShardedProblem
 from ._static import require_python_numbers
@@ -450,8 +450,7 @@ def _gradient_max_norm(lin: Linearization):
                              + [jnp.zeros((), gradient.points.dtype)]))
     if gradient.points.size:
         points = jnp.max(jnp.abs(gradient.points))
-        axis_name = lin.jacobian.incidence.axis_name
-        norm = jnp.maximum(norm, points if axis_name is None else jax.lax.pmax(points, axis_name))
+        norm = jnp.maximum(norm, max_across_shards(points, lin.jacobian.incidence.axis_name))
     return norm
 
 
