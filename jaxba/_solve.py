@@ -673,12 +673,10 @@ def _no_derivative_jvp(primals, tangents):
 def _check_sharded_params(sharded: ShardedProblem, params: BAParams):
     if not isinstance(params, BAParams):
         raise TypeError(f"params must be a jaxba.BAParams, got {type(params).__name__}.")
+    _check_groups(sharded.local, params)  # names and rows, as the unsharded solve checks them
     camera_dim, group_dims = sharded.local.stored_dims
     expected = {"cameras": (sharded.num_cameras, camera_dim), "points": (sharded.num_points, 3)}
     expected |= {f"groups[{name!r}]": (rows, dict(group_dims)[name]) for name, rows in sharded.group_rows}
-    if set(params.groups) != {name for name, _ in sharded.group_rows}:
-        raise ValueError(f"params.groups has {sorted(params.groups)} but the problem's parameter groups are "
-                         f"{sorted(name for name, _ in sharded.group_rows)}.")
     got = {"cameras": params.cameras.shape, "points": params.points.shape}
     got |= {f"groups[{name!r}]": x.shape for name, x in params.groups.items()}
     for name, shape in expected.items():
