@@ -95,3 +95,27 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
 
     total = jnp.zeros((num_segments + 1, *shape.shape[1:]), shape.dtype)
     return jax.lax.fori_loop(0, n_chunks, body, total)[:num_segments]
+
+
+def chunked_map(f, n: int, chunk_size: int):
+    """``f(jnp.arange(n))`` computed `chunk_size` items at a time (inside a loop of static
+    length), for an `f` that maps an ``(m,)`` array of item indices to a pytree of ``(m, ...)``
+    arrays, each item's rows depending on that item alone.
+
+    Only the outputs are held whole; `f`'s temporaries (those of a residual's Jacobian: about
+    500 bytes per BAL observation) are one chunk's. The last chunk ends at item ``n - 1`` and
+    overlaps the one before it, which it overwrites with the same values, so that every chunk has
+    the same shape and nothing is padded.
+    """
+    if n <= chunk_size:
+        return f(jnp.arange(n, dtype=jnp.int32))
+    shapes = jax.eval_shape(f, jax.ShapeDtypeStruct((chunk_size,), jnp.int32))
+    out = jax.tree_util.tree_map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), shapes)
+
+    def body(chunk, out):
+        start = jnp.minimum(chunk * chunk_size, n - chunk_size)
+        part = f(start + jnp.arange(chunk_size, dtype=jnp.int32))
+        return jax.tree_util.tree_map(
+            lambda whole, rows: jax.lax.dynamic_update_slice_in_dim(whole, rows, start, 0), out, part)
+
+    return jax.lax.fori_loop(0, -(-n // chunk_size), body, out)

@@ -340,20 +340,35 @@ def _mask_columns(J, fixed, index):
     return J * (1 - fixed[index])[:, None, :]
 
 
-def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, masks: FixedMasks):
-    """Residuals ``(n, r)`` and the `BlockJacobian`; fixed columns are zero."""
+def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, masks: FixedMasks,
+                    chunk_size: Optional[int] = None):
+    """Residuals ``(n, r)`` and the `BlockJacobian`; fixed columns are zero. With `chunk_size`,
+    evaluated that many observations at a time (`blocks.chunked_map`), which bounds the
+    temporaries of the evaluation to one chunk's; the values are the same."""
     f = observation_function(problem, structure, lambda r: (r, r))
-    jac = jax.jacrev(f, argnums=(0, 1), has_aux=True)
+    jac = jax.vmap(jax.jacrev(f, argnums=(0, 1), has_aux=True), in_axes=(None, None, 0, 0, 0))
     dtype = params.points.dtype
-    zeros = tuple(jnp.zeros((b.dim,), dtype) for b in structure.blocks)
-    row_values, points = gathered_rows(problem, structure, params)
-    (J_reduced, J_pt), r = jax.vmap(jac, in_axes=(None, None, 0, 0, 0))(
-        zeros, jnp.zeros((3,), dtype), row_values, points, problem.observations
-    )
+    zeros = (tuple(jnp.zeros((b.dim,), dtype) for b in structure.blocks), jnp.zeros((3,), dtype))
     incidence = Incidence.of(problem, structure)
-    J_reduced = tuple(_mask_columns(J, fixed, index) for J, fixed, index
-                      in zip(J_reduced, masks.reduced, incidence.reduced_index))
-    J_pt = _mask_columns(J_pt, masks.points, problem.point_index)
+    if chunk_size is None:
+        row_values, points = gathered_rows(problem, structure, params)
+        (J_reduced, J_pt), r = jac(*zeros, row_values, points, problem.observations)
+        J_reduced = tuple(_mask_columns(J, fixed, index) for J, fixed, index
+                          in zip(J_reduced, masks.reduced, incidence.reduced_index))
+        return r, BlockJacobian(J_reduced, _mask_columns(J_pt, masks.points, problem.point_index), incidence)
+
+    values = block_values(params, structure)
+
+    def evaluate(k):
+        index = tuple(index[k] for index in incidence.reduced_index)
+        point_index = problem.point_index[k]
+        observations = jax.tree_util.tree_map(lambda o: o[k], problem.observations)
+        (J_reduced, J_pt), r = jac(*zeros, tuple(x[i] for x, i in zip(values, index)),
+                                   params.points[point_index], observations)
+        J_reduced = tuple(_mask_columns(J, fixed, i) for J, fixed, i in zip(J_reduced, masks.reduced, index))
+        return r, J_reduced, _mask_columns(J_pt, masks.points, point_index)
+
+    r, J_reduced, J_pt = blocks.chunked_map(evaluate, problem.num_observations, chunk_size)
     return r, BlockJacobian(J_reduced, J_pt, incidence)
 
 
@@ -386,17 +401,17 @@ def zero_linearization(problem: Problem, structure: Structure, dtype) -> Lineari
 
 
 def linearize(problem: Problem, params: BAParams, structure: Optional[Structure] = None,
-              masks: Optional[FixedMasks] = None) -> Linearization:
+              masks: Optional[FixedMasks] = None, chunk_size: Optional[int] = None) -> Linearization:
     """Residuals, the `BlockJacobian`, the blocks of ``JᵀJ`` and the gradient ``Jᵀr``.
 
     `structure` and `masks` are those of ``(problem, params)``; the solver passes the ones it
-    built once, a direct call derives them."""
+    built once, a direct call derives them. `chunk_size`: see `jacobian_blocks`."""
     if structure is None:
         _check_groups(problem, params)
         structure = structure_of(problem, params)
     if masks is None:
         masks = fixed_masks(structure, problem.fixed, params.points.dtype)
-    r, J = jacobian_blocks(problem, structure, params, masks)
+    r, J = jacobian_blocks(problem, structure, params, masks, chunk_size)
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)
     else:

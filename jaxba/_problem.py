@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from . import _blocks as blocks
 from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
 from ._terms import CameraTerm
@@ -694,21 +695,35 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> Ca
     )
 
 
-def gathered(problem: Problem, params: BAParams):
-    """Per observation: its camera row, point row and a dict of its group rows."""
-    cameras = params.cameras[problem.camera_index]
-    points = params.points[problem.point_index]
-    rows = {name: params.groups[name][problem.group_index[name]] for name in problem.group_names}
+def gathered(problem: Problem, params: BAParams, k=None):
+    """Per observation (of the indices `k`; ``None``: all): its camera row, point row and a dict
+    of its group rows."""
+    of = (lambda index: index) if k is None else (lambda index: index[k])
+    cameras = params.cameras[of(problem.camera_index)]
+    points = params.points[of(problem.point_index)]
+    rows = {name: params.groups[name][of(problem.group_index[name])] for name in problem.group_names}
     return cameras, points, rows
 
 
 def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
     """The residual of every observation, in the problem's (point-sorted) order."""
     _check_groups(problem, params)
-    cameras, points, rows = gathered(problem, params)
-    return jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))(
-        cameras, points, problem.observations, rows
-    )
+    return _residuals(problem, params)
+
+
+def _residuals(problem: Problem, params: BAParams, chunk_size: Optional[int] = None):
+    """`residuals`, evaluated `chunk_size` observations at a time if given (which bounds the
+    temporaries of the evaluation to one chunk's; see `_blocks.chunked_map`)."""
+    evaluate = jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))
+    if chunk_size is None:
+        cameras, points, rows = gathered(problem, params)
+        return evaluate(cameras, points, problem.observations, rows)
+
+    def of(k):
+        cameras, points, rows = gathered(problem, params, k)
+        return evaluate(cameras, points, jax.tree_util.tree_map(lambda o: o[k], problem.observations), rows)
+
+    return blocks.chunked_map(of, problem.num_observations, chunk_size)
 
 
 def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> None:
@@ -797,7 +812,13 @@ def is_plain_least_squares(problem: Problem) -> bool:
 def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
     """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports.
     The costs of the problem's further `terms` are added."""
-    r = residuals(problem, params)
+    _check_groups(problem, params)
+    return _cost(problem, params)
+
+
+def _cost(problem: Problem, params: BAParams, chunk_size: Optional[int] = None) -> Float[Array, ""]:
+    """`cost`, its residuals evaluated `chunk_size` observations at a time if given."""
+    r = _residuals(problem, params, chunk_size)
     r = r.reshape(r.shape[0], int(np.prod(r.shape[1:])))  # not -1: a problem may have no observations
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)

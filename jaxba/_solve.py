@@ -25,11 +25,21 @@ from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
 from ._linear_solvers import AbstractReducedSolver, DenseSchur, SparseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
-from ._problem import BAParams, Problem, _check_groups, across_shards, check, cost, max_across_shards, retract
+from ._problem import (BAParams, Problem, _check_groups, _cost, across_shards, check, cost, max_across_shards,
+                       retract)
 from ._schur import schur_solve
 from ._shard import AXIS_NAME as SHARD_AXIS, ShardedProblem
 from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, Tangent, block_values, fixed_masks, structure_of
+
+
+# LevenbergMarquardt.low_memory: on by default from this many observations (per device); and
+# its observations per chunk of an evaluation of the residuals or the Jacobian. A chunk's
+# temporaries are about 130 MB for a BAL camera in float64. Smaller chunks ran slower: a
+# 1M-observation PCG solve took 3 % longer than without low_memory in chunks of 2**18, 9-18 %
+# in chunks of 2**16 and 23 % in chunks of 2**14 (same process, 2 cores).
+LOW_MEMORY_OBSERVATIONS = 1 << 21
+LINEARIZE_CHUNK = 1 << 18
 
 
 class RESULTS(eqx.Enumeration):
@@ -122,6 +132,13 @@ class LevenbergMarquardt(eqx.Module):
       compilation cache does not keep: a solver with a time limit compiles in every process.
     - `callback`: an optional `Monitor`, or a host function called with the `IterationInfo`
       of every iteration (through `jax.debug.callback`); used by the command line for progress.
+    - `low_memory`: hold one linearisation instead of two, and bound the temporaries of
+      evaluating it. The residuals and Jacobian are evaluated ``LINEARIZE_CHUNK`` (262,144)
+      observations at a time, and a trial point's cost is evaluated on its own, its Jacobian
+      only once the step is accepted. The iterates are the same to rounding; each iteration
+      evaluates the residuals once more, and the program is larger (compiles longer).
+      ``None`` (default): on from ``LOW_MEMORY_OBSERVATIONS`` (2**21) observations per
+      device. See docs/scaling.md (memory) for what it saves and costs.
 
     The loop is `init`, then `step` until `terminate`, then `postprocess`; the same three serve
     the ``while_loop`` of a solve and the ``scan`` of `UnrolledAdjoint`.
@@ -140,6 +157,7 @@ class LevenbergMarquardt(eqx.Module):
     min_relative_decrease: float = eqx.field(static=True, default=1e-3)
     time_limit: Optional[float] = eqx.field(static=True, default=None)
     callback: Optional[Callable] = eqx.field(static=True, default=None)
+    low_memory: Optional[bool] = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         # Static settings must be plain Python numbers: a traced or array value would enter
@@ -149,6 +167,9 @@ class LevenbergMarquardt(eqx.Module):
             "function_tolerance", "gradient_tolerance", "parameter_tolerance", "initial_radius",
             "max_radius", "min_radius", "min_diagonal", "max_diagonal", "min_relative_decrease",
             "time_limit"))
+        if self.low_memory is not None and not isinstance(self.low_memory, bool):
+            raise TypeError(f"LevenbergMarquardt.low_memory must be None, True or False (it is static), "
+                            f"got {type(self.low_memory).__name__} {self.low_memory!r}.")
         if self.max_iterations < 0:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}.")
         if self.time_limit is not None:
@@ -219,13 +240,18 @@ class LevenbergMarquardt(eqx.Module):
 
         trial, step_norm, model_decrease, linear_iterations = jax.lax.cond(
             first, no_step, lambda: self._try_step(ctx, state))
-        # The trial point is linearised whether or not it is accepted, and its cost taken from
-        # that linearisation. An accepted step (most of them) then evaluates its residuals once
+        # By default the trial point is linearised whether or not it is accepted, and its cost
+        # taken from that linearisation. An accepted step (most of them) then evaluates its residuals once
         # instead of twice (a cost, then a linearisation of the same point), and the program
         # holds one residual evaluation instead of two: XLA:CPU compiles every kernel for
         # 15-20 ms, and the second evaluation was about 20 of the solver's 150 kernels.
-        trial_lin = ctx.linearize(trial)
-        trial_cost = trial_lin.cost
+        if ctx.low_memory:
+            # Its cost alone: the trial's Jacobian is evaluated below, once it is accepted and
+            # the current one is no longer needed, so that the loop holds one of them.
+            trial_cost = _cost(ctx.problem, trial, LINEARIZE_CHUNK)
+        else:
+            trial_lin = ctx.linearize(trial)
+            trial_cost = trial_lin.cost
         step_valid = jnp.isfinite(step_norm) & jnp.isfinite(model_decrease) & (model_decrease > 0)
         x_norm = _free_norm(ctx, state.params)
         tiny_step = ~first & step_valid & (
@@ -243,7 +269,10 @@ class LevenbergMarquardt(eqx.Module):
 
         moved = first | accepted
         new_params = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted, a, b), trial, state.params)
-        new_lin = jax.lax.cond(moved, lambda: trial_lin, lambda: state.lin)
+        if ctx.low_memory:
+            new_lin = jax.lax.cond(moved, lambda: ctx.linearize(new_params), lambda: state.lin)
+        else:
+            new_lin = jax.lax.cond(moved, lambda: trial_lin, lambda: state.lin)
         new_cost = jnp.where(moved, trial_cost, state.cost)
         new_g = _gradient_max_norm(new_lin)
 
@@ -420,9 +449,11 @@ class _Context(eqx.Module):
     structure: Structure
     masks: FixedMasks
     linear_solver: AbstractReducedSolver = eqx.field(static=True)
+    low_memory: bool = eqx.field(static=True, default=False)  # LevenbergMarquardt.low_memory, resolved
 
     def linearize(self, params: BAParams) -> Linearization:
-        return linearize(self.problem, params, self.structure, self.masks)
+        return linearize(self.problem, params, self.structure, self.masks,
+                         LINEARIZE_CHUNK if self.low_memory else None)
 
 
 _CLOCK_EPOCH = time.perf_counter()
@@ -488,10 +519,19 @@ def _free_norm(ctx: "_Context", params: BAParams) -> Float[Array, ""]:
     return jnp.sqrt(total)
 
 
+def uses_low_memory(solver: LevenbergMarquardt, problem: Problem) -> bool:
+    """`solver.low_memory`, or where it is ``None`` whether `problem` (in a sharded solve, one
+    shard) has ``LOW_MEMORY_OBSERVATIONS`` observations or more."""
+    if solver.low_memory is not None:
+        return solver.low_memory
+    return problem.num_observations >= LOW_MEMORY_OBSERVATIONS
+
+
 def _run(problem: Problem, structure: Structure, params: BAParams, solver: LevenbergMarquardt,
          unrolled: bool = False) -> "Solution":
     ctx = _Context(problem, structure, fixed_masks(structure, problem.fixed, params.points.dtype),
-                   structure.resolve_linear_solver(solver.linear_solver, params.points.dtype))
+                   structure.resolve_linear_solver(solver.linear_solver, params.points.dtype),
+                   uses_low_memory(solver, problem))
     initial = solver.init(ctx, params)
     running = lambda state: ~solver.terminate(state)
     step = lambda state: solver.step(ctx, state)
