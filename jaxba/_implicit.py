@@ -13,6 +13,7 @@ observations, weights, loss scales, array fields of the residual, and the values
 parameters (free initial values do not change the optimum, so their derivative is zero).
 """
 
+import dataclasses
 from typing import Optional
 
 import equinox as eqx
@@ -250,3 +251,66 @@ def implicit_solution(problem: Problem, structure: Structure, params0: BAParams,
         return _with_fixed_from(structure, moved, params0_dot, fixed)
 
     return attach_derivative(_stop_gradient(x_star), (problem, params0), tangent_of)
+
+
+def shard_cotangents(problem: Problem, structure: Structure, params0: BAParams, x_star: BAParams,
+                     x_bar: BAParams, cost_bar, adjoint: ImplicitAdjoint, replicated, num_shards: int):
+    """One shard's part of the reverse-mode derivative of a sharded solve (run under
+    `jax.shard_map`; `problem` is the shard's, with its `axis_name`): the cotangents of the
+    floating-point arrays of ``(problem, params0)`` for the cotangents `x_bar` of the solution
+    `x_star` (the shard's points, the whole cameras and groups) and `cost_bar` of its final cost.
+
+    The transpose of `implicit_solution`'s rule and of `_solve._with_cost_derivative`: the final
+    cost is ``C(θ, x*(θ))``, so its cotangent adds ``cost_bar·∇ₓC`` to `x_bar`; then ``λ = H⁻¹ δ̄``
+    for the tangent cotangent ``δ̄`` of the free coordinates, by the sharded Schur solve (its
+    sums into cameras and groups completed across the shards), and ``-λ`` is pulled back
+    through the gradient ``G``. ``G`` and ``C`` are sums over the shards of their observations'
+    parts, so each shard pulls back through its own (the local problem without `axis_name`), the
+    camera-only terms weighted ``1/num_shards``, and the cotangents of arrays that every shard
+    holds whole (`replicated`: a pytree of bools in the shape of the floating-point arrays of
+    ``(problem, params0)``) are summed across the shards. The cotangent of a fixed coordinate of
+    the solution passes to its value in `params0` unchanged, once."""
+    dtype = x_star.points.dtype
+    axis_name = problem.axis_name
+    masks = fixed_masks(structure, problem.fixed, dtype)
+    fixed = _ambient_fixed(problem, structure, masks)
+    zeros = Tangent.zeros(structure, dtype)
+    diff, rest = eqx.partition((problem, params0), eqx.is_inexact_array)
+
+    def gradient_and_cost(diff):
+        shard_problem, shard_params0 = eqx.combine(diff, rest)
+        x = _with_fixed_from(structure, x_star, shard_params0, fixed)
+        observed = dataclasses.replace(shard_problem, axis_name=None, terms=())
+
+        def local_cost(delta):
+            y = retract(observed, structure, x, delta)
+            terms = sum(term.cost(y.cameras) for term in shard_problem.terms)
+            return cost(observed, y) + terms / num_shards
+
+        return _free(jax.grad(local_cost)(zeros), masks), local_cost(zeros)
+
+    (local_gradient, _), pullback = jax.vjp(gradient_and_cost, diff)
+    gradient = Tangent(tuple(jax.lax.psum(g, axis_name) for g in local_gradient.reduced), local_gradient.points)
+
+    zero_params = jax.tree_util.tree_map(jnp.zeros_like, x_star)
+    direct = _with_fixed_from(structure, zero_params, x_bar, fixed)  # x̄ on the fixed coordinates
+    free_bar = _with_fixed_from(structure, x_bar, zero_params, fixed)
+    _, retract_vjp = jax.vjp(lambda d: retract(problem, structure, x_star, d), zeros)
+    (delta_bar,) = retract_vjp(free_bar)
+    # The cost's part: the tangent gradient at x* (zero at an exact optimum).
+    delta_bar = _free(jax.tree_util.tree_map(lambda d, g: d + cost_bar * g, delta_bar, gradient), masks)
+    if adjoint.hessian == "exact":
+        normal = exact_hessian_blocks(problem, structure, x_star, masks)
+    else:
+        normal = linearize(problem, x_star, structure, masks).normal
+    linear_solver = structure.resolve_linear_solver(adjoint.linear_solver, dtype)
+    if adjoint.linear_solver is None and isinstance(linear_solver, SchurPCG):
+        linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)
+    lam = _solve_normal(structure, problem.camera_pairs, normal, masks, delta_bar, adjoint, linear_solver, dtype)
+
+    (diff_bar,) = pullback((jax.tree_util.tree_map(jnp.negative, lam), jnp.asarray(cost_bar, dtype)))
+    diff_bar = jax.tree_util.tree_map(
+        lambda g, whole: jax.lax.psum(g, axis_name) if whole else g, diff_bar, replicated)
+    problem_bar, params0_bar = diff_bar
+    params0_bar = jax.tree_util.tree_map(jnp.add, params0_bar, direct)
+    return problem_bar, params0_bar

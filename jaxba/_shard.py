@@ -79,6 +79,14 @@ class ShardedProblem(eqx.Module):
         with copies of its last row."""
         return points[jnp.asarray(self._gather_index())]
 
+    def shard_cotangent(self, points):
+        """`shard_points` for a cotangent: each padded row is zero, not a copy, so that the
+        padding carries no derivative."""
+        n = self.points_per_shard
+        real = np.concatenate([np.arange(n) < count for count in self.point_counts])
+        shape = (-1,) + (1,) * (points.ndim - 1)
+        return self.shard_points(points) * jnp.asarray(real, points.dtype).reshape(shape)
+
     def unshard_points(self, points):
         """The inverse of `shard_points`: the problem's rows from the shards' layout."""
         n = self.points_per_shard

@@ -8,6 +8,7 @@ predicted decrease exceeds `min_relative_decrease`. On success the radius grows 
 shrinks by a factor that doubles with each consecutive failure, and the parameters stay put.
 """
 
+import dataclasses
 import time
 from typing import Callable, ClassVar, Optional
 
@@ -22,7 +23,8 @@ from jaxtyping import Array, Bool, Float, Int
 from ._batch import GrowingCapacity, capacity_of, is_concrete, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize, zero_linearization
-from ._implicit import ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution
+from ._implicit import (ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution,
+                        shard_cotangents)
 from ._linear_solvers import AbstractReducedSolver, DenseSchur, SparseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
 from ._problem import (BAParams, Problem, _check_groups, _cost, across_shards, check, cost, max_across_shards,
@@ -564,7 +566,7 @@ def solve(
 
     - `problem`: a `Problem` (from `Problem.build` or `jaxba.bal.load`), or a `ShardedProblem`
       (`jaxba.shard`), solved over the devices of its mesh with the same `params` and result
-      (see docs/scaling.md; not differentiable yet).
+      (see docs/scaling.md; reverse mode differentiates it with `ImplicitAdjoint`).
     - `params`: the initial `BAParams`.
     - `solver`: a `LevenbergMarquardt`; its settings are static.
     - `adjoint`: how `jax.grad`/`jax.vjp`/`jax.jvp` differentiate the solution:
@@ -658,22 +660,39 @@ def _solve_sharded(sharded: ShardedProblem, params: BAParams, solver, adjoint, t
         # Each shard would read its own clock, and shards that stopped at different
         # iterations would no longer agree on the step.
         raise ValueError("a sharded solve has no time_limit; limit max_iterations instead.")
-    if adjoint is not None and not isinstance(adjoint, ImplicitAdjoint):
-        raise ValueError("a sharded solve is not differentiable yet, so it takes no adjoint= other than the default.")
+    if adjoint is None:
+        adjoint = ImplicitAdjoint()
+    if not isinstance(adjoint, ImplicitAdjoint):
+        raise ValueError("a sharded solve is differentiated by the implicit function theorem only: adjoint= "
+                         "must be None or an ImplicitAdjoint (UnrolledAdjoint needs the unsharded solve).")
+    if isinstance(adjoint.linear_solver, SparseSchur):
+        raise ValueError("SparseSchur factorises on the host and does not run on a sharded problem; give the "
+                         "ImplicitAdjoint SchurPCG or DenseSchur.")
     _check_sharded_params(sharded, params)
-    if not is_concrete(params):
-        return _run_sharded(sharded, params, solver, throw)
+    if not is_concrete(sharded, params):  # under a transformation, of either
+        return _run_sharded(sharded, params, solver, adjoint, throw)
     with limit_blas_threads(blas_threads):
-        solution = jax.block_until_ready(_run_sharded(sharded, params, solver, False))
+        solution = jax.block_until_ready(_run_sharded(sharded, params, solver, adjoint, False))
     if throw and bool(solution.failed):
         raise ValueError(f"jaxba.solve: {solution.message}.")
     return solution
 
 
 @eqx.filter_jit
-def _run_sharded(sharded: ShardedProblem, params: BAParams, solver: LevenbergMarquardt, throw: bool) -> Solution:
-    """Every shard runs the loop of `_run` on its part (`_shard`'s module docstring)."""
-    points = sharded.shard_points(_no_derivative(params.points))
+def _run_sharded(sharded: ShardedProblem, params: BAParams, solver: LevenbergMarquardt,
+                 adjoint: ImplicitAdjoint, throw: bool) -> Solution:
+    """Every shard runs the loop of `_run` on its part (`_shard`'s module docstring); reverse
+    mode differentiates it by the implicit function theorem (`_sharded_solution`)."""
+    # The layout without the arrays: the arguments after the first carry no derivative.
+    layout = dataclasses.replace(sharded, local=None)
+    solution = _sharded_solution((sharded.local, params), layout, solver, adjoint)
+    if throw:
+        solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
+    return solution
+
+
+def _sharded_forward(sharded: ShardedProblem, local: Problem, params: BAParams, solver: LevenbergMarquardt):
+    """The sharded solve, and its value's points in the shards' layout."""
     split, whole = PartitionSpec(SHARD_AXIS), PartitionSpec()
 
     def per_shard(problem, cameras, points, groups):
@@ -688,26 +707,69 @@ def _run_sharded(sharded: ShardedProblem, params: BAParams, solver: LevenbergMar
     # the loop typed as varying or not).
     run = jax.shard_map(per_shard, mesh=sharded.mesh, in_specs=(sharded.specs(), whole, split, whole),
                         out_specs=(whole, split, whole, whole), check_vma=False)
-    local = jax.tree_util.tree_map(
-        lambda x: _no_derivative(x) if eqx.is_inexact_array(x) else x, sharded.local)
     cameras, points, groups, (result, initial_cost, final_cost, stats) = run(
-        local, _no_derivative(params.cameras), points, _no_derivative(params.groups))
+        local, params.cameras, sharded.shard_points(params.points), params.groups)
     solution = Solution(BAParams(cameras, sharded.unshard_points(points), groups), result, initial_cost,
                         final_cost, stats)
-    if throw:
-        solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
-    return solution
+    return solution, points
 
 
-@jax.custom_jvp
-def _no_derivative(x):
-    return x
+@eqx.filter_custom_vjp
+def _sharded_solution(inputs, layout: ShardedProblem, solver: LevenbergMarquardt, adjoint: ImplicitAdjoint):
+    """The `Solution` of the sharded solve of ``inputs = (local, params)`` (`layout`: the
+    `ShardedProblem` without its `local`), whose value and final cost reverse mode
+    differentiates with respect to the floating-point arrays of both, as `ImplicitAdjoint` does
+    the unsharded solve (`_implicit.shard_cotangents`)."""
+    local, params = inputs
+    return _sharded_forward(dataclasses.replace(layout, local=local), local, params, solver)[0]
 
 
-@_no_derivative.defjvp
-def _no_derivative_jvp(primals, tangents):
-    raise NotImplementedError("jaxba.solve of a sharded problem (jaxba.shard) is not differentiable yet; "
-                              "differentiate the unsharded solve.")
+@_sharded_solution.def_fwd
+def _sharded_solution_fwd(perturbed, inputs, layout, solver, adjoint):
+    local, params = inputs
+    solution, points = _sharded_forward(dataclasses.replace(layout, local=local), local, params, solver)
+    return solution, (solution.value.cameras, points, solution.value.groups)
+
+
+@_sharded_solution.def_bwd
+def _sharded_solution_bwd(x_star, solution_bar, perturbed, inputs, layout, solver, adjoint):
+    local, params = inputs
+    sharded = dataclasses.replace(layout, local=local)
+    cameras, points, groups = x_star
+    value_bar = solution_bar.value
+    or_zeros = lambda bar, like: jnp.zeros_like(like) if bar is None else bar
+    x_bar = BAParams(or_zeros(value_bar.cameras, cameras), or_zeros(value_bar.points, params.points),
+                     {name: or_zeros(value_bar.groups.get(name), rows) for name, rows in groups.items()})
+    cost_bar = or_zeros(solution_bar.final_cost, jnp.zeros((), points.dtype))
+    # The floating-point arrays of (local, params), flat, and which of them every shard holds whole.
+    leaves, treedef = jax.tree_util.tree_flatten(inputs)
+    inexact = [eqx.is_inexact_array(leaf) for leaf in leaves]
+    params_whole = jax.tree_util.tree_leaves(BAParams(True, False, {name: True for name in params.groups}))
+    whole_leaves = [not split for split in sharded.sharded_leaves] + params_whole
+    replicated = jax.tree_util.tree_unflatten(treedef, [w if i else None for w, i in zip(whole_leaves, inexact)])
+    split, whole = PartitionSpec(SHARD_AXIS), PartitionSpec()
+    out_specs = [whole if w else split for w, i in zip(whole_leaves, inexact) if i]
+
+    def per_shard(problem, params0_cameras, params0_points, params0_groups, cameras, points, groups,
+                  bar_cameras, bar_points, bar_groups, cost_bar):
+        params0 = BAParams(params0_cameras, params0_points, params0_groups)
+        x_star = BAParams(cameras, points, groups)
+        problem_bar, params0_bar = shard_cotangents(
+            problem, structure_of(problem, x_star), params0, x_star, BAParams(bar_cameras, bar_points, bar_groups),
+            cost_bar, adjoint, replicated, sharded.num_shards)
+        return [leaf for leaf in jax.tree_util.tree_leaves((problem_bar, params0_bar))]
+
+    run = jax.shard_map(
+        per_shard, mesh=sharded.mesh,
+        in_specs=(sharded.specs(), whole, split, whole, whole, split, whole, whole, split, whole, whole),
+        out_specs=out_specs, check_vma=False)
+    bars = iter(run(local, params.cameras, sharded.shard_points(params.points), params.groups, cameras, points,
+                    groups, x_bar.cameras, sharded.shard_cotangent(x_bar.points), x_bar.groups, cost_bar))
+    flat = [next(bars) if i else None for i in inexact]
+    local_bar, params_bar = jax.tree_util.tree_unflatten(treedef, flat)
+    params_bar = BAParams(params_bar.cameras, sharded.unshard_points(params_bar.points), params_bar.groups)
+    keep = lambda bar, p: bar if p else None
+    return jax.tree_util.tree_map(keep, (local_bar, params_bar), perturbed, is_leaf=lambda x: x is None)
 
 
 def _check_sharded_params(sharded: ShardedProblem, params: BAParams):

@@ -134,3 +134,29 @@ def synthetic_pinhole(*args, **kwargs):
 # The scene helpers of the library, under the names the tests use.
 pinhole_problem = jaxba.synthetic.pinhole_problem
 perturb_pinhole = jaxba.synthetic.perturb
+
+
+def sharded_and_unsharded_gradients(problem, start, solver, sharded, adjoint=None):
+    """The gradients of a functional of the solution and its final cost, with respect to the
+    observations, the weights, the start (whose fixed values alone have one) and the data of the
+    camera-only terms, by the unsharded and by the sharded solve (`tests/test_shard.py`); the
+    sharded ones in the problem's order of observations. `problem` has weights."""
+    rng = np.random.default_rng(7)
+    w_cameras, w_points = rng.standard_normal(start.cameras.shape), rng.standard_normal(start.points.shape)
+    functional = lambda s: jnp.sum(w_cameras * s.value.cameras) + jnp.sum(w_points * s.value.points) + s.final_cost
+
+    # Indexed, not iterated: eqx.tree_at wraps an empty tuple of terms as a leaf.
+    where = lambda p: (p.observations, p.weights, *(p.terms[i].data for i in range(len(problem.terms))))
+
+    def unsharded(arrays, start):
+        return functional(jaxba.solve(eqx.tree_at(where, problem, arrays), start, solver, adjoint))
+
+    def of_sharded(arrays, start):
+        s = eqx.tree_at(lambda s: where(s.local), sharded, arrays)
+        return functional(jaxba.solve(s, start, solver, adjoint))
+
+    one = jax.jit(jax.grad(unsharded, argnums=(0, 1)))(where(problem), start)
+    (observations, weights, *data), start_bar = jax.jit(jax.grad(of_sharded, argnums=(0, 1)))(where(sharded.local), start)
+    per_shard = sharded.local.num_observations // sharded.num_shards
+    rows = np.concatenate([k * per_shard + np.arange(count) for k, count in enumerate(sharded.observation_counts)])
+    return one, ((np.asarray(observations)[rows], np.asarray(weights)[rows], *data), start_bar)

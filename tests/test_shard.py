@@ -15,7 +15,7 @@ import pytest
 
 import jaxba
 from jaxba._shard import _point_runs
-from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
+from helpers import perturb_pinhole, pinhole_problem, sharded_and_unsharded_gradients, synthetic_pinhole
 
 HERE = Path(__file__).resolve().parent
 SHIPPED_BAL = HERE.parent / "data" / "problem-49-7776-pre.txt.bz2"
@@ -26,12 +26,21 @@ def test_sharded_solves_on_four_devices_equal_the_unsharded_ones():
     """Groups shared and one per image, fixed cameras, points and group coordinates, weights and
     a Huber loss, with PCG and DenseSchur; and the shipped Ladybug problem with PCG at its
     default forcing tolerance. Final costs agree to 1e-10 (the sums run in another order) and
-    the iteration counts are equal. And a batch over the devices (`jaxba.solve_batch`)."""
+    the iteration counts are equal. The implicit gradients (observations, weights, fixed values,
+    terms' data) equal the unsharded ones. And a batch over the devices (`jaxba.solve_batch`)."""
     done = subprocess.run([sys.executable, str(HERE / "sharded_solves.py"), str(SHIPPED_BAL)],
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     rows = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
-    assert [row["name"] for row in rows] == ["batch", "owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
+    assert [row["name"] for row in rows] == ["gradient-groups-dense", "gradient-groups-pcg", "gradient-terms-dense",
+                                             "batch", "owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
+    # The implicit gradients: with groups 2e-10 of each gradient's largest entry apart, with the
+    # camera-only terms (each shard carries a quarter of their gradient) 1.3e-7.
+    for row in rows[:3]:
+        assert row["shards"] == 4 and max(row["largest"][:3]) > 0, row
+        for largest, difference in zip(row["largest"], row["difference"]):
+            assert difference <= 1e-6 * largest, row
+    rows = rows[3:]
     batch = rows.pop(0)
     # jaxba.solve_batch: six problems over 4 devices (padded to 8), each as its own vmapped solve.
     np.testing.assert_allclose(batch["sharded"], batch["single"], rtol=1e-10)
@@ -113,14 +122,32 @@ def test_sharding_refusals(small):
         jaxba.shard(sharded.local, params=start)
 
 
-def test_a_sharded_solve_says_it_is_not_differentiable_yet(small):
+def test_the_sharded_implicit_gradient_equals_the_unsharded_one():
+    """On this process's one device (tests/sharded_solves.py checks 4): the implicit-function
+    derivative of the sharded solve with respect to observations, weights and fixed values."""
+    # With pixel noise, so that the optimum's residuals (and the weights' derivatives) are not zero.
+    # Intrinsics shared by three cameras each: one per camera leaves focal length against depth
+    # so weakly determined that the derivative moves by 6e-4 between damping 1e-8 and 1e-12.
+    scene = synthetic_pinhole(seed=5, num_cameras=6, num_points=40, num_intrinsics=2, pixel_noise=0.5)
+    weights = np.linspace(0.5, 2.0, scene["camera_index"].shape[0])
+    problem, truth = pinhole_problem(scene, fixed={"cameras": [0], "points": [2]}, weights=weights)
+    start = perturb_pinhole(truth)
+    sharded = jaxba.shard(problem, params=start)
+    # Every tolerance zero and a fixed count, so that both solves take the same 25 steps (with
+    # the default tolerances they may stop an iteration apart, and so do their derivatives).
+    solver = jaxba.LevenbergMarquardt(max_iterations=25, linear_solver=jaxba.DenseSchur(), function_tolerance=0.0,
+                                      gradient_tolerance=0.0, parameter_tolerance=0.0)
+    one, many = sharded_and_unsharded_gradients(problem, start, solver, sharded)
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)):
+        np.testing.assert_allclose(b, a, rtol=1e-8, atol=1e-9 * float(np.abs(a).max()))
+    assert float(np.abs(np.asarray(one[1].cameras[0])).max()) > 0  # the fixed camera's values have one
+
+
+def test_a_sharded_solve_refuses_the_unrolled_adjoint(small):
     problem, start = small
     sharded = jaxba.shard(problem, params=start)
-    solver = jaxba.LevenbergMarquardt(max_iterations=2, linear_solver=jaxba.DenseSchur())
-    loss = lambda points: jaxba.solve(sharded, jaxba.BAParams(start.cameras, points, start.groups), solver).final_cost
-    with pytest.raises(NotImplementedError, match="not differentiable yet"):
-        jax.grad(loss)(start.points)
-    assert jnp.isfinite(jax.jit(loss)(start.points))
+    with pytest.raises(ValueError, match="implicit function theorem only"):
+        jaxba.solve(sharded, start, adjoint=jaxba.UnrolledAdjoint())
 
 
 def test_a_sharded_solve_compiles_inside_jit(small):
@@ -130,10 +157,14 @@ def test_a_sharded_solve_compiles_inside_jit(small):
     solve = jax.jit(lambda sharded, params: jaxba.solve(sharded, params, solver))
     solution = solve(sharded, start)
     assert solution.value.points.shape == start.points.shape and bool(solution.final_cost < solution.initial_cost)
-    observations = lambda s: jaxba.solve(s, start, solver).final_cost
-    with pytest.raises(NotImplementedError, match="not differentiable yet"):
-        jax.grad(lambda obs: observations(eqx.tree_at(lambda s: s.local.observations, sharded, obs)))(
-            sharded.local.observations)
+    # Three iterations are not an optimum, where the exact Hessian may be indefinite: Gauss-Newton's.
+    adjoint = jaxba.ImplicitAdjoint(hessian="gauss_newton")
+    cost_of = lambda obs: jaxba.solve(eqx.tree_at(lambda s: s.local.observations, sharded, obs), start, solver,
+                                      adjoint).final_cost
+    assert bool(jnp.all(jnp.isfinite(jax.jit(jax.grad(cost_of))(sharded.local.observations))))
+    # Reverse mode only: the rule is a custom_vjp, which JAX refuses to push tangents through.
+    with pytest.raises(TypeError, match="custom_vjp"):
+        jax.jvp(cost_of, (sharded.local.observations,), (sharded.local.observations,))
 
 
 def test_a_batch_over_one_device_equals_the_vmapped_solve():
