@@ -184,6 +184,21 @@ def _solve_normal(structure, camera_pairs, normal, masks, b, adjoint: ImplicitAd
     return jax.lax.fori_loop(0, 1 + adjoint.refinement_steps, refine, x)
 
 
+def _adjoint_system(problem: Problem, structure: Structure, x_star: BAParams, masks: FixedMasks,
+                    adjoint: ImplicitAdjoint):
+    """``H`` at the solution as `NormalBlocks` (`adjoint.hessian`'s) and the linear solver of the
+    adjoint's systems."""
+    if adjoint.hessian == "exact":
+        normal = exact_hessian_blocks(problem, structure, x_star, masks)
+    else:
+        normal = linearize(problem, x_star, structure, masks).normal
+    linear_solver = structure.resolve_linear_solver(adjoint.linear_solver, x_star.points.dtype)
+    if adjoint.linear_solver is None and isinstance(linear_solver, SchurPCG):
+        # A derivative wants the solve itself, not an LM step's truncated one.
+        linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)
+    return normal, linear_solver
+
+
 def attach_derivative(value, inputs, tangent_of):
     """`value`, with the derivative ``tangent_of(value, diff, diff_dot, rebuild)`` with respect
     to the floating-point arrays of the pytree `inputs`: `diff` are those arrays (a partition of
@@ -231,14 +246,7 @@ def implicit_solution(problem: Problem, structure: Structure, params0: BAParams,
         # constant zero. Adding zero times a sum of the tangents makes it linear.
         anchor = 0.0 * sum(jnp.sum(t) for t in jax.tree_util.tree_leaves(diff_dot))
         G_dot = jax.tree_util.tree_map(lambda g: g + anchor.astype(g.dtype), G_dot)
-        if adjoint.hessian == "exact":
-            normal = exact_hessian_blocks(problem, structure, x_star, masks)
-        else:
-            normal = linearize(problem, x_star, structure, masks).normal
-        linear_solver = structure.resolve_linear_solver(adjoint.linear_solver, dtype)
-        if adjoint.linear_solver is None and isinstance(linear_solver, SchurPCG):
-            # A derivative wants the solve itself, not an LM step's truncated one.
-            linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)
+        normal, linear_solver = _adjoint_system(problem, structure, x_star, masks, adjoint)
         solve = lambda matvec, b: _solve_normal(structure, problem.camera_pairs, normal, masks, b,
                                                 adjoint, linear_solver, dtype)
         x_dot = jax.lax.custom_linear_solve(
@@ -299,13 +307,7 @@ def shard_cotangents(problem: Problem, structure: Structure, params0: BAParams, 
     (delta_bar,) = retract_vjp(free_bar)
     # The cost's part: the tangent gradient at x* (zero at an exact optimum).
     delta_bar = _free(jax.tree_util.tree_map(lambda d, g: d + cost_bar * g, delta_bar, gradient), masks)
-    if adjoint.hessian == "exact":
-        normal = exact_hessian_blocks(problem, structure, x_star, masks)
-    else:
-        normal = linearize(problem, x_star, structure, masks).normal
-    linear_solver = structure.resolve_linear_solver(adjoint.linear_solver, dtype)
-    if adjoint.linear_solver is None and isinstance(linear_solver, SchurPCG):
-        linear_solver = SchurPCG(eta=1e-12, max_iterations=2000)
+    normal, linear_solver = _adjoint_system(problem, structure, x_star, masks, adjoint)
     lam = _solve_normal(structure, problem.camera_pairs, normal, masks, delta_bar, adjoint, linear_solver, dtype)
 
     (diff_bar,) = pullback((jax.tree_util.tree_map(jnp.negative, lam), jnp.asarray(cost_bar, dtype)))

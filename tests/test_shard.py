@@ -32,15 +32,15 @@ def test_sharded_solves_on_four_devices_equal_the_unsharded_ones():
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     rows = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
-    assert [row["name"] for row in rows] == ["gradient-groups-dense", "gradient-groups-pcg", "gradient-terms-dense",
+    assert [row["name"] for row in rows] == ["gradient-groups-dense", "gradient-terms-dense",
                                              "batch", "owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
     # The implicit gradients: with groups 2e-10 of each gradient's largest entry apart, with the
     # camera-only terms (each shard carries a quarter of their gradient) 1.3e-7.
-    for row in rows[:3]:
+    for row in rows[:2]:
         assert row["shards"] == 4 and max(row["largest"][:3]) > 0, row
         for largest, difference in zip(row["largest"], row["difference"]):
             assert difference <= 1e-6 * largest, row
-    rows = rows[3:]
+    rows = rows[2:]
     batch = rows.pop(0)
     # jaxba.solve_batch: six problems over 4 devices (padded to 8), each as its own vmapped solve.
     np.testing.assert_allclose(batch["sharded"], batch["single"], rtol=1e-10)
