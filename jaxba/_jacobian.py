@@ -350,25 +350,24 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     dtype = params.points.dtype
     zeros = (tuple(jnp.zeros((b.dim,), dtype) for b in structure.blocks), jnp.zeros((3,), dtype))
     incidence = Incidence.of(problem, structure)
-    if chunk_size is None:
-        row_values, points = gathered_rows(problem, structure, params)
-        (J_reduced, J_pt), r = jac(*zeros, row_values, points, problem.observations)
-        J_reduced = tuple(_mask_columns(J, fixed, index) for J, fixed, index
-                          in zip(J_reduced, masks.reduced, incidence.reduced_index))
-        return r, BlockJacobian(J_reduced, _mask_columns(J_pt, masks.points, problem.point_index), incidence)
-
     values = block_values(params, structure)
 
     def evaluate(k):
-        index = tuple(index[k] for index in incidence.reduced_index)
-        point_index = problem.point_index[k]
-        observations = jax.tree_util.tree_map(lambda o: o[k], problem.observations)
+        """Of the observations `k` (``None``: all, indexed by the whole index arrays, so that
+        the unchunked program is the one solves had before chunking)."""
+        of = (lambda x: x) if k is None else (lambda x: x[k])
+        index = tuple(of(i) for i in incidence.reduced_index)
+        point_index = of(problem.point_index)
+        observations = jax.tree_util.tree_map(of, problem.observations)
         (J_reduced, J_pt), r = jac(*zeros, tuple(x[i] for x, i in zip(values, index)),
                                    params.points[point_index], observations)
         J_reduced = tuple(_mask_columns(J, fixed, i) for J, fixed, i in zip(J_reduced, masks.reduced, index))
         return r, J_reduced, _mask_columns(J_pt, masks.points, point_index)
 
-    r, J_reduced, J_pt = blocks.chunked_map(evaluate, problem.num_observations, chunk_size)
+    if chunk_size is None:
+        r, J_reduced, J_pt = evaluate(None)
+    else:
+        r, J_reduced, J_pt = blocks.chunked_map(evaluate, problem.num_observations, chunk_size)
     return r, BlockJacobian(J_reduced, J_pt, incidence)
 
 
