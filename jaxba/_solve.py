@@ -757,7 +757,7 @@ def _sharded_solution_bwd(x_star, solution_bar, perturbed, inputs, layout, solve
         problem_bar, params0_bar = shard_cotangents(
             problem, structure_of(problem, x_star), params0, x_star, BAParams(bar_cameras, bar_points, bar_groups),
             cost_bar, adjoint, replicated, sharded.num_shards)
-        return [leaf for leaf in jax.tree_util.tree_leaves((problem_bar, params0_bar))]
+        return jax.tree_util.tree_leaves((problem_bar, params0_bar))
 
     run = jax.shard_map(
         per_shard, mesh=sharded.mesh,
