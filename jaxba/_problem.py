@@ -288,6 +288,18 @@ class Problem(eqx.Module):
         integers, negative or out of range, non-finite observations, mismatched lengths, and
         cameras or points that no observation uses.
         """
+        return cls._build(residual, camera_index, point_index, observations, num_cameras=num_cameras,
+                          num_points=num_points, camera_manifold=camera_manifold, camera_pairs=camera_pairs,
+                          camera_dim=camera_dim, group_dims=group_dims, params=params, loss=loss,
+                          weights=weights, groups=groups, fixed=fixed, terms=terms)
+
+    @classmethod
+    def _build(cls, residual, camera_index, point_index, observations, *, num_cameras, num_points,
+               camera_manifold, camera_pairs, camera_dim, group_dims, params, loss, weights, groups, fixed,
+               terms, every_camera_observed: bool = True) -> "Problem":
+        """`build`; without `every_camera_observed`, for the part of a problem that one process of
+        a sharded solve holds (`jaxba.bal.load_sharded`), a camera may have no observation here
+        (the whole problem was checked to use it)."""
         if not callable(residual):
             raise TypeError(f"residual must be a function of one observation, got {type(residual).__name__}.")
         camera_index = np.asarray(camera_index)
@@ -313,8 +325,9 @@ class Problem(eqx.Module):
         _check_range(camera_index, num_cameras, "camera")
         _check_range(point_index, num_points, "point")
         terms = _checked_terms(terms, num_cameras)
-        _check_all_used(np.concatenate([camera_index] + [np.asarray(t.camera_index).ravel() for t in terms]),
-                        num_cameras, "camera", "observation" + (" or term row" if terms else ""))
+        if every_camera_observed:
+            _check_all_used(np.concatenate([camera_index] + [np.asarray(t.camera_index).ravel() for t in terms]),
+                            num_cameras, "camera", "observation" + (" or term row" if terms else ""))
         _check_all_used(point_index, num_points, "point")
         for leaf in obs_leaves:
             k = _first_non_finite(leaf) if np.issubdtype(leaf.dtype, np.inexact) else None
@@ -359,7 +372,7 @@ class Problem(eqx.Module):
                     "jaxba: Problem.build(camera_pairs='auto') does not know the parameter "
                     "dimensions, so it builds no camera-pair lists and solves will use SchurPCG; "
                     "pass params= (or camera_dim= and group_dims=), or camera_pairs=True/False.",
-                    stacklevel=2,
+                    stacklevel=3,
                 )
                 camera_pairs = False
             else:
@@ -386,7 +399,7 @@ class Problem(eqx.Module):
                 "jaxba: float64 observations are being converted to float32 because JAX's "
                 "x64 mode is off; call jax.config.update('jax_enable_x64', True) first for "
                 "float64 bundle adjustment.",
-                stacklevel=2,
+                stacklevel=3,
             )
         problem = cls(
             residual=residual if isinstance(residual, eqx.Module) else FunctionResidual(residual),

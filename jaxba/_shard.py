@@ -82,16 +82,55 @@ class ShardedProblem(eqx.Module):
     def shard_cotangent(self, points):
         """`shard_points` for a cotangent: each padded row is zero, not a copy, so that the
         padding carries no derivative."""
-        n = self.points_per_shard
-        real = np.concatenate([np.arange(n) < count for count in self.point_counts])
-        shape = (-1,) + (1,) * (points.ndim - 1)
-        return self.shard_points(points) * jnp.asarray(real, points.dtype).reshape(shape)
+        return self._zero_padding(self.shard_points(points))
 
     def unshard_points(self, points):
         """The inverse of `shard_points`: the problem's rows from the shards' layout."""
         n = self.points_per_shard
         index = np.concatenate([k * n + np.arange(count) for k, count in enumerate(self.point_counts)])
         return points[jnp.asarray(index)]
+
+    def addressable_points(self, points):
+        """This process's points of `points` laid out by shards (the points of a solution of a
+        problem from `jaxba.bal.load_sharded`, whose processes hold their own shards only):
+        ``(point_index, rows)``, numpy arrays of the points' indices in the whole problem and
+        their rows, the padding left out."""
+        n = self.points_per_shard
+        pieces = {}
+        for piece in getattr(points, "addressable_shards", None) or []:
+            pieces.setdefault(piece.index[0].start or 0, piece.data)
+        if not pieces:
+            pieces = {0: points}
+        index, rows = [], []
+        for k in addressable_shards(self.mesh):
+            start = next(s for s, block in pieces.items() if s <= k * n and k * n + n <= s + block.shape[0])
+            offset = k * n - start
+            rows.append(np.asarray(pieces[start][offset:offset + self.point_counts[k]]))
+            index.append(self.point_starts[k] + np.arange(self.point_counts[k]))
+        return np.concatenate(index), np.concatenate(rows)
+
+    def _in_problem_layout(self, points) -> bool:
+        """Whether `points` are the problem's rows (``(num_points, 3)``) rather than laid out by
+        shards (``(num_shards * points_per_shard, 3)``, as `jaxba.bal.load_sharded` gives them).
+        Where the two shapes agree, so do the layouts (every shard is full, none is padded)."""
+        return points.shape[0] == self.num_points
+
+    def _to_shards(self, points, cotangent: bool = False):
+        """`points` in either layout (`_in_problem_layout`) laid out by shards; for a `cotangent`,
+        with the padded rows zero."""
+        if self._in_problem_layout(points):
+            return self.shard_cotangent(points) if cotangent else self.shard_points(points)
+        return self._zero_padding(points) if cotangent else points
+
+    def _zero_padding(self, points):
+        """`points` laid out by shards with their padded rows zero."""
+        n = self.points_per_shard
+        real = np.concatenate([np.arange(n) < count for count in self.point_counts])
+        return points * jnp.asarray(real, points.dtype).reshape((-1,) + (1,) * (points.ndim - 1))
+
+    def _from_shards(self, points, like):
+        """The inverse of `_to_shards`: `points` laid out by shards in the layout of `like`."""
+        return self.unshard_points(points) if self._in_problem_layout(like) else points
 
     def _gather_index(self):
         n = self.points_per_shard
@@ -131,36 +170,119 @@ def shard(problem: Problem, mesh: Optional[Mesh] = None, *, params: Optional[BAP
     if problem.stored_dims is None:
         raise ValueError("jaxba.shard needs the parameter dimensions: pass params=, or build the problem "
                          "with params= (or camera_dim= and group_dims=).")
-    starts = _point_runs(np.asarray(problem.point_index), problem.num_points, num_shards)
-    counts = np.diff(np.append(starts, problem.num_points))
     point_index = np.asarray(problem.point_index)
+    starts = _point_runs(point_index, problem.num_points, num_shards)
+    counts = np.diff(np.append(starts, problem.num_points))
     first_observation = np.searchsorted(point_index, starts)
     observation_ends = np.append(first_observation[1:], problem.num_observations)
-    shards = [_shard_problem(problem, int(o0), int(o1), int(p0), int(p1))
-              for o0, o1, p0, p1 in zip(first_observation, observation_ends, starts, starts + counts)]
-    sizes = dict(num_observations=max(s.num_observations for s in shards) + 1, num_points=int(counts.max()))
+    shards = {k: _shard_problem(problem, int(first_observation[k]), int(observation_ends[k]), int(starts[k]),
+                                int(starts[k] + counts[k]))
+              for k in addressable_shards(mesh)}
+    num_pairs = None
     if problem.camera_pairs is not None:
-        sizes |= dict(num_pairs=max(s.camera_pairs.observation_a.shape[0] for s in shards) + 1,
-                      num_pair_blocks=problem.camera_pairs.num_blocks)
-    padded = [pad(s, _placeholder_params(s), **sizes)[0] for s in shards]
-    padded = [dataclasses.replace(p, axis_name=AXIS_NAME) for p in padded]
-    flat = [jax.tree_util.tree_flatten(p) for p in padded]
-    treedef = flat[0][1]
-    if any(t != treedef for _, t in flat):
+        shard_of = np.searchsorted(first_observation, np.asarray(problem.camera_pairs.observation_a), side="right") - 1
+        num_pairs = int(np.bincount(shard_of, minlength=num_shards).max())
+    return _assemble(shards, mesh, starts, counts, observation_ends - first_observation, problem.num_points,
+                     num_pairs)
+
+
+def shard_part(part: Problem, mesh: Mesh, starts, num_points: int, observation_counts) -> ShardedProblem:
+    """`shard` for a process that holds only its part of a problem: `part` has all cameras and
+    groups, and the points (with all their observations) of the runs of this process's shards of
+    `mesh`, in order (`starts`: every shard's first point of the whole problem's `num_points`;
+    `observation_counts`: every shard's observations). The processes agree on the camera-pair
+    blocks and the padded sizes through `jax.experimental.multihost_utils`."""
+    starts = np.asarray(starts)
+    counts = np.diff(np.append(starts, num_points))
+    mine = addressable_shards(mesh)
+    local_starts = np.concatenate([[0], np.cumsum(counts[mine])])
+    point_index = np.asarray(part.point_index)
+    first_observation = np.searchsorted(point_index, local_starts)
+    shards = {k: _shard_problem(part, int(first_observation[i]), int(first_observation[i + 1]),
+                                int(local_starts[i]), int(local_starts[i + 1]))
+              for i, k in enumerate(mine)}
+    num_pairs = None
+    pairs = part.camera_pairs
+    have_pairs = _all_processes(np.asarray([pairs is not None]))
+    if have_pairs.all():
+        # Every process's blocks are those its observations share; the whole problem's are their
+        # union, in the order of their (row, column) codes, as `build_camera_pairs` sorts them.
+        codes = np.asarray(pairs.block_row, np.int64) * part.num_cameras + np.asarray(pairs.block_col)
+        every = _all_processes(codes, ragged=True)
+        union = np.unique(np.concatenate(every))
+        for k, s in shards.items():
+            block = codes[np.asarray(s.camera_pairs.block_index)]
+            shards[k] = dataclasses.replace(s, camera_pairs=dataclasses.replace(
+                s.camera_pairs, block_index=jnp.asarray(np.searchsorted(union, block).astype(np.int32)),
+                block_row=jnp.asarray((union // part.num_cameras).astype(np.int32)),
+                block_col=jnp.asarray((union % part.num_cameras).astype(np.int32)), num_blocks=int(union.shape[0])))
+        local_pairs = max(s.camera_pairs.observation_a.shape[0] for s in shards.values())
+        num_pairs = int(_all_processes(np.asarray([local_pairs])).max())
+    elif pairs is not None:
+        # Some process's part has too many pairs for dense Schur (camera_pairs="auto"): none has them.
+        shards = {k: dataclasses.replace(s, camera_pairs=None) for k, s in shards.items()}
+    return _assemble(shards, mesh, starts, counts, np.asarray(observation_counts), num_points, num_pairs)
+
+
+def addressable_shards(mesh: Mesh) -> list:
+    """The shards (positions along the mesh's axis) whose devices belong to this process."""
+    return [k for k, device in enumerate(mesh.devices.flat) if device.process_index == jax.process_index()]
+
+
+def _all_processes(values: np.ndarray, ragged: bool = False):
+    """`values` of every process (stacked; a list of arrays if `ragged`, whose lengths may
+    differ), through JAX's collectives: just `values` in a single process."""
+    if jax.process_count() == 1:
+        return [values] if ragged else values[None]
+    from jax.experimental import multihost_utils
+
+    if not ragged:
+        return np.asarray(multihost_utils.process_allgather(values))
+    lengths = np.asarray(multihost_utils.process_allgather(np.asarray([values.shape[0]])))[:, 0]
+    padded = np.zeros(int(lengths.max()), values.dtype)
+    padded[:values.shape[0]] = values
+    every = np.asarray(multihost_utils.process_allgather(padded))
+    return [row[:n] for row, n in zip(every, lengths)]
+
+
+def _assemble(shards: dict, mesh: Mesh, starts, counts, observation_counts, num_points: int,
+              num_pairs: Optional[int]) -> ShardedProblem:
+    """The `ShardedProblem` of `shards` (``{position on the mesh: unpadded shard}``, those of this
+    process's devices), padded to the sizes common to all shards: every shard's observations
+    (`observation_counts`) and points (`counts`), and `num_pairs` the largest shard's pairs."""
+    sizes = dict(num_observations=int(np.max(observation_counts)) + 1, num_points=int(np.max(counts)))
+    first = next(iter(shards.values()))
+    if first.camera_pairs is not None:
+        sizes |= dict(num_pairs=num_pairs + 1, num_pair_blocks=first.camera_pairs.num_blocks)
+    padded = {k: dataclasses.replace(pad(s, _placeholder_params(s), **sizes)[0], axis_name=AXIS_NAME)
+              for k, s in shards.items()}
+    flat = {k: jax.tree_util.tree_flatten(p) for k, p in padded.items()}
+    treedef = flat[next(iter(flat))][1]
+    if any(t != treedef for _, t in flat.values()):
         raise AssertionError("the shards of a problem differ in structure")  # pad makes them alike
-    split = _split_leaves(padded[0])
+    split = _split_leaves(next(iter(padded.values())))
     leaves = []
     for i, is_split in enumerate(split):
-        parts = [np.asarray(f[0][i]) for f in flat]
-        value = np.concatenate(parts) if is_split else parts[0]
-        spec = PartitionSpec(AXIS_NAME) if is_split else PartitionSpec()
-        leaves.append(jax.device_put(value, NamedSharding(mesh, spec)))
+        parts = {k: np.asarray(f[0][i]) for k, f in flat.items()}
+        if is_split:
+            leaves.append(array_from_shards(mesh, parts))
+        else:
+            leaves.append(jax.device_put(next(iter(parts.values())), NamedSharding(mesh, PartitionSpec())))
     return ShardedProblem(
         local=jax.tree_util.tree_unflatten(treedef, leaves), mesh=mesh, sharded_leaves=tuple(split),
         point_starts=tuple(int(s) for s in starts), point_counts=tuple(int(c) for c in counts),
-        observation_counts=tuple(int(o1 - o0) for o0, o1 in zip(first_observation, observation_ends)),
-        num_points=problem.num_points,
+        observation_counts=tuple(int(n) for n in observation_counts), num_points=int(num_points),
     )
+
+
+def array_from_shards(mesh: Mesh, parts: dict):
+    """One array split over `mesh`'s axis from the parts of this process's shards
+    (``{position on the mesh: numpy array}``, all of one shape)."""
+    shape = next(iter(parts.values())).shape
+    n = shape[0]
+    return jax.make_array_from_callback(
+        (mesh.size * n,) + shape[1:], NamedSharding(mesh, PartitionSpec(AXIS_NAME)),
+        lambda index: parts[(index[0].start or 0) // n])
 
 
 def one_axis_mesh(mesh: Optional[Mesh], axis_name: str) -> Mesh:

@@ -708,9 +708,9 @@ def _sharded_forward(sharded: ShardedProblem, local: Problem, params: BAParams, 
     run = jax.shard_map(per_shard, mesh=sharded.mesh, in_specs=(sharded.specs(), whole, split, whole),
                         out_specs=(whole, split, whole, whole), check_vma=False)
     cameras, points, groups, (result, initial_cost, final_cost, stats) = run(
-        local, params.cameras, sharded.shard_points(params.points), params.groups)
-    solution = Solution(BAParams(cameras, sharded.unshard_points(points), groups), result, initial_cost,
-                        final_cost, stats)
+        local, params.cameras, sharded._to_shards(params.points), params.groups)
+    value = BAParams(cameras, sharded._from_shards(points, params.points), groups)
+    solution = Solution(value, result, initial_cost, final_cost, stats)
     return solution, points
 
 
@@ -763,11 +763,12 @@ def _sharded_solution_bwd(x_star, solution_bar, perturbed, inputs, layout, solve
         per_shard, mesh=sharded.mesh,
         in_specs=(sharded.specs(), whole, split, whole, whole, split, whole, whole, split, whole, whole),
         out_specs=out_specs, check_vma=False)
-    bars = iter(run(local, params.cameras, sharded.shard_points(params.points), params.groups, cameras, points,
-                    groups, x_bar.cameras, sharded.shard_cotangent(x_bar.points), x_bar.groups, cost_bar))
+    bars = iter(run(local, params.cameras, sharded._to_shards(params.points), params.groups, cameras, points,
+                    groups, x_bar.cameras, sharded._to_shards(x_bar.points, cotangent=True), x_bar.groups, cost_bar))
     flat = [next(bars) if i else None for i in inexact]
     local_bar, params_bar = jax.tree_util.tree_unflatten(treedef, flat)
-    params_bar = BAParams(params_bar.cameras, sharded.unshard_points(params_bar.points), params_bar.groups)
+    params_bar = BAParams(params_bar.cameras, sharded._from_shards(params_bar.points, params.points),
+                          params_bar.groups)
     keep = lambda bar, p: bar if p else None
     return jax.tree_util.tree_map(keep, (local_bar, params_bar), perturbed, is_leaf=lambda x: x is None)
 
@@ -777,9 +778,13 @@ def _check_sharded_params(sharded: ShardedProblem, params: BAParams):
         raise TypeError(f"params must be a jaxba.BAParams, got {type(params).__name__}.")
     _check_groups(sharded.local, params)  # names and rows, as the unsharded solve checks them
     camera_dim, group_dims = sharded.local.stored_dims
-    expected = {"cameras": (sharded.num_cameras, camera_dim), "points": (sharded.num_points, 3)}
+    laid_out = (sharded.num_shards * sharded.points_per_shard, 3)
+    if tuple(params.points.shape) not in ((sharded.num_points, 3), laid_out):
+        raise ValueError(f"params.points must have shape {(sharded.num_points, 3)} for this problem (or "
+                         f"{laid_out}, laid out by shards), got {tuple(params.points.shape)}.")
+    expected = {"cameras": (sharded.num_cameras, camera_dim)}
     expected |= {f"groups[{name!r}]": (rows, dict(group_dims)[name]) for name, rows in sharded.group_rows}
-    got = {"cameras": params.cameras.shape, "points": params.points.shape}
+    got = {"cameras": params.cameras.shape}
     got |= {f"groups[{name!r}]": x.shape for name, x in params.groups.items()}
     for name, shape in expected.items():
         if tuple(got[name]) != shape:

@@ -9,18 +9,24 @@ Every malformed input raises `ValueError` naming the file, the line and what was
 nothing is silently dropped.
 """
 
+import dataclasses
+import math
 from pathlib import Path
 from typing import Optional
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
-from ._files import read_text, write_atomically
+from ._files import text_lines, write_atomically
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem, float_dtype
+from ._shard import AXIS_NAME as SHARD_AXIS, _point_runs as point_runs, addressable_shards, array_from_shards, \
+    one_axis_mesh, shard_part
 
-__all__ = ["BALData", "read", "load", "to_problem", "from_params", "write", "save", "camera_centers",
+__all__ = ["BALData", "read", "load", "load_sharded", "to_problem", "from_params", "write", "save", "camera_centers",
            "normalize", "denormalize", "offset_ratio", "perturb"]
 
 
@@ -47,107 +53,180 @@ class BALData:
         return self.observations.shape[0]
 
 
-def _read_text(path: Path) -> str:
-    return read_text(path, "BAL file")
-
-
 def read(path) -> BALData:
     """Parse a BAL file into `BALData`, checking everything the format promises."""
     path = Path(path)
-    lines = _read_text(path).splitlines()
-    where = lambda line_no: f"{path}:{line_no}"
+    lines = _Lines(path)
+    n_cam, n_pt, n_obs = _header(lines)
+    camera_index, point_index, observations, _ = _observations(lines, n_cam, n_pt, n_obs)
+    cameras, points = _parameters(lines, n_cam, n_pt)
+    _check_all_used(path, camera_index, point_index, n_cam, n_pt)
+    return BALData(camera_index, point_index, observations, cameras, points)
 
-    # Header: the first non-blank line.
-    n = 0
-    while n < len(lines) and not lines[n].split():
-        n += 1
-    if n == len(lines):
-        raise ValueError(f"{path}: the file is empty; expected a header 'num_cameras num_points "
+
+class _Lines:
+    """The lines of a BAL file, read as a stream, as ``(line number from 1, line)``; every loop
+    over it goes on where the last stopped."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.numbered = enumerate(text_lines(path, "BAL file"), 1)
+
+    def __iter__(self):
+        return self.numbered
+
+    def at(self, line_no: int) -> str:
+        return f"{self.path}:{line_no}"
+
+
+def _header(lines: _Lines) -> tuple:
+    """``(num_cameras, num_points, num_observations)`` from the first non-blank line."""
+    header, line_no = None, 0
+    for line_no, line in lines:
+        header = line.split()
+        if header:
+            break
+    if not header:
+        raise ValueError(f"{lines.path}: the file is empty; expected a header 'num_cameras num_points "
                          f"num_observations'.")
-    header = lines[n].split()
-    header_line = n + 1
     if len(header) != 3:
-        raise ValueError(f"{where(header_line)}: expected a header of 3 integers "
+        raise ValueError(f"{lines.at(line_no)}: expected a header of 3 integers "
                          f"(num_cameras num_points num_observations), found {len(header)} values.")
     sizes = []
     for name, token in zip(("num_cameras", "num_points", "num_observations"), header):
         try:
             value = int(token)
         except ValueError:
-            raise ValueError(f"{where(header_line)}: {name} must be an integer, got {token!r}.") from None
+            raise ValueError(f"{lines.at(line_no)}: {name} must be an integer, got {token!r}.") from None
         if value <= 0:
-            raise ValueError(f"{where(header_line)}: {name} must be positive, got {value}; a BAL "
+            raise ValueError(f"{lines.at(line_no)}: {name} must be positive, got {value}; a BAL "
                              f"problem needs at least one camera, point and observation.")
         sizes.append(value)
-    n_cam, n_pt, n_obs = sizes
+    return tuple(sizes)
 
-    # Observations: one line each, exactly 4 values.
-    camera_index = np.empty(n_obs, np.int64)
-    point_index = np.empty(n_obs, np.int64)
-    observations = np.empty((n_obs, 2), np.float64)
-    line_no = header_line
-    k = 0
-    while k < n_obs:
-        if line_no >= len(lines):
-            raise ValueError(f"{path}: the file ends after {k} of {n_obs} observations "
-                             f"(truncated?).")
-        parts = lines[line_no].split()
-        line_no += 1
+
+def _observations(lines: _Lines, n_cam: int, n_pt: int, n_obs: int, keep=None, kept: Optional[int] = None,
+                  values: bool = True):
+    """The observation lines, every one checked: ``(camera_index, point_index, xy, position)``.
+
+    With `keep` (a mask of the points) only the `kept` observations of those points are stored,
+    with their `position` in the file's order; without `values` no coordinates are stored."""
+    size = n_obs if keep is None else kept
+    camera_index = np.empty(size, np.int64)
+    point_index = np.empty(size, np.int64)
+    observations = np.empty((size, 2), np.float64) if values else None
+    position = None if keep is None else np.empty(size, np.int64)
+    k = stored = 0
+    for line_no, line in lines:
+        parts = line.split()
         if not parts:
             continue
         if len(parts) != 4:
-            raise ValueError(f"{where(line_no)}: expected 4 values for observation {k} "
+            raise ValueError(f"{lines.at(line_no)}: expected 4 values for observation {k} "
                              f"(camera_index point_index x y), found {len(parts)}.")
         try:
             c, p = int(parts[0]), int(parts[1])
         except ValueError:
-            raise ValueError(f"{where(line_no)}: camera and point indices must be integers, got "
+            raise ValueError(f"{lines.at(line_no)}: camera and point indices must be integers, got "
                              f"{parts[0]!r} {parts[1]!r}.") from None
         if not 0 <= c < n_cam:
-            raise ValueError(f"{where(line_no)}: camera index {c} is outside 0..{n_cam - 1}.")
+            raise ValueError(f"{lines.at(line_no)}: camera index {c} is outside 0..{n_cam - 1}.")
         if not 0 <= p < n_pt:
-            raise ValueError(f"{where(line_no)}: point index {p} is outside 0..{n_pt - 1}.")
+            raise ValueError(f"{lines.at(line_no)}: point index {p} is outside 0..{n_pt - 1}.")
         try:
             x, y = float(parts[2]), float(parts[3])
         except ValueError:
-            raise ValueError(f"{where(line_no)}: observation {k} has a non-numeric coordinate in "
+            raise ValueError(f"{lines.at(line_no)}: observation {k} has a non-numeric coordinate in "
                              f"{parts[2]!r} {parts[3]!r}.") from None
-        if not (np.isfinite(x) and np.isfinite(y)):
-            raise ValueError(f"{where(line_no)}: observation {k} is not finite ({x}, {y}).")
-        camera_index[k], point_index[k] = c, p
-        observations[k] = x, y
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise ValueError(f"{lines.at(line_no)}: observation {k} is not finite ({x}, {y}).")
+        if keep is None or keep[p]:
+            camera_index[stored], point_index[stored] = c, p
+            if values:
+                observations[stored] = x, y
+            if position is not None:
+                position[stored] = k
+            stored += 1
         k += 1
+        if k == n_obs:
+            break
+    if k < n_obs:
+        raise ValueError(f"{lines.path}: the file ends after {k} of {n_obs} observations "
+                         f"(truncated?).")
+    return camera_index, point_index, observations, position
 
-    # Parameters: 9 per camera then 3 per point, laid out over any number of lines.
+
+def _parameters(lines: _Lines, n_cam: int, n_pt: int, keep=None):
+    """9 values per camera then 3 per point, laid out over any number of lines, every one
+    checked: ``(cameras, points)``, the points only those of `keep` (a mask) if given."""
     n_values = 9 * n_cam + 3 * n_pt
-    tokens, token_lines = [], []
-    for i in range(line_no, len(lines)):
-        parts = lines[i].split()
-        tokens.extend(parts)
-        token_lines.extend([i + 1] * len(parts))
-    if len(tokens) < n_values:
-        raise ValueError(f"{path}: the file ends after {len(tokens)} of the {n_values} camera and "
-                         f"point values (9 per camera, 3 per point; truncated?).")
-    if len(tokens) > n_values:
-        raise ValueError(f"{where(token_lines[n_values])}: unexpected value {tokens[n_values]!r} "
-                         f"after the last point ({len(tokens) - n_values} extra values).")
-    try:
-        values = np.array(tokens, dtype=np.float64)
-    except ValueError:
-        for t, ln in zip(tokens, token_lines):
-            try:
-                float(t)
-            except ValueError:
-                raise ValueError(f"{where(ln)}: expected a number, got {t!r}.") from None
-        raise
-    bad = ~np.isfinite(values)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        what = f"camera {i // 9}" if i < 9 * n_cam else f"point {(i - 9 * n_cam) // 3}"
-        raise ValueError(f"{where(token_lines[i])}: {what} has a non-finite value {tokens[i]!r}.")
-    cameras = values[: 9 * n_cam].reshape(n_cam, 9)
-    points = values[9 * n_cam :].reshape(n_pt, 3)
+    cameras = np.empty(9 * n_cam, np.float64)
+    points = np.empty((n_pt if keep is None else int(np.count_nonzero(keep)), 3), np.float64)
+    rank = None if keep is None else np.cumsum(keep) - 1
+    tokens, token_lines, done = [], [], 0
 
+    def convert():
+        nonlocal done
+        try:
+            chunk = np.array(tokens, dtype=np.float64)
+        except ValueError:
+            for t, ln in zip(tokens, token_lines):
+                try:
+                    float(t)
+                except ValueError:
+                    raise ValueError(f"{lines.at(ln)}: expected a number, got {t!r}.") from None
+            raise
+        bad = ~np.isfinite(chunk)
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            i = done + j
+            what = f"camera {i // 9}" if i < 9 * n_cam else f"point {(i - 9 * n_cam) // 3}"
+            raise ValueError(f"{lines.at(token_lines[j])}: {what} has a non-finite value {tokens[j]!r}.")
+        at = done + np.arange(chunk.shape[0])
+        on_camera = at < 9 * n_cam
+        cameras[at[on_camera]] = chunk[on_camera]
+        point_value = at[~on_camera] - 9 * n_cam
+        point, coordinate = point_value // 3, point_value % 3
+        chunk = chunk[~on_camera]
+        if keep is not None:
+            mine = keep[point]
+            point, coordinate, chunk = rank[point[mine]], coordinate[mine], chunk[mine]
+        points[point, coordinate] = chunk
+        done += len(tokens)
+        tokens.clear()
+        token_lines.clear()
+
+    extra = None
+    for line_no, line in lines:
+        parts = line.split()
+        if not parts:
+            continue
+        if done + len(tokens) + len(parts) > n_values:
+            fits = n_values - done - len(tokens)
+            tokens.extend(parts[:fits])
+            token_lines.extend([line_no] * fits)
+            extra = (line_no, parts[fits], len(parts) - fits)
+            break
+        tokens.extend(parts)
+        token_lines.extend([line_no] * len(parts))
+        if len(tokens) >= _PARAMETER_CHUNK:
+            convert()
+    if done + len(tokens) < n_values:
+        raise ValueError(f"{lines.path}: the file ends after {done + len(tokens)} of the {n_values} camera and "
+                         f"point values (9 per camera, 3 per point; truncated?).")
+    convert()
+    if extra is not None:
+        line_no, value, count = extra
+        count += sum(len(line.split()) for _, line in lines)
+        raise ValueError(f"{lines.at(line_no)}: unexpected value {value!r} "
+                         f"after the last point ({count} extra values).")
+    return cameras.reshape(n_cam, 9), points
+
+
+_PARAMETER_CHUNK = 1 << 16  # values converted at a time: bounds the strings held
+
+
+def _check_all_used(path: Path, camera_index, point_index, n_cam: int, n_pt: int):
     for what, index, size in (("camera", camera_index, n_cam), ("point", point_index, n_pt)):
         used = np.zeros(size, bool)
         used[index] = True
@@ -155,7 +234,6 @@ def read(path) -> BALData:
             missing = np.flatnonzero(~used)
             raise ValueError(f"{path}: {what} {int(missing[0])} is used by no observation "
                              f"({missing.size} unused {what}s); it cannot be adjusted.")
-    return BALData(camera_index, point_index, observations, cameras, points)
 
 
 def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dtype=None, fixed=None,
@@ -170,6 +248,11 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
     anchor), and so is `loss` (a robust loss such as ``jaxba.HuberLoss(1.0)`` on the squared
     pixel error; plain least squares by default).
     """
+    return _to_problem(data, pose, camera_pairs, dtype, fixed, loss)
+
+
+def _to_problem(data: BALData, pose, camera_pairs, dtype, fixed, loss, every_camera_observed: bool = True):
+    """`to_problem`; without `every_camera_observed` for one process's part (`load_sharded`)."""
     dtype = float_dtype(dtype, "jaxba.bal")
     if pose == "angle_axis":
         residual, cameras = SnavelyReprojection(), data.cameras
@@ -180,17 +263,11 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
     else:
         raise ValueError(f"pose must be 'angle_axis' or 'se3', got {pose!r}.")
     params = BAParams(cameras=jax.numpy.asarray(cameras, dtype), points=jax.numpy.asarray(data.points, dtype))
-    problem = Problem.build(
-        residual,
-        data.camera_index,
-        data.point_index,
-        data.observations.astype(dtype),
-        num_cameras=data.num_cameras,
-        num_points=data.num_points,
-        camera_pairs=camera_pairs,
-        params=params,
-        fixed=fixed,
-        loss=loss,
+    problem = Problem._build(
+        residual, data.camera_index, data.point_index, data.observations.astype(dtype),
+        num_cameras=data.num_cameras, num_points=data.num_points, camera_manifold=None,
+        camera_pairs=camera_pairs, camera_dim=None, group_dims=None, params=params, loss=loss, weights=None,
+        groups=None, fixed=fixed, terms=(), every_camera_observed=every_camera_observed,
     )
     return problem, params
 
@@ -198,6 +275,75 @@ def to_problem(data: BALData, pose: str = "angle_axis", camera_pairs="auto", dty
 def load(path, pose: str = "angle_axis", camera_pairs="auto", dtype=None):
     """Read a BAL file and return ``(problem, params)``; see `read` and `to_problem`."""
     return to_problem(read(path), pose=pose, camera_pairs=camera_pairs, dtype=dtype)
+
+
+def load_sharded(path, mesh=None, pose: str = "angle_axis", camera_pairs="auto", dtype=None):
+    """Read the part of a BAL file that this process's devices of `mesh` solve, and return
+    ``(sharded, params)`` for `jaxba.solve`: ``jaxba.shard(problem, mesh)`` of the whole
+    problem, and its initial parameters, without this process ever holding the others' parts.
+
+    For a solve over several processes (hosts, `jax.distributed`): every process calls it with
+    the same file and the same global `mesh` (default: every device of ``jax.devices()``). The
+    file is read twice: once for the observations' indices, from which every process computes
+    the same partition (`jaxba.shard`'s), then for the observations, cameras and points of this
+    process's shards; every line is checked in both passes, in every process, so a bad file is
+    the same error everywhere. `params.points` come laid out by shards (``(num_shards *
+    points_per_shard, 3)``, each shard's run padded with copies of its last point), and the
+    solution's points are laid out likewise: `ShardedProblem.addressable_points` gives this
+    process's, with their indices in the file. `pose`, `camera_pairs`, `dtype`: as for `load`.
+    """
+    path = Path(path)
+    mesh = one_axis_mesh(mesh, SHARD_AXIS)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such BAL file.")
+    if not path.is_file():
+        raise ValueError(f"{path}: jaxba.bal.load_sharded reads the file twice, so it takes a regular file, "
+                         f"not a pipe or a directory.")
+    lines = _Lines(path)
+    n_cam, n_pt, n_obs = _header(lines)
+    camera_index, point_index, _, _ = _observations(lines, n_cam, n_pt, n_obs, values=False)
+    _check_all_used(path, camera_index, point_index, n_cam, n_pt)
+    del camera_index
+    if n_pt < mesh.size:
+        raise ValueError(f"{path}: a problem with {n_pt} points cannot be split over {mesh.size} devices "
+                         f"(each shard needs at least one point).")
+    per_point = np.bincount(point_index, minlength=n_pt)
+    starts = point_runs(np.sort(point_index), n_pt, mesh.size)
+    del point_index
+    ends = np.append(starts[1:], n_pt)
+    observations_before = np.concatenate([[0], np.cumsum(per_point)])
+    observation_counts = observations_before[ends] - observations_before[starts]
+    keep = np.zeros(n_pt, bool)
+    for k in addressable_shards(mesh):
+        keep[starts[k]:ends[k]] = True
+
+    lines = _Lines(path)
+    _header(lines)
+    camera_index, point_index, observations, position = _observations(
+        lines, n_cam, n_pt, n_obs, keep=keep, kept=int(per_point[keep].sum()))
+    cameras, points = _parameters(lines, n_cam, n_pt, keep=keep)
+    local_point = (np.cumsum(keep) - 1)[point_index]
+    problem, params = _to_problem(BALData(camera_index, local_point, observations, cameras, points), pose,
+                                  camera_pairs, dtype, None, None, every_camera_observed=False)
+    # Observations are named by their position in the file, as in the whole problem.
+    problem = dataclasses.replace(problem, observation_order=jnp.asarray(
+        position[np.asarray(problem.observation_order)].astype(np.int32)))
+    sharded = shard_part(problem, mesh, starts, n_pt, observation_counts)
+    return sharded, _laid_out_params(sharded, params, mesh)
+
+
+def _laid_out_params(sharded, params: BAParams, mesh) -> BAParams:
+    """`params` of one process's part (all cameras, its shards' points) as global arrays over
+    `mesh`: the cameras whole on every device, the points laid out by shards."""
+    points = np.asarray(params.points)
+    n = sharded.points_per_shard
+    parts, done = {}, 0
+    for k in addressable_shards(mesh):
+        count = sharded.point_counts[k]
+        parts[k] = points[done + np.minimum(np.arange(n), count - 1)]
+        done += count
+    cameras = jax.device_put(np.asarray(params.cameras), NamedSharding(mesh, PartitionSpec()))
+    return BAParams(cameras, array_from_shards(mesh, parts), {})
 
 
 def from_params(problem: Problem, params: BAParams) -> BALData:

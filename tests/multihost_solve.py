@@ -1,7 +1,8 @@
 """One process of a two-process sharded solve on localhost (tests/test_shard.py starts two):
 each process has 2 emulated CPU devices, `jax.distributed` joins them into one mesh of 4, and
 CPU collectives (gloo) carry the psums between the processes. Prints one JSON line: the
-sharded solve's result, and (process 0) the unsharded solve's in the same process."""
+sharded solve's result, that of the same solve where each process read only its part of the file
+(`jaxba.bal.load_sharded`), and (process 0) the unsharded solve's in the same process."""
 
 import json
 import os
@@ -28,6 +29,15 @@ sharded = jaxba.shard(problem, jax.sharding.Mesh(np.asarray(jax.devices()), ("po
 solution = jaxba.solve(sharded, params, solver)
 row = dict(process=process_id, cost=float(solution.final_cost), iterations=int(solution.iterations),
            pcg=int(solution.stats.linear_iterations), points=np.asarray(solution.value.points)[::997].tolist())
+# Each process reading only its part of the file: the same solve, its points laid out by shards.
+part, part_params = jaxba.bal.load_sharded(path, jax.sharding.Mesh(np.asarray(jax.devices()), ("points",)))
+partial = jaxba.solve(part, part_params, solver)
+index, rows = part.addressable_points(partial.value.points)
+sample = np.isin(index, np.arange(0, problem.num_points, 997))
+row["partial"] = dict(cost=float(partial.final_cost), iterations=int(partial.iterations),
+                      pcg=int(partial.stats.linear_iterations), held=int(index.shape[0]),
+                      observations=int(part.local.camera_index.addressable_data(0).shape[0]) * 2,
+                      points={int(i): r.tolist() for i, r in zip(index[sample], rows[sample])})
 if process_id == 0:
     single = jaxba.solve(problem, params, solver)
     row["single"] = dict(cost=float(single.final_cost), iterations=int(single.iterations),

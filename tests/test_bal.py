@@ -3,6 +3,7 @@ import gzip
 import os
 import stat
 
+import jax
 import numpy as np
 import pytest
 
@@ -40,6 +41,27 @@ def test_reads_plain_bz2_and_gz_identically(tmp_path):
         other = bal.read(tmp_path / name)
         np.testing.assert_array_equal(other.cameras, ref.cameras)
         np.testing.assert_array_equal(other.observations, ref.observations)
+
+
+@pytest.mark.parametrize("block", [1, 7, 1 << 20])
+def test_line_endings_and_blocks_do_not_change_what_is_read(tmp_path, monkeypatch, block):
+    """The file is parsed in blocks: a line, or a CRLF, cut between two blocks reads as one, and
+    CRLF, CR-only and a missing final newline read as the plain file."""
+    import jaxba._files
+
+    monkeypatch.setattr(jaxba._files, "_BLOCK", block)
+    ref = bal.read(_write(tmp_path, GOOD))
+    for name, text in (("crlf", GOOD.replace("\n", "\r\n")), ("cr", GOOD.replace("\n", "\r")),
+                       ("unterminated", GOOD.rstrip("\n"))):
+        path = tmp_path / name
+        path.write_bytes(text.encode())
+        data = bal.read(path)
+        for field in ("camera_index", "point_index", "observations", "cameras", "points"):
+            np.testing.assert_array_equal(getattr(data, field), getattr(ref, field))
+    path = tmp_path / "bad_crlf"
+    path.write_bytes(_replace_line(GOOD, 7, "zz").replace("\n", "\r\n").encode())
+    with pytest.raises(ValueError, match=r":8: expected a number, got 'zz'"):
+        bal.read(path)
 
 
 def _lines(text):
@@ -86,6 +108,44 @@ def test_malformed_input_names_file_line_and_problem(tmp_path, name, mutate, mes
         bal.read(path)
     assert str(path) in str(info.value)
     assert path.read_bytes() == before  # the input is never touched
+
+
+@pytest.mark.parametrize("name,mutate,message", MALFORMED, ids=[m[0] for m in MALFORMED])
+def test_load_sharded_checks_the_file_as_read_does(tmp_path, name, mutate, message):
+    """Every process reads the whole file in both passes and checks every line: the same error,
+    wherever in the file the damage is, for every process's part."""
+    path = _write(tmp_path, mutate(GOOD))
+    with pytest.raises(ValueError, match=message) as info:
+        bal.load_sharded(path)
+    assert str(path) in str(info.value)
+
+
+def test_load_sharded_is_the_shard_of_the_loaded_problem():
+    """One process holding every shard: exactly ``jaxba.shard(jaxba.bal.load(path))``, leaf by
+    leaf, and the initial points laid out by shards."""
+    problem, params = bal.load(SHIPPED_BAL)
+    whole = jaxba.shard(problem, params=params)
+    sharded, laid_out = bal.load_sharded(SHIPPED_BAL)
+    leaves, treedef = jax.tree_util.tree_flatten(sharded)
+    whole_leaves, whole_treedef = jax.tree_util.tree_flatten(whole)
+    assert treedef == whole_treedef
+    for leaf, whole_leaf in zip(leaves, whole_leaves):
+        assert leaf.dtype == whole_leaf.dtype
+        np.testing.assert_array_equal(np.asarray(leaf), np.asarray(whole_leaf))
+    np.testing.assert_array_equal(laid_out.cameras, params.cameras)
+    np.testing.assert_array_equal(laid_out.points, whole.shard_points(params.points))
+    index, rows = sharded.addressable_points(laid_out.points)
+    np.testing.assert_array_equal(index, np.arange(problem.num_points))
+    np.testing.assert_array_equal(rows, params.points)
+
+
+def test_load_sharded_refuses_a_pipe_and_a_missing_file(tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="reads the file twice, so it takes a regular file"):
+        bal.load_sharded(fifo)
+    with pytest.raises(FileNotFoundError, match="no such BAL file"):
+        bal.load_sharded(tmp_path / "nope.txt")
 
 
 def test_missing_file_says_so(tmp_path):

@@ -188,7 +188,7 @@ def test_a_batch_over_one_device_equals_the_vmapped_solve():
 def test_two_processes_on_localhost_solve_as_one():
     """`jax.distributed` on CPU: two processes of 2 emulated devices each solve the shipped
     problem as one mesh of 4, through gloo's CPU collectives, and agree with each other and with
-    the unsharded solve."""
+    the unsharded solve; and again with each process reading only its part of the file."""
     import socket
 
     with socket.socket() as s:
@@ -207,3 +207,16 @@ def test_two_processes_on_localhost_solve_as_one():
         assert row["cost"] == pytest.approx(single["cost"], rel=1e-10)
         np.testing.assert_allclose(row["points"], single["points"], rtol=1e-6, atol=1e-8)
     assert rows[0]["cost"] == rows[1]["cost"] and rows[0]["points"] == rows[1]["points"]
+    # Each process read only its part (jaxba.bal.load_sharded): the same solve, each holding
+    # half of the observations (its 2 shards, padded) and together all of the points, each at
+    # its unsharded solution.
+    parts = [row["partial"] for row in rows]
+    assert sum(part["held"] for part in parts) == 7776
+    assert all(part["observations"] < 0.51 * 31843 for part in parts), parts
+    sampled = {}
+    for part in parts:
+        assert part["iterations"] == single["iterations"] and part["pcg"] == single["pcg"], (part, single)
+        assert part["cost"] == pytest.approx(single["cost"], rel=1e-10)
+        sampled |= {int(i): point for i, point in part["points"].items()}
+    assert sorted(sampled) == list(range(0, 7776, 997))
+    np.testing.assert_allclose([sampled[i] for i in sorted(sampled)], single["points"], rtol=1e-6, atol=1e-8)
