@@ -216,29 +216,10 @@ def _remove(path: Path) -> None:
 
 
 def read_text(path: Path, what: str = "file") -> str:
-    """The text of `path`, plain, bzip2 or gzip (sniffed from the bytes, read once, so that a
-    pipe works); `FileNotFoundError` or `ValueError` saying which `what` could not be read."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: no such {what}.")
-    if path.is_dir():
-        raise ValueError(f"{path}: is a directory, not a {what}.")
-    # One read from one handle: a pipe or FIFO (`jaxba solve <(bzcat f)`) can be read only once,
-    # so the compression is sniffed from the bytes already read, not by opening the file again.
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except OSError as e:
-        raise ValueError(f"{path}: cannot be read: {e.strerror or e}.") from e
-    try:
-        if raw[:3] == b"BZh":
-            raw = bz2.decompress(raw)
-        elif raw[:2] == b"\x1f\x8b":
-            raw = gzip.decompress(raw)
-        return raw.decode("ascii")
-    except (OSError, EOFError, ValueError, zlib.error) as e:
-        # zlib.error is no OSError: a damaged .gz body would otherwise escape as an internal error.
-        raise ValueError(f"{path}: cannot be read as a (possibly compressed) text file: {e}") from e
+    """The text of `path`, plain, bzip2 or gzip (sniffed from its first bytes, one handle read
+    once, so that a pipe works); `FileNotFoundError` or `ValueError` saying which `what` could
+    not be read (see `text_lines`)."""
+    return "".join(text_lines(path, what))
 
 
 def text_lines(path, what: str = "file"):
@@ -251,6 +232,8 @@ def text_lines(path, what: str = "file"):
         raise FileNotFoundError(f"{path}: no such {what}.")
     if path.is_dir():
         raise ValueError(f"{path}: is a directory, not a {what}.")
+    # One read from one handle: a pipe or FIFO (`jaxba solve <(bzcat f)`) can be read only once,
+    # so the compression is sniffed from the bytes already read, not by opening the file again.
     try:
         f = open(path, "rb")
     except OSError as e:
@@ -261,7 +244,7 @@ def text_lines(path, what: str = "file"):
 def _lines_of(f, path: Path):
     with f:
         try:
-            head = f.read(3)  # from the handle itself: a pipe cannot be reopened or rewound
+            head = f.read(3)
             raw = _Prefixed(head, f)
             if head[:3] == b"BZh":
                 raw = bz2.BZ2File(raw)
