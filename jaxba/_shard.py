@@ -239,7 +239,7 @@ def _all_processes(values: np.ndarray, ragged: bool = False):
     if not ragged:
         return np.asarray(multihost_utils.process_allgather(values))
     lengths = np.asarray(multihost_utils.process_allgather(np.asarray([values.shape[0]])))[:, 0]
-    padded = np.zeros(int(lengths.max()), values.dtype)
+    padded = np.zeros(max(int(lengths.max()), 1), values.dtype)  # an empty array gathers nothing
     padded[:values.shape[0]] = values
     every = np.asarray(multihost_utils.process_allgather(padded))
     return [row[:n] for row, n in zip(every, lengths)]
