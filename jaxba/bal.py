@@ -308,7 +308,7 @@ def load_sharded(path, mesh=None, pose: str = "angle_axis", camera_pairs="auto",
         raise ValueError(f"{path}: a problem with {n_pt} points cannot be split over {mesh.size} devices "
                          f"(each shard needs at least one point).")
     per_point = np.bincount(point_index, minlength=n_pt)
-    starts = point_runs(np.sort(point_index), n_pt, mesh.size)
+    starts = point_runs(point_index, n_pt, mesh.size)  # from the counts per point: any order
     del point_index
     ends = np.append(starts[1:], n_pt)
     observations_before = np.concatenate([[0], np.cumsum(per_point)])
