@@ -30,13 +30,21 @@ solution = jaxba.solve(sharded, params, solver)
 row = dict(process=process_id, cost=float(solution.final_cost), iterations=int(solution.iterations),
            pcg=int(solution.stats.linear_iterations), points=np.asarray(solution.value.points)[::997].tolist())
 # Each process reading only its part of the file: the same solve, its points laid out by shards.
+# What the process read is seen where load_sharded makes its part's problem from it.
+read = []
+to_problem = jaxba.bal._to_problem
+jaxba.bal._to_problem = lambda data, *args, **kwargs: read.append(data) or to_problem(data, *args, **kwargs)
 part, part_params = jaxba.bal.load_sharded(path, jax.sharding.Mesh(np.asarray(jax.devices()), ("points",)))
+jaxba.bal._to_problem = to_problem
 partial = jaxba.solve(part, part_params, solver)
 index, rows = part.addressable_points(partial.value.points)
 sample = np.isin(index, np.arange(0, problem.num_points, 997))
 row["partial"] = dict(cost=float(partial.final_cost), iterations=int(partial.iterations),
                       pcg=int(partial.stats.linear_iterations), held=int(index.shape[0]),
-                      observations=int(part.local.camera_index.addressable_data(0).shape[0]) * 2,
+                      read=dict(observations=read[0].num_observations, points=read[0].num_points,
+                                cameras=read[0].num_cameras),
+                      mine=sum(part.observation_counts[k] for k in range(4) if part.mesh.devices.flat[k].process_index
+                               == jax.process_index()),
                       points={int(i): r.tolist() for i, r in zip(index[sample], rows[sample])})
 if process_id == 0:
     single = jaxba.solve(problem, params, solver)

@@ -207,12 +207,15 @@ def test_two_processes_on_localhost_solve_as_one():
         assert row["cost"] == pytest.approx(single["cost"], rel=1e-10)
         np.testing.assert_allclose(row["points"], single["points"], rtol=1e-6, atol=1e-8)
     assert rows[0]["cost"] == rows[1]["cost"] and rows[0]["points"] == rows[1]["points"]
-    # Each process read only its part (jaxba.bal.load_sharded): the same solve, each holding
-    # half of the observations (its 2 shards, padded) and together all of the points, each at
-    # its unsharded solution.
+    # Each process read only its part (jaxba.bal.load_sharded): the observations of its 2 shards
+    # (about half of the 31,843) and their points, every camera; the same solve, each part's
+    # points at the unsharded solution.
     parts = [row["partial"] for row in rows]
+    assert [part["read"]["points"] for part in parts] == [part["held"] for part in parts]
     assert sum(part["held"] for part in parts) == 7776
-    assert all(part["observations"] < 0.51 * 31843 for part in parts), parts
+    assert sum(part["read"]["observations"] for part in parts) == 31843
+    for part in parts:
+        assert part["read"]["observations"] == part["mine"] < 0.51 * 31843 and part["read"]["cameras"] == 49, parts
     sampled = {}
     for part in parts:
         assert part["iterations"] == single["iterations"] and part["pcg"] == single["pcg"], (part, single)
