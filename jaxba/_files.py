@@ -225,8 +225,10 @@ def read_text(path: Path, what: str = "file") -> str:
 def text_lines(path, what: str = "file"):
     """The lines of `path` (plain, bzip2 or gzip, sniffed from its first bytes), read as a
     stream: only a buffer of the decompressed text is held at a time, so that a file larger than
-    the memory it would take as one string can be parsed. Works on a pipe (one pass). Errors as
-    `read_text`'s, raised where the damage is met."""
+    the memory it would take as one string can be parsed. Works on a pipe (one pass).
+    `FileNotFoundError` for a missing `path`; `ValueError` saying which `what` could not be read
+    for a directory, an unreadable file, or (where the damage is met) a damaged compressed
+    stream or bytes that are not ASCII."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such {what}.")
