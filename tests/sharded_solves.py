@@ -72,18 +72,19 @@ def batch_check():
     )), flush=True)
 
 
-def gradient_checks():
+def gradient_check():
     """The implicit gradient of the sharded solve (observations, weights, fixed values, the
-    data of camera-only terms) against the unsharded one: groups, fixed coordinates, weights
-    and a Huber loss; and a problem with a prior and a relative term on the cameras, whose share
-    every shard carries. (The adjoint's PCG is the forward solve's, which the solves below
-    check sharded; with it the groups' gradients agreed to 2e-10 as well.)"""
+    data of camera-only terms) against the unsharded one, on one problem with all of them:
+    shared intrinsics with a fixed coordinate, fixed cameras and points, weights, a Huber loss,
+    a prior and a relative term on the cameras (whose share every shard carries). (The adjoint's
+    PCG is the forward solve's, which the solves below check sharded; with it the gradients
+    agreed to 2e-10 as well.)"""
     from helpers import sharded_and_unsharded_gradients
 
     scene = jaxba.synthetic.pinhole_scene(seed=5, num_cameras=6, num_points=40, num_intrinsics=2, pixel_noise=0.5)
     weights = np.linspace(0.5, 2.0, scene["camera_index"].shape[0])
     fixed = {"cameras": [0], "points": [2, 9], "intrinsics": jaxba.Fix(rows=[1], coordinates=(0,))}
-    groups, truth = jaxba.synthetic.pinhole_problem(scene, fixed=fixed, weights=weights, loss=jaxba.HuberLoss(2.0))
+    problem, truth = jaxba.synthetic.pinhole_problem(scene, fixed=fixed, weights=weights, loss=jaxba.HuberLoss(2.0))
     centres = np.asarray(jax.vmap(jaxba.camera_centre)(truth.cameras))
     prior = jaxba.CameraTerm.build(jaxba.CameraCentrePrior(), [1, 3], centres[[1, 3]] + 0.05,
                                    weights=np.full(2, 100.0))
@@ -91,29 +92,24 @@ def gradient_checks():
     baseline = lambda a, b, length: jnp.sqrt(jnp.sum((jaxba.camera_centre(a) - jaxba.camera_centre(b)) ** 2))[None] - length
     lengths = np.linalg.norm(centres[[0, 2]] - centres[[4, 5]], axis=1) + 0.01 * rng.standard_normal(2)
     relative = jaxba.CameraTerm.build(baseline, [[0, 4], [2, 5]], lengths[:, None])
-    with_terms, _ = jaxba.synthetic.pinhole_problem(scene, fixed={"cameras": [0]}, weights=weights)
-    with_terms = dataclasses.replace(with_terms, terms=(prior, relative))
+    problem = dataclasses.replace(problem, terms=(prior, relative))
     start = jaxba.synthetic.perturb(truth)
     # Every tolerance zero: both solves take the same 25 steps.
-    solver = lambda linear_solver: jaxba.LevenbergMarquardt(
-        max_iterations=25, linear_solver=linear_solver, function_tolerance=0.0, gradient_tolerance=0.0,
-        parameter_tolerance=0.0)
-    for name, problem, linear_solver, adjoint in (
-            ("gradient-groups-dense", groups, jaxba.DenseSchur(), None),
-            ("gradient-terms-dense", with_terms, jaxba.DenseSchur(), None)):
-        sharded = jaxba.shard(problem, params=start)
-        one, many = sharded_and_unsharded_gradients(problem, start, solver(linear_solver), sharded, adjoint)
-        pairs = list(zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)))
-        print(json.dumps(dict(
-            name=name, shards=sharded.num_shards,
-            largest=[float(np.abs(np.asarray(a)).max()) for a, _ in pairs],
-            difference=[float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in pairs],
-        )), flush=True)
+    solver = jaxba.LevenbergMarquardt(max_iterations=25, linear_solver=jaxba.DenseSchur(), function_tolerance=0.0,
+                                      gradient_tolerance=0.0, parameter_tolerance=0.0)
+    sharded = jaxba.shard(problem, params=start)
+    one, many = sharded_and_unsharded_gradients(problem, start, solver, sharded)
+    pairs = list(zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)))
+    print(json.dumps(dict(
+        name="gradient-dense", shards=sharded.num_shards,
+        largest=[float(np.abs(np.asarray(a)).max()) for a, _ in pairs],
+        difference=[float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in pairs],
+    )), flush=True)
 
 
 def main():
     assert len(jax.devices()) == 4, jax.devices()
-    gradient_checks()
+    gradient_check()
     batch_check()
     for name, problem, start, solver in [*cases(), *bal_cases(sys.argv[1])]:
         sharded = jaxba.shard(problem, params=start)

@@ -15,7 +15,7 @@ import pytest
 
 import jaxba
 from jaxba._shard import _point_runs
-from helpers import perturb_pinhole, pinhole_problem, sharded_and_unsharded_gradients, synthetic_pinhole
+from helpers import perturb_pinhole, pinhole_problem, synthetic_pinhole
 
 HERE = Path(__file__).resolve().parent
 SHIPPED_BAL = HERE.parent / "data" / "problem-49-7776-pre.txt.bz2"
@@ -32,15 +32,15 @@ def test_sharded_solves_on_four_devices_equal_the_unsharded_ones():
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     rows = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
-    assert [row["name"] for row in rows] == ["gradient-groups-dense", "gradient-terms-dense",
-                                             "batch", "owned-pcg", "owned-dense", "shared-pcg", "shared-dense", "bal-pcg"]
-    # The implicit gradients: with groups 2e-10 of each gradient's largest entry apart, with the
-    # camera-only terms (each shard carries a quarter of their gradient) 1.3e-7.
-    for row in rows[:2]:
-        assert row["shards"] == 4 and max(row["largest"][:3]) > 0, row
-        for largest, difference in zip(row["largest"], row["difference"]):
-            assert difference <= 1e-6 * largest, row
-    rows = rows[2:]
+    assert [row["name"] for row in rows] == ["gradient-dense", "batch", "owned-pcg", "owned-dense", "shared-pcg",
+                                             "shared-dense", "bal-pcg"]
+    # The implicit gradients, of a problem with groups, fixed values, weights, a Huber loss and
+    # camera-only terms (each shard carries a quarter of their gradient): under 1e-11 of each
+    # gradient's largest entry apart.
+    gradient = rows.pop(0)
+    assert gradient["shards"] == 4 and max(gradient["largest"][:3]) > 0, gradient
+    for largest, difference in zip(gradient["largest"], gradient["difference"]):
+        assert difference <= 1e-6 * largest, gradient
     batch = rows.pop(0)
     # jaxba.solve_batch: six problems over 4 devices (padded to 8), each as its own vmapped solve.
     np.testing.assert_allclose(batch["sharded"], batch["single"], rtol=1e-10)
@@ -122,27 +122,6 @@ def test_sharding_refusals(small):
         jaxba.shard(sharded.local, params=start)
 
 
-def test_the_sharded_implicit_gradient_equals_the_unsharded_one():
-    """On this process's one device (tests/sharded_solves.py checks 4): the implicit-function
-    derivative of the sharded solve with respect to observations, weights and fixed values."""
-    # With pixel noise, so that the optimum's residuals (and the weights' derivatives) are not zero.
-    # Intrinsics shared by three cameras each: one per camera leaves focal length against depth
-    # so weakly determined that the derivative moves by 6e-4 between damping 1e-8 and 1e-12.
-    scene = synthetic_pinhole(seed=5, num_cameras=6, num_points=40, num_intrinsics=2, pixel_noise=0.5)
-    weights = np.linspace(0.5, 2.0, scene["camera_index"].shape[0])
-    problem, truth = pinhole_problem(scene, fixed={"cameras": [0], "points": [2]}, weights=weights)
-    start = perturb_pinhole(truth)
-    sharded = jaxba.shard(problem, params=start)
-    # Every tolerance zero and a fixed count, so that both solves take the same 25 steps (with
-    # the default tolerances they may stop an iteration apart, and so do their derivatives).
-    solver = jaxba.LevenbergMarquardt(max_iterations=25, linear_solver=jaxba.DenseSchur(), function_tolerance=0.0,
-                                      gradient_tolerance=0.0, parameter_tolerance=0.0)
-    one, many = sharded_and_unsharded_gradients(problem, start, solver, sharded)
-    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)):
-        np.testing.assert_allclose(b, a, rtol=1e-8, atol=1e-9 * float(np.abs(a).max()))
-    assert float(np.abs(np.asarray(one[1].cameras[0])).max()) > 0  # the fixed camera's values have one
-
-
 def test_a_sharded_solve_refuses_the_unrolled_adjoint(small):
     problem, start = small
     sharded = jaxba.shard(problem, params=start)
@@ -167,21 +146,13 @@ def test_a_sharded_solve_compiles_inside_jit(small):
         jax.jvp(cost_of, (sharded.local.observations,), (sharded.local.observations,))
 
 
-def test_a_batch_over_one_device_equals_the_vmapped_solve():
-    """`solve_batch` on this process's one device, with a batch that is not a stack refused."""
-    items = []
-    for seed in range(3):
-        scene = synthetic_pinhole(seed=seed, num_cameras=4, num_points=20 + 2 * seed, pixel_noise=0.5)
-        problem, truth = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": True})
-        items.append((problem, perturb_pinhole(truth, seed=seed, intrinsics_sigma=(0.0,) * 4)))
-    problems, params = jaxba.stack([p for p, _ in items], [x for _, x in items])
-    solver = jaxba.LevenbergMarquardt(max_iterations=20)
-    many = jaxba.solve_batch(problems, params, solver)
-    one = eqx.filter_vmap(lambda p, x: jaxba.solve(p, x, solver, throw=False))(problems, params)
-    np.testing.assert_allclose(many.final_cost, one.final_cost, rtol=1e-12)
-    np.testing.assert_array_equal(many.iterations, one.iterations)
+def test_solve_batch_refuses_a_batch_that_is_not_a_stack():
+    """(Its solves are checked against the vmapped solve over 4 devices by
+    tests/sharded_solves.py.)"""
+    scene = synthetic_pinhole(seed=0, num_cameras=4, num_points=20)
+    problem, truth = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": True})
     with pytest.raises(ValueError, match="stacked along a leading axis"):
-        jaxba.solve_batch(*items[0], solver)
+        jaxba.solve_batch(problem, truth, jaxba.LevenbergMarquardt(max_iterations=20))
 
 
 @pytest.mark.slow
