@@ -44,16 +44,18 @@ CHUNK_SIZE = 1 << 16
 # beyond it the sum runs at memory speed. The camera-pair blocks of coke-scene2mesh (422,256
 # 6×6 products) took 12 ms in chunks of 2048 against 30 ms in chunks of 65536.
 CPU_CHUNK_BYTES = 1 << 20
+# The fewest items per chunk on any backend (`default_chunk_size`).
+MIN_CHUNK_SIZE = 256
 
 
 def default_chunk_size(item_shape, dtype) -> int:
     """`chunked_segment_sum`'s items per chunk for blocks of `item_shape`: `CHUNK_SIZE` on GPU and
-    TPU (few large kernels), on CPU the largest power of two (at least 256) whose blocks fit in
+    TPU (few large kernels), on CPU the largest power of two (at least `MIN_CHUNK_SIZE`) whose blocks fit in
     `CPU_CHUNK_BYTES`. Chosen at trace time from `jax.default_backend()`."""
     if jax.default_backend() != "cpu":
         return CHUNK_SIZE
     item_bytes = max(1, math.prod(item_shape)) * jnp.dtype(dtype).itemsize
-    return max(256, 1 << max(0, (CPU_CHUNK_BYTES // item_bytes).bit_length() - 1))
+    return max(MIN_CHUNK_SIZE, 1 << max(0, (CPU_CHUNK_BYTES // item_bytes).bit_length() - 1))
 
 
 def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=False,
@@ -67,12 +69,15 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
     indices to ``(m, ...)`` blocks. `chunk_size` defaults to `default_chunk_size` of the blocks.
     """
     n = segment_ids.shape[0]
-    if chunk_size is None:
+    item = None
+    # Up to MIN_CHUNK_SIZE items are one chunk whatever their shape, which then need not be
+    # traced on its own (a second trace of `block_of`: a tenth of a small solve's tracing).
+    if chunk_size is None and n > MIN_CHUNK_SIZE:
         # The blocks' shape from no items: one item would be out of range in an empty problem
         # (the observations of a pose graph).
         item = jax.eval_shape(block_of, jax.ShapeDtypeStruct((0,), jnp.int32))
         chunk_size = default_chunk_size(item.shape[1:], item.dtype)
-    if n <= chunk_size:
+    if n <= (chunk_size or MIN_CHUNK_SIZE):
         return jax.ops.segment_sum(
             block_of(jnp.arange(n)), segment_ids, num_segments=num_segments,
             indices_are_sorted=indices_are_sorted,
@@ -85,7 +90,8 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
     padded_ids = jnp.concatenate(
         [segment_ids, jnp.full((n_chunks * chunk_size - n,), num_segments, segment_ids.dtype)]
     )
-    shape = jax.eval_shape(block_of, jax.ShapeDtypeStruct((chunk_size,), jnp.int32))
+    if item is None:
+        item = jax.eval_shape(block_of, jax.ShapeDtypeStruct((0,), jnp.int32))
 
     def body(chunk, total):
         start = chunk * chunk_size
@@ -93,7 +99,7 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
         ids = jax.lax.dynamic_slice_in_dim(padded_ids, start, chunk_size)
         return total.at[ids].add(block_of(items), indices_are_sorted=indices_are_sorted)
 
-    total = jnp.zeros((num_segments + 1, *shape.shape[1:]), shape.dtype)
+    total = jnp.zeros((num_segments + 1, *item.shape[1:]), item.dtype)
     return jax.lax.fori_loop(0, n_chunks, body, total)[:num_segments]
 
 
