@@ -178,10 +178,11 @@ def test_priors_hold_the_gauge_and_the_solve_converges(scene):
     stays exactly where it was. (SuperLU, the third, solves it too.)"""
     problem, params, structure = scene
     costs = []
+    gradient = jax.jit(jax.grad(lambda x: jaxba.cost(problem, _unflat(params, x))))  # compiled once
     for linear_solver in (jaxba.SchurPCG(eta=1e-4), jaxba.DenseSchur(), jaxba.SparseSchur()):
         sol = _solve(problem, params, solver=dataclasses.replace(SOLVER, linear_solver=linear_solver))
         assert sol.converged and float(sol.final_cost) < 0.1 * float(sol.initial_cost)
-        grad = jax.jit(jax.grad(lambda x: jaxba.cost(problem, _unflat(params, x))))(_flat(sol.value))
+        grad = gradient(_flat(sol.value))
         assert float(jnp.max(jnp.abs(grad))) < 1e-4
         costs.append(float(sol.final_cost))
     np.testing.assert_allclose(costs[0], costs[1:], rtol=1e-8)
