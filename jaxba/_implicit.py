@@ -49,7 +49,8 @@ class ImplicitAdjoint(eqx.Module):
     iterations, an ill-posed problem), the exact Hessian can be indefinite; `DenseSchur`'s
     Cholesky then fails and the derivative is NaN, and PCG's is meaningless. Use
     ``hessian="gauss_newton"`` (always positive semi-definite) or `UnrolledAdjoint` for the
-    derivative of a deliberately truncated solve.
+    derivative of a deliberately truncated solve. The derivative of `Solution.final_cost` needs
+    no Hessian (``∂C/∂θ`` at the solution, `optimal_cost`) and is finite either way.
     """
 
     hessian: str = eqx.field(static=True, default="exact")
@@ -261,6 +262,28 @@ def implicit_solution(problem: Problem, structure: Structure, params0: BAParams,
     return attach_derivative(_stop_gradient(x_star), (problem, params0), tangent_of)
 
 
+def optimal_cost(final_cost, problem: Problem, structure: Structure, params0: BAParams, x_star: BAParams):
+    """`final_cost` (the solver's value) with the derivative of the cost at the solution
+    `x_star` held where it is: ``∂C/∂θ`` with respect to every floating-point array of
+    `problem` and to the values of the fixed coordinates in `params0`.
+
+    At an optimum the cost's gradient vanishes on the free coordinates, so by the envelope
+    theorem this is the derivative of the optimal cost, without the solve with the Hessian that
+    the solution's derivative needs: it costs one gradient of the cost, and it is defined where
+    that Hessian is not positive definite (a solve stopped short of an optimum, where the
+    derivative through the solution was NaN)."""
+    def tangent_of(value, diff, diff_dot, rebuild):
+        def cost_at_solution(diff):
+            problem, params0, x_star = rebuild(diff)
+            masks = fixed_masks(structure, problem.fixed, x_star.points.dtype)
+            return cost(problem, _with_fixed_from(structure, x_star, params0, _ambient_fixed(problem, structure, masks)))
+
+        return jax.jvp(cost_at_solution, (diff,), (diff_dot,))[1]
+
+    # x_star is an input of the rule (which must not close over tracers), held by stop_gradient.
+    return attach_derivative(final_cost, (problem, params0, _stop_gradient(x_star)), tangent_of)
+
+
 def shard_cotangents(problem: Problem, structure: Structure, params0: BAParams, x_star: BAParams,
                      x_bar: BAParams, cost_bar, adjoint: ImplicitAdjoint, replicated, num_shards: int):
     """One shard's part of the reverse-mode derivative of a sharded solve (run under
@@ -268,9 +291,9 @@ def shard_cotangents(problem: Problem, structure: Structure, params0: BAParams, 
     floating-point arrays of ``(problem, params0)`` for the cotangents `x_bar` of the solution
     `x_star` (the shard's points, the whole cameras and groups) and `cost_bar` of its final cost.
 
-    The transpose of `implicit_solution`'s rule and of `_solve._with_cost_derivative`: the final
-    cost is ``C(θ, x*(θ))``, so its cotangent adds ``cost_bar·∇ₓC`` to `x_bar`; then ``λ = H⁻¹ δ̄``
-    for the tangent cotangent ``δ̄`` of the free coordinates, by the sharded Schur solve (its
+    The transpose of `implicit_solution`'s rule and of `optimal_cost`'s: the final cost's
+    cotangent pulls back through ``∂C/∂θ`` at ``x*`` held where it is; ``λ = H⁻¹ δ̄`` for the
+    tangent cotangent ``δ̄`` of the free coordinates, by the sharded Schur solve (its
     sums into cameras and groups completed across the shards), and ``-λ`` is pulled back
     through the gradient ``G``. ``G`` and ``C`` are sums over the shards of their observations'
     parts, so each shard pulls back through its own (the local problem without `axis_name`), the
@@ -297,16 +320,14 @@ def shard_cotangents(problem: Problem, structure: Structure, params0: BAParams, 
 
         return _free(jax.grad(local_cost)(zeros), masks), local_cost(zeros)
 
-    (local_gradient, _), pullback = jax.vjp(gradient_and_cost, diff)
-    gradient = Tangent(tuple(jax.lax.psum(g, axis_name) for g in local_gradient.reduced), local_gradient.points)
+    _, pullback = jax.vjp(gradient_and_cost, diff)
 
     zero_params = jax.tree_util.tree_map(jnp.zeros_like, x_star)
     direct = _with_fixed_from(structure, zero_params, x_bar, fixed)  # x̄ on the fixed coordinates
     free_bar = _with_fixed_from(structure, x_bar, zero_params, fixed)
     _, retract_vjp = jax.vjp(lambda d: retract(problem, structure, x_star, d), zeros)
     (delta_bar,) = retract_vjp(free_bar)
-    # The cost's part: the tangent gradient at x* (zero at an exact optimum).
-    delta_bar = _free(jax.tree_util.tree_map(lambda d, g: d + cost_bar * g, delta_bar, gradient), masks)
+    delta_bar = _free(delta_bar, masks)
     normal, linear_solver = _adjoint_system(problem, structure, x_star, masks, adjoint)
     lam = _solve_normal(structure, problem.camera_pairs, normal, masks, delta_bar, adjoint, linear_solver, dtype)
 

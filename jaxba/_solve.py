@@ -23,11 +23,11 @@ from jaxtyping import Array, Bool, Float, Int
 from ._batch import GrowingCapacity, capacity_of, is_concrete, pad, unpad
 from ._blas import limit_blas_threads
 from ._jacobian import Linearization, linearize, zero_linearization
-from ._implicit import (ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, attach_derivative, implicit_solution,
-                        shard_cotangents)
+from ._implicit import (ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution,
+                        optimal_cost, shard_cotangents)
 from ._linear_solvers import AbstractReducedSolver, DenseSchur, SparseSchur
 from ._memory import TRIM_AFTER_OBSERVATIONS, return_freed_host_memory
-from ._problem import (BAParams, Problem, _check_groups, _cost, across_shards, check, cost, max_across_shards,
+from ._problem import (BAParams, Problem, _check_groups, _cost, across_shards, check, max_across_shards,
                        retract)
 from ._schur import schur_solve
 from ._shard import AXIS_NAME as SHARD_AXIS, ShardedProblem
@@ -818,7 +818,7 @@ def _solve(problem, params, solver, adjoint, throw) -> Solution:
     elif isinstance(adjoint, ImplicitAdjoint):
         solution = _run(_stop_gradient(problem), structure, _stop_gradient(params), solver)
         x = implicit_solution(problem, structure, params, solution.value, adjoint)
-        final_cost = _with_cost_derivative(solution.final_cost, problem, x)
+        final_cost = optimal_cost(solution.final_cost, problem, structure, params, solution.value)
         solution = eqx.tree_at(lambda s: (s.value, s.final_cost), solution, (x, final_cost))
     else:
         raise TypeError(
@@ -828,18 +828,6 @@ def _solve(problem, params, solver, adjoint, throw) -> Solution:
     if throw:
         solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
     return solution
-
-
-def _with_cost_derivative(final_cost, problem: Problem, x: BAParams):
-    """`final_cost` (the solver's value) with the derivative of ``cost(problem, x)`` at the
-    differentiable solution `x`, which by the envelope theorem is that of the optimal cost.
-
-    A `custom_jvp`, so that the cost is evaluated only when differentiated: written as
-    ``final_cost + (c - stop_gradient(c))`` it was computed (and compiled) in every solve."""
-    def tangent_of(value, diff, diff_dot, rebuild):
-        return jax.jvp(lambda d: cost(*rebuild(d)), (diff,), (diff_dot,))[1]
-
-    return attach_derivative(final_cost, (problem, x), tangent_of)
 
 
 def _error_if_out_of_range(problem: Problem) -> Problem:

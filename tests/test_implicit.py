@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxba
-from helpers import perturb_pinhole, perturbed, pinhole_problem, synthetic_bal, synthetic_pinhole
+from helpers import cost_gradient, perturb_pinhole, perturbed, pinhole_problem, synthetic_bal, synthetic_pinhole
 
 # Converged to the gradient tolerance so that finite differences of the solution are exact to
 # well below the 1e-5 they are checked to.
@@ -124,16 +124,32 @@ def test_gradient_through_fixed_shared_intrinsics():
     assert error <= 1e-5, f"relative error {error:.2e} (gradient {float(jnp.sum(grad * v))}, fd {float(fd)})"
 
 
-def test_optimal_cost_gradient_is_the_envelope(robust_setup):
-    """d(final cost)/d(observations) is ∂cost/∂observations at the solution, gauge or not."""
+@pytest.mark.parametrize("max_iterations", [60, 2], ids=["converged", "stopped-short"])
+def test_optimal_cost_gradient_is_the_envelope(robust_setup, max_iterations):
+    """d(final cost)/dθ is ∂cost/∂θ at the solution held where it is (observations, weights,
+    the loss scale, a fixed camera's values): at an optimum the derivative of the optimal cost;
+    and, finite and the same, for a solve stopped short of one, whose exact Hessian may be
+    indefinite (through the solution's derivative it was NaN there)."""
     theta, _, with_theta = robust_setup
+    solver = tight(max_iterations)
+
+    def final_cost(theta):
+        problem, x0 = with_theta(theta)
+        return jaxba.solve(problem, x0, solver).final_cost
+
+    grad = jax.jit(jax.grad(final_cost))(theta)
     problem, x0 = with_theta(theta)
-    grad = jax.jit(jax.grad(lambda o: jaxba.solve(eqx.tree_at(lambda q: q.observations, problem, o), x0,
-                                                  TIGHT).final_cost))(problem.observations)
-    x = jaxba.solve(problem, x0, TIGHT).params
-    expected = jax.grad(lambda o: jaxba.cost(eqx.tree_at(lambda q: q.observations, problem, o), x))(problem.observations)
-    # Equal up to the gradient left at the solve's tolerance times dx*/dθ.
-    assert float(jnp.linalg.norm(grad - expected) / jnp.linalg.norm(expected)) <= 1e-6
+    x = jaxba.solve(problem, x0, solver).params
+    assert max_iterations == 60 or float(jnp.max(jnp.abs(cost_gradient(problem, x).points))) > 1e-3  # not an optimum
+
+    def cost_at_solution(theta):
+        problem, x0 = with_theta(theta)
+        return jaxba.cost(problem, jaxba.BAParams(x.cameras.at[0].set(x0.cameras[0]), x.points))
+
+    expected = jax.jit(jax.grad(cost_at_solution))(theta)
+    for name in theta:
+        assert np.all(np.isfinite(np.asarray(grad[name]))), name
+        np.testing.assert_allclose(grad[name], expected[name], rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(expected[name]))))
 
 
 def test_unrolled_adjoint_refuses_pcg():

@@ -3,6 +3,7 @@
 import os
 import re
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
@@ -20,3 +21,6 @@ def test_readme_python_blocks_run(monkeypatch):
             exec(compile(block, f"README.md python block {k}", "exec"), namespace)
         except Exception as error:  # say which block failed
             raise AssertionError(f"README python block {k} failed:\n{block}") from error
+    # The derivative of a 10-iteration solve's cost, short of the optimum: the envelope
+    # derivative is finite there (taken through the solution's derivative it was NaN).
+    assert np.all(np.isfinite(np.asarray(namespace["d_cost_d_intrinsics"]))), namespace["d_cost_d_intrinsics"]
