@@ -50,8 +50,8 @@ MIN_CHUNK_SIZE = 256
 
 def default_chunk_size(item_shape, dtype) -> int:
     """`chunked_segment_sum`'s items per chunk for blocks of `item_shape`: `CHUNK_SIZE` on GPU and
-    TPU (few large kernels), on CPU the largest power of two (at least `MIN_CHUNK_SIZE`) whose blocks fit in
-    `CPU_CHUNK_BYTES`. Chosen at trace time from `jax.default_backend()`."""
+    TPU (few large kernels), on CPU the largest power of two (at least `MIN_CHUNK_SIZE`) whose
+    blocks fit in `CPU_CHUNK_BYTES`. Chosen at trace time from `jax.default_backend()`."""
     if jax.default_backend() != "cpu":
         return CHUNK_SIZE
     item_bytes = max(1, math.prod(item_shape)) * jnp.dtype(dtype).itemsize

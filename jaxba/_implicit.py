@@ -275,8 +275,8 @@ def optimal_cost(final_cost, problem: Problem, structure: Structure, params0: BA
     def tangent_of(value, diff, diff_dot, rebuild):
         def cost_at_solution(diff):
             problem, params0, x_star = rebuild(diff)
-            masks = fixed_masks(structure, problem.fixed, x_star.points.dtype)
-            return cost(problem, _with_fixed_from(structure, x_star, params0, _ambient_fixed(problem, structure, masks)))
+            fixed = _ambient_fixed(problem, structure, fixed_masks(structure, problem.fixed, x_star.points.dtype))
+            return cost(problem, _with_fixed_from(structure, x_star, params0, fixed))
 
         return jax.jvp(cost_at_solution, (diff,), (diff_dot,))[1]
 
