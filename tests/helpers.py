@@ -160,3 +160,21 @@ def sharded_and_unsharded_gradients(problem, start, solver, sharded, adjoint=Non
     per_shard = sharded.local.num_observations // sharded.num_shards
     rows = np.concatenate([k * per_shard + np.arange(count) for k, count in enumerate(sharded.observation_counts)])
     return one, ((np.asarray(observations)[rows], np.asarray(weights)[rows], *data), start_bar)
+
+
+def non_finite_names(namespace):
+    """The names in an executed example's `namespace` that hold a floating-point array (in any
+    pytree) with a NaN or infinity: an example's results are finite unless it says otherwise."""
+    names = []
+    for name, value in namespace.items():
+        if name.startswith("_"):
+            continue
+        try:
+            leaves = jax.tree_util.tree_leaves(value)
+        except Exception:  # an object jax cannot flatten holds no results of interest
+            continue
+        floating = [np.asarray(leaf) for leaf in leaves if isinstance(leaf, (np.ndarray, jax.Array))
+                    and np.issubdtype(leaf.dtype, np.floating)]
+        if any(not np.all(np.isfinite(leaf)) for leaf in floating):
+            names.append(name)
+    return names

@@ -14,6 +14,7 @@ import pytest
 import jaxba
 from jaxba import bal, colmap, g2o, ply, synthetic
 from conftest import ROOT
+from helpers import non_finite_names
 
 DOCS = ROOT / "docs"
 PAGES = sorted(DOCS.glob("*.md"))
@@ -67,6 +68,7 @@ def test_page_python_blocks_run(page, monkeypatch):
             exec(compile(block, f"docs/{page.name} python block {k}", "exec"), namespace)
         except Exception as error:  # say which page and block failed, and show it
             raise AssertionError(f"docs/{page.name}: python block {k} failed:\n{block}") from error
+    assert not non_finite_names(namespace), f"docs/{page.name}: results with NaN or inf: {non_finite_names(namespace)}"
 
 
 # ---------------------------------------------------------------------------------------

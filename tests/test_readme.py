@@ -1,12 +1,11 @@
 """Every Python block of the README runs, in order, in one namespace (so examples cannot rot)."""
 
-import os
 import re
 
-import numpy as np
 import pytest
 
 from conftest import ROOT
+from helpers import non_finite_names
 
 
 @pytest.mark.slow
@@ -21,6 +20,7 @@ def test_readme_python_blocks_run(monkeypatch):
             exec(compile(block, f"README.md python block {k}", "exec"), namespace)
         except Exception as error:  # say which block failed
             raise AssertionError(f"README python block {k} failed:\n{block}") from error
-    # The derivative of a 10-iteration solve's cost, short of the optimum: the envelope
-    # derivative is finite there (taken through the solution's derivative it was NaN).
-    assert np.all(np.isfinite(np.asarray(namespace["d_cost_d_intrinsics"]))), namespace["d_cost_d_intrinsics"]
+    # Every result is finite: among them the derivative of a 10-iteration solve's cost, short of
+    # the optimum (taken through the solution's derivative, not the envelope's, it was NaN).
+    assert "d_cost_d_intrinsics" in namespace
+    assert not non_finite_names(namespace), f"README results with NaN or inf: {non_finite_names(namespace)}"
