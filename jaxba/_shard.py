@@ -296,10 +296,18 @@ def one_axis_mesh(mesh: Optional[Mesh], axis_name: str) -> Mesh:
 
 
 def _point_runs(point_index, num_points: int, num_shards: int):
-    """The first point of each shard: cuts between points (the observations are sorted by
-    point) nearest to equal shares of the observations, each shard keeping at least one point."""
-    observations_before = np.concatenate([[0], np.cumsum(np.bincount(point_index, minlength=num_points))])
-    targets = np.arange(1, num_shards) * (point_index.shape[0] / num_shards)
+    """The first point of each shard (`_point_runs_of_counts`) for the observations' point
+    indices, in any order."""
+    return _point_runs_of_counts(np.bincount(point_index, minlength=num_points), num_shards)
+
+
+def _point_runs_of_counts(per_point, num_shards: int):
+    """The first point of each shard, from the number of observations of each point: cuts
+    between points nearest to equal shares of the observations, each shard keeping at least one
+    point."""
+    num_points = per_point.shape[0]
+    observations_before = np.concatenate([[0], np.cumsum(per_point)])
+    targets = np.arange(1, num_shards) * (observations_before[-1] / num_shards)
     right = np.clip(np.searchsorted(observations_before, targets), 1, num_points)
     left = right - 1
     nearer = np.where(np.abs(observations_before[left] - targets) <= np.abs(observations_before[right] - targets),

@@ -23,8 +23,8 @@ from ._camera import SnavelyReprojection, SnavelySE3Reprojection
 from ._files import text_lines, write_atomically
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem, float_dtype
-from ._shard import AXIS_NAME as SHARD_AXIS, _point_runs as point_runs, addressable_shards, array_from_shards, \
-    one_axis_mesh, shard_part
+from ._shard import AXIS_NAME as SHARD_AXIS, _point_runs_of_counts as point_runs_of_counts, addressable_shards, \
+    array_from_shards, one_axis_mesh, shard_part
 
 __all__ = ["BALData", "read", "load", "load_sharded", "to_problem", "from_params", "write", "save", "camera_centers",
            "normalize", "denormalize", "offset_ratio", "perturb"]
@@ -308,7 +308,7 @@ def load_sharded(path, mesh=None, pose: str = "angle_axis", camera_pairs="auto",
         raise ValueError(f"{path}: a problem with {n_pt} points cannot be split over {mesh.size} devices "
                          f"(each shard needs at least one point).")
     per_point = np.bincount(point_index, minlength=n_pt)
-    starts = point_runs(point_index, n_pt, mesh.size)  # from the counts per point: any order
+    starts = point_runs_of_counts(per_point, mesh.size)
     del point_index
     ends = np.append(starts[1:], n_pt)
     observations_before = np.concatenate([[0], np.cumsum(per_point)])
