@@ -72,16 +72,17 @@ def _parser():
                                 "(.g2o, .g2o.bz2, .g2o.gz: SE(3) or SE(2) poses and edges)")
     p.add_argument("--linear-solver", choices=["auto", "pcg", "dense", "sparse"], default="auto",
                    help="Schur-complement PCG, dense Cholesky of the reduced camera matrix, its "
-                        "sparse factorisation (SuperLU), or chosen by size (default: sparse for a "
-                        "g2o pose graph, else dense up to 5000 reduced unknowns, else PCG)")
+                        "sparse factorisation (SuperLU; pose graphs and BAL files only, whose only "
+                        "reduced unknowns are the cameras), or chosen by size (default: sparse for a "
+                        "g2o pose graph, else dense up to 5000 reduced unknowns in float64, else PCG)")
     p.add_argument("--max-iterations", type=int, default=50, metavar="N",
                    help="Levenberg-Marquardt iterations, accepted and rejected together, as Ceres "
                         "counts them (default 50)")
-    p.add_argument("--function-tolerance", type=float, default=1e-6, metavar="X",
+    p.add_argument("--function-tolerance", type=_tolerance, default=1e-6, metavar="X",
                    help="stop when a step changes the cost by at most X times the cost (default 1e-6)")
-    p.add_argument("--gradient-tolerance", type=float, default=1e-10, metavar="X",
+    p.add_argument("--gradient-tolerance", type=_tolerance, default=1e-10, metavar="X",
                    help="stop when the largest gradient entry is at most X (default 1e-10)")
-    p.add_argument("--parameter-tolerance", type=float, default=1e-8, metavar="X",
+    p.add_argument("--parameter-tolerance", type=_tolerance, default=1e-8, metavar="X",
                    help="stop when the step is at most X times the free parameters' norm "
                         "(default 1e-8)")
     p.add_argument("--loss", type=_loss, default=None, metavar="NAME[:SCALE]",
@@ -97,16 +98,17 @@ def _parser():
         p.add_argument(f"--perturb-{name}", type=_non_negative, default=0.0, metavar="SIGMA",
                        help=f"BAL: add Gaussian noise of standard deviation SIGMA to {what} "
                             f"before the solve, as Ceres' bundle_adjuster does (default 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the --perturb-* noise (default 0)")
-    p.add_argument("--eta", type=float, default=None,
-                   help="PCG forcing tolerance (default 0.1 in float64, 0.01 in float32)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the --perturb-* noise (default 0; used only with a --perturb-* option)")
+    p.add_argument("--eta", type=_forcing_tolerance, default=None,
+                   help="PCG forcing tolerance, in (0, 1] (default 0.1 in float64, 0.01 in float32; used "
+                        "only where PCG solves: --linear-solver pcg, or auto on a large or float32 problem)")
     p.add_argument("--float32", action="store_true", help="solve in float32 instead of float64")
     p.add_argument("--json", action="store_true",
                    help="print one JSON summary on standard output (progress goes to stderr)")
     p.add_argument("--output", metavar="DIR",
-                   help="write the refined problem (BAL file, or COLMAP model in the input's "
-                        "format), its points (PLY, with colours from COLMAP) and its camera "
-                        "centres (PLY) into DIR; nothing is overwritten")
+                   help="write the refined problem (BAL file, COLMAP model in the input's format, "
+                        "or g2o file), its points (PLY, with colours from COLMAP; none for g2o) and its "
+                        "camera centres or poses (PLY) into DIR; nothing is overwritten")
     p.add_argument("--init", choices=["file", "chordal"], default="file",
                    help="g2o: start from the file's poses, or from the chordal initialisation "
                         "(rotations estimated globally, then translations; jaxba.g2o."
@@ -116,7 +118,7 @@ def _parser():
                    help="COLMAP: hold the intrinsics fixed (they are refined by default)")
     for kind, what in (("focal-length", "the focal lengths (f, or fx and fy)"),
                        ("principal-point", "the principal points (cx, cy)"),
-                       ("extra-params", "the distortion parameters (k, k1, k2, p1, p2)")):
+                       ("extra-params", "the extra (distortion) parameters (k1, k2, p1, p2, ...: every model's own)")):
         p.add_argument(f"--fix-{kind}", action="store_true",
                        help=f"COLMAP: hold {what} of every camera, as COLMAP's "
                             f"BundleAdjustmentOptions.refine_{kind.replace('-', '_')} = false does "
@@ -218,17 +220,47 @@ def _loss_object(spec):
     return kinds[name](scale)
 
 
+# argparse names a type's function in its own message ("invalid _positive_int value"), so
+# each type raises ArgumentTypeError itself, which argparse prints after the option's name.
+def _number(text, kind=float):
+    try:
+        return kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+
+
 def _non_negative(text):
-    value = float(text)
+    value = _number(text)
     if not (value >= 0 and math.isfinite(value)):
         raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
     return value
 
 
+def _tolerance(text):
+    value = _number(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (0 turns the test off), got {text}")
+    return value
+
+
+def _forcing_tolerance(text):
+    value = _number(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text}")
+    return value
+
+
 def _positive_int(text):
-    value = int(text)
+    value = _number(text, int)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text):
+    value = _number(text, int)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
 
 
@@ -263,6 +295,9 @@ def _output_paths(args):
     out_dir = Path(args.output)
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"--output {out_dir}: exists and is not a directory.")
+    if out_dir.is_symlink() and not out_dir.exists():
+        raise ValueError(f"--output {out_dir}: is a symbolic link to nothing ({os.readlink(out_dir)}); "
+                         f"give a directory, or a name that does not exist yet.")
     source = Path(args.file).resolve()
     stem = source.name
     for suffix in (".bz2", ".gz", ".txt", ".g2o"):
@@ -331,6 +366,7 @@ def _load(args):
     import numpy as np
 
     from jaxba import bal, colmap, ply
+    from jaxba.colmap._io import model_format
 
     pairs = {"auto": "auto", "dense": True, "sparse": True, "pcg": False}[args.linear_solver]
     dtype = np.float32 if args.float32 else np.float64
@@ -347,8 +383,12 @@ def _load(args):
         if bal_only:
             raise ValueError(f"{', '.join(bal_only)}: BAL files only; a COLMAP model's images are "
                              f"SE(3) poses already (recentre or perturb the model before solving it).")
-        rec = colmap.read(path)
-        binary = (path / "images.bin").exists()
+        if args.linear_solver == "sparse":
+            raise ValueError("--linear-solver sparse: solves problems whose only reduced unknowns are the cameras "
+                             "(BAL files, pose graphs); a COLMAP model's intrinsics are reduced unknowns too, fixed "
+                             "or not. Use --linear-solver dense or pcg.")
+        binary = model_format(path) == "binary"
+        rec = colmap.read(path, format="binary" if binary else "text")
         problem, params, index = colmap.to_problem(
             rec, refine_intrinsics=not args.fix_intrinsics, refine_focal_length=not args.fix_focal_length,
             refine_principal_point=not args.fix_principal_point, refine_extra_params=not args.fix_extra_params,

@@ -222,6 +222,16 @@ def read_text(path: Path, what: str = "file") -> str:
     return "".join(text_lines(path, what))
 
 
+def odd_number_token(tokens):
+    """The first of `tokens` that Python's or numpy's number parsing accepts but no file format
+    writes, or ``None``: digit separators (``float("1e5_0")`` is 1e50) and non-ASCII digits
+    (``int("١")`` is 1)."""
+    for token in tokens:
+        if "_" in token or not token.isascii():
+            return token
+    return None
+
+
 def text_lines(path, what: str = "file"):
     """The lines of `path` (plain, bzip2 or gzip, sniffed from its first bytes), read as a
     stream: only a buffer of the decompressed text is held at a time, so that a file larger than

@@ -16,6 +16,7 @@ that values *and* gradients stay finite at the zero rotation.
 """
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 
@@ -288,3 +289,15 @@ def se2_log(T: Float[Array, "3"]) -> Float[Array, "3"]:
 def se2_retract(T: Float[Array, "3"], delta: Float[Array, "3"]) -> Float[Array, "3"]:
     """``T ∘ exp(delta)``."""
     return se2_compose(T, se2_exp(delta))
+
+
+def unit_quaternion(q) -> np.ndarray:
+    """``q / ‖q‖`` on the host, scaled by its largest entry first so that entries near the ends
+    of the float range (1e308, whose norm overflows to inf) give the unit quaternion they stand
+    for; zeros for a zero or non-finite `q`, which callers refuse."""
+    q = np.asarray(q, dtype=np.float64)
+    scale = np.max(np.abs(q))
+    if not (np.isfinite(scale) and scale > 0):
+        return np.zeros_like(q)
+    q = q / scale
+    return q / np.linalg.norm(q)

@@ -64,6 +64,8 @@ class SchurPCG(AbstractReducedSolver):
 
     def __check_init__(self):
         require_python_numbers(self, {"max_iterations": int, "min_iterations": int}, ("eta",))
+        if self.eta is not None and not 0 < self.eta <= 1:
+            raise ValueError(f"SchurPCG.eta (the forcing tolerance) must lie in (0, 1], got {self.eta}.")
 
     def forcing_tolerance(self, dtype) -> float:
         """`eta`, or its default for systems of `dtype`."""

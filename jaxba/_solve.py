@@ -174,6 +174,10 @@ class LevenbergMarquardt(eqx.Module):
                             f"got {type(self.low_memory).__name__} {self.low_memory!r}.")
         if self.max_iterations < 0:
             raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}.")
+        for name in ("function_tolerance", "gradient_tolerance", "parameter_tolerance"):
+            # NaN compares false, so a NaN tolerance would never stop anything.
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0 (0 turns the test off), got {getattr(self, name)}.")
         if self.time_limit is not None:
             if not self.time_limit >= 0:
                 raise ValueError(f"time_limit must be None or >= 0 seconds, got {self.time_limit}.")

@@ -9,6 +9,7 @@ Every malformed input raises `ValueError` naming the file, the line and what was
 nothing is silently dropped.
 """
 
+import contextlib
 import dataclasses
 import math
 from pathlib import Path
@@ -20,7 +21,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
-from ._files import text_lines, write_atomically
+from ._files import odd_number_token, text_lines, write_atomically
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
 from ._problem import BAParams, Problem, float_dtype
 from ._shard import AXIS_NAME as SHARD_AXIS, _point_runs_of_counts as point_runs_of_counts, addressable_shards, \
@@ -34,11 +35,12 @@ class BALData:
     """The raw contents of a BAL file, as numpy arrays, in file order."""
 
     def __init__(self, camera_index, point_index, observations, cameras, points):
-        self.camera_index = np.asarray(camera_index, dtype=np.int64)
-        self.point_index = np.asarray(point_index, dtype=np.int64)
-        self.observations = np.asarray(observations, dtype=np.float64)
-        self.cameras = np.asarray(cameras, dtype=np.float64)
-        self.points = np.asarray(points, dtype=np.float64)
+        self.cameras = _float_rows("cameras", cameras, 9, "angle-axis (3), translation (3), f, k1, k2")
+        self.points = _float_rows("points", points, 3, "x, y, z")
+        self.observations = _float_rows("observations", observations, 2, "x, y")
+        n_obs = self.observations.shape[0]
+        self.camera_index = _index("camera_index", camera_index, n_obs, self.cameras.shape[0])
+        self.point_index = _index("point_index", point_index, n_obs, self.points.shape[0])
 
     @property
     def num_cameras(self):
@@ -51,6 +53,34 @@ class BALData:
     @property
     def num_observations(self):
         return self.observations.shape[0]
+
+
+def _float_rows(name: str, values, width: int, layout: str) -> np.ndarray:
+    """`values` as float64 rows of `width`, refused (naming `name`) in any other shape: a
+    camera of 8 values would otherwise read its ninth from the next row."""
+    array = np.asarray(values)
+    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
+        raise ValueError(f"BALData {name} must hold numbers, got dtype {array.dtype}.")
+    if array.ndim != 2 or array.shape[1] != width:
+        raise ValueError(f"BALData {name} must have shape (n, {width}) ({layout}), got {array.shape}.")
+    return array.astype(np.float64, copy=False)
+
+
+def _index(name: str, values, n_obs: int, size: int) -> np.ndarray:
+    """`values` as int64 indices, one per observation, each in ``0..size-1``; float indices are
+    refused rather than truncated (0.7 would become camera 0)."""
+    array = np.asarray(values)
+    if array.dtype == bool or not np.issubdtype(array.dtype, np.integer):
+        raise ValueError(f"BALData {name} must hold integers, got dtype {array.dtype}.")
+    if array.shape != (n_obs,):
+        raise ValueError(f"BALData {name} must have shape ({n_obs},), one entry per observation, got {array.shape}.")
+    array = array.astype(np.int64, copy=False)
+    if n_obs:
+        bad = np.flatnonzero((array < 0) | (array >= size))
+        if bad.size:
+            raise ValueError(f"BALData {name}[{int(bad[0])}] = {int(array[bad[0]])} is outside 0..{size - 1} "
+                             f"({bad.size} such entries).")
+    return array
 
 
 def read(path) -> BALData:
@@ -89,6 +119,8 @@ def _header(lines: _Lines) -> tuple:
     if not header:
         raise ValueError(f"{lines.path}: the file is empty; expected a header 'num_cameras num_points "
                          f"num_observations'.")
+    if "_" in line:
+        _refuse_separator(lines, line_no, header)
     if len(header) != 3:
         raise ValueError(f"{lines.at(line_no)}: expected a header of 3 integers "
                          f"(num_cameras num_points num_observations), found {len(header)} values.")
@@ -105,6 +137,23 @@ def _header(lines: _Lines) -> tuple:
     return tuple(sizes)
 
 
+def _refuse_separator(lines: _Lines, line_no: int, parts):
+    """A BAL file holds plain numbers; Python would read ``1e5_0`` as 1e50."""
+    raise ValueError(f"{lines.at(line_no)}: expected a number, got {odd_number_token(parts)!r}; digit "
+                     f"separators ('_') are not part of the BAL format.")
+
+
+@contextlib.contextmanager
+def _header_sized(lines: _Lines, what: str):
+    """Allocation of arrays of the header's sizes, whose failure blames the header: a damaged
+    or foreign file can claim more than any machine holds, long before it ends."""
+    try:
+        yield
+    except MemoryError:
+        raise ValueError(f"{lines.path}: the header claims {what}, more than this machine's memory holds; "
+                         f"is this a BAL file, and is its header right?") from None
+
+
 def _observations(lines: _Lines, n_cam: int, n_pt: int, n_obs: int, keep=None, kept: Optional[int] = None,
                   values: bool = True):
     """The observation lines, every one checked: ``(camera_index, point_index, xy, position)``.
@@ -112,15 +161,18 @@ def _observations(lines: _Lines, n_cam: int, n_pt: int, n_obs: int, keep=None, k
     With `keep` (a mask of the points) only the `kept` observations of those points are stored,
     with their `position` in the file's order; without `values` no coordinates are stored."""
     size = n_obs if keep is None else kept
-    camera_index = np.empty(size, np.int64)
-    point_index = np.empty(size, np.int64)
-    observations = np.empty((size, 2), np.float64) if values else None
-    position = None if keep is None else np.empty(size, np.int64)
+    with _header_sized(lines, f"{n_obs} observations"):
+        camera_index = np.empty(size, np.int64)
+        point_index = np.empty(size, np.int64)
+        observations = np.empty((size, 2), np.float64) if values else None
+        position = None if keep is None else np.empty(size, np.int64)
     k = stored = 0
     for line_no, line in lines:
         parts = line.split()
         if not parts:
             continue
+        if "_" in line:
+            _refuse_separator(lines, line_no, parts)
         if len(parts) != 4:
             raise ValueError(f"{lines.at(line_no)}: expected 4 values for observation {k} "
                              f"(camera_index point_index x y), found {len(parts)}.")
@@ -160,8 +212,9 @@ def _parameters(lines: _Lines, n_cam: int, n_pt: int, keep=None):
     """9 values per camera then 3 per point, laid out over any number of lines, every one
     checked: ``(cameras, points)``, the points only those of `keep` (a mask) if given."""
     n_values = 9 * n_cam + 3 * n_pt
-    cameras = np.empty(9 * n_cam, np.float64)
-    points = np.empty((n_pt if keep is None else int(np.count_nonzero(keep)), 3), np.float64)
+    with _header_sized(lines, f"{n_cam} cameras and {n_pt} points"):
+        cameras = np.empty(9 * n_cam, np.float64)
+        points = np.empty((n_pt if keep is None else int(np.count_nonzero(keep)), 3), np.float64)
     rank = None if keep is None else np.cumsum(keep) - 1
     tokens, token_lines, done = [], [], 0
 
@@ -201,6 +254,8 @@ def _parameters(lines: _Lines, n_cam: int, n_pt: int, keep=None):
         parts = line.split()
         if not parts:
             continue
+        if "_" in line:
+            _refuse_separator(lines, line_no, parts)
         if done + len(tokens) + len(parts) > n_values:
             fits = n_values - done - len(tokens)
             tokens.extend(parts[:fits])
@@ -367,6 +422,8 @@ def write(path, data: BALData, overwrite: bool = False) -> Path:
     """Write `data` as a plain-text BAL file. Refuses to replace an existing file unless
     `overwrite` is set; writes to a temporary name first so a failure never leaves half a file
     (`jaxba._files.write_atomically`)."""
+    _check_writable(data)
+
     def contents(f):
         f.write(f"{data.num_cameras} {data.num_points} {data.num_observations}\n")
         for c, p, (x, y) in zip(data.camera_index, data.point_index, data.observations):
@@ -375,6 +432,20 @@ def write(path, data: BALData, overwrite: bool = False) -> Path:
         np.savetxt(f, data.points.reshape(-1, 1), fmt="%.17g")
 
     return write_atomically(path, contents, overwrite, encoding="ascii")
+
+
+def _check_writable(data: BALData):
+    """Refuse what `read` would refuse, before anything is written: non-finite values, unused
+    cameras or points, an empty problem."""
+    if data.num_observations == 0:
+        raise ValueError("cannot write a BAL file without observations: the format needs at least one.")
+    for name in ("observations", "cameras", "points"):
+        values = getattr(data, name)
+        bad = np.flatnonzero(~np.isfinite(values).all(axis=1))
+        if bad.size:
+            raise ValueError(f"cannot write {name} row {int(bad[0])} ({values[bad[0]].tolist()}): a BAL file "
+                             f"holds finite values only ({bad.size} such rows).")
+    _check_all_used("BALData", data.camera_index, data.point_index, data.num_cameras, data.num_points)
 
 
 def save(path, problem: Problem, params: BAParams, overwrite: bool = False) -> Path:

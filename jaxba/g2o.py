@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._chordal import chordal_poses
-from ._files import read_text, write_atomically
-from ._geometry import se2_compose, se3_compose
+from ._files import odd_number_token, read_text, write_atomically
+from ._geometry import se2_compose, se3_compose, unit_quaternion
 from ._pose_graph import pose_graph_problem
 
 _FIELDS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31, "VERTEX_SE2": 5, "EDGE_SE2": 12, "FIX": None}
@@ -70,11 +70,10 @@ class PoseGraph:
 
 def _quaternion(values, where):
     x, y, z, w = values
-    q = np.array([w, x, y, z])
-    norm = np.linalg.norm(q)
-    if not norm > 0:
+    q = unit_quaternion([w, x, y, z])
+    if not q.any():
         raise ValueError(f"{where}: the quaternion is zero.")
-    return q / norm
+    return q
 
 
 def _chain(edges, measurements, kind) -> dict:
@@ -125,6 +124,9 @@ def read(path) -> PoseGraph:
             raise ValueError(f"{where}: FIX needs at least one vertex id.")
         if tag != "FIX" and len(fields) != _FIELDS[tag]:
             raise ValueError(f"{where}: {tag} needs {_FIELDS[tag] - 1} values, got {len(fields) - 1}.")
+        odd = odd_number_token(fields[1:])
+        if odd is not None:
+            raise ValueError(f"{where}: {tag} holds {odd!r}, which is not a plain number (ASCII digits, no '_').")
         try:
             ids = [int(f) for f in (fields[1:] if tag == "FIX" else fields[1:3 if tag.startswith("EDGE") else 2])]
             values = np.array([float(f) for f in fields[3 if tag.startswith("EDGE") else 2:]])
@@ -197,9 +199,32 @@ def to_problem(graph: PoseGraph, *, fixed=None, dtype=None):
     values; by default the file's ``FIX`` vertices, or the first vertex when there are none (the
     gauge GTSAM's reference runs fix with a prior). An information matrix that is not positive
     definite is refused, naming its line."""
+    if fixed is None:
+        _check_gauge(graph, _fixed_or_default(graph, None))
     fixed = _fixed_or_default(graph, fixed)
     return pose_graph_problem(graph.poses, graph.edges, graph.measurements, graph.information,
                               fixed=tuple(int(v) for v in fixed), dtype=dtype, where=_edge_line(graph))
+
+
+def _check_gauge(graph: PoseGraph, fixed) -> None:
+    """Refuse a graph whose default gauge leaves a connected component without a fixed vertex:
+    that component could move rigidly at no cost, so its poses have no defined solution (GTSAM
+    calls such a system indeterminant). An explicit `fixed` is the caller's choice of gauge."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = graph.poses.shape[0]
+    i, j = graph.edges.T
+    count, label = connected_components(coo_matrix((np.ones(i.size), (i, j)), shape=(n, n)), directed=False)
+    loose = sorted(set(range(count)) - set(label[fixed].tolist()))
+    if loose:
+        members = np.flatnonzero(label == loose[0])
+        where = f"{graph.path}: " if graph.path else ""
+        raise ValueError(
+            f"{where}the graph has {count} connected parts, and {len(loose)} of them {'holds' if len(loose) == 1 else 'hold'} no fixed vertex "
+            f"(vertex {graph.vertex_ids[members[0]]} and {members.size - 1} others are joined to none); their "
+            f"poses are defined only up to a rigid motion. Add a FIX line for a vertex of each part, or pass "
+            f"fixed= (the rows to hold; fixed=[] leaves the gauge free).")
 
 
 def _fixed_or_default(graph: PoseGraph, fixed) -> np.ndarray:
@@ -231,13 +256,19 @@ def write(path, graph: PoseGraph, poses=None, overwrite: bool = False) -> Path:
     poses = graph.poses if poses is None else np.asarray(poses, dtype=np.float64)
     if poses.shape != graph.poses.shape:
         raise ValueError(f"poses must have shape {graph.poses.shape}, got {poses.shape}.")
+    bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
+    if bad.size:
+        raise ValueError(f"pose {int(bad[0])} (vertex {graph.vertex_ids[bad[0]]}) is not finite: "
+                         f"{poses[bad[0]].tolist()}; a g2o file holds finite values only ({bad.size} such poses).")
+    if graph.kind == "se3" and not all(unit_quaternion(pose[:4]).any() for pose in poses):
+        raise ValueError("a pose has a zero quaternion; it stands for no rotation.")
     ids = graph.vertex_ids
     g = lambda x: format(float(x), ".17g")
 
     def contents(f):
         for v, pose in zip(ids, poses):
             if graph.kind == "se3":
-                q = pose[:4] / np.linalg.norm(pose[:4])
+                q = unit_quaternion(pose[:4])
                 f.write(f"VERTEX_SE3:QUAT {v} " + " ".join(map(g, [*pose[4:7], q[1], q[2], q[3], q[0]])) + "\n")
             else:
                 f.write(f"VERTEX_SE2 {v} " + " ".join(map(g, pose)) + "\n")

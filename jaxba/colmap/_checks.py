@@ -6,6 +6,7 @@ byte N`` when the model was read from files."""
 import numpy as np
 
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED
+from .._geometry import unit_quaternion
 from ._model import KINDS, RIG_KINDS, SENSOR_TYPES, Reconstruction, image_pose_in_frame
 
 INT32_MAX = 2**31 - 1
@@ -235,7 +236,7 @@ def _check_rigs(rec: Reconstruction, locate: Locator) -> None:
         if sensor is not None and not sensor.has_pose:
             continue  # COLMAP knows no sensor_from_rig: the image's pose stands alone
         expected = image_pose_in_frame(fr, sensor)
-        q = im.qvec / np.linalg.norm(im.qvec)
+        q = unit_quaternion(im.qvec)
         rotation_gap = min(np.abs(q - expected[:4]).max(), np.abs(q + expected[:4]).max())
         translation_gap = np.abs(im.tvec - expected[4:]).max()
         if rotation_gap > _POSE_RTOL or translation_gap > _POSE_RTOL * (1.0 + np.abs(expected[4:]).max()):

@@ -12,7 +12,7 @@ import numpy as np
 
 from .._camera import ColmapReprojection, MixedColmapReprojection, RigColmapReprojection
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, colmap_model_params
-from .._geometry import se3_inverse
+from .._geometry import se3_inverse, unit_quaternion
 from .._manifold import SE3Prefix
 from .._problem import BAParams, Fix, ParameterGroup, Problem, float_dtype
 from ._checks import check
@@ -39,7 +39,7 @@ def _camera_centre(pose):
 def _pose_row(record) -> np.ndarray:
     """``(qw, qx, qy, qz, tx, ty, tz)`` of an image, frame or rig sensor, the quaternion
     normalised."""
-    return np.concatenate([record.qvec / np.linalg.norm(record.qvec), record.tvec])
+    return np.concatenate([unit_quaternion(record.qvec), record.tvec])
 
 
 def _poses(rec: Reconstruction, image_ids) -> np.ndarray:
@@ -411,28 +411,27 @@ def from_params(rec: Reconstruction, index: ProblemIndex, params: BAParams) -> R
     frame_of_image = {d: fid for fid, fr in rec.frames.items() for d in fr.image_ids}
     rows = index.frame_ids if rig_problem else index.image_ids
     for row, record_id in enumerate(rows.tolist()):
-        q = cameras[row, :4]
-        norm = np.linalg.norm(q)
-        if not norm > 0:
+        q = unit_quaternion(cameras[row, :4])
+        if not q.any():
             what = "frame" if rig_problem else "image"
             raise ValueError(f"params.cameras[{row}] ({what} {record_id}) has a zero quaternion.")
         if rig_problem:
-            new_frames[record_id].qvec, new_frames[record_id].tvec = q / norm, cameras[row, 4:7].copy()
+            new_frames[record_id].qvec, new_frames[record_id].tvec = q, cameras[row, 4:7].copy()
             continue
-        new_images[record_id].qvec = q / norm
+        new_images[record_id].qvec = q
         new_images[record_id].tvec = cameras[row, 4:7].copy()
         if record_id in frame_of_image:  # a trivial rig: the image is its frame's reference
             frame = new_frames[frame_of_image[record_id]]
-            frame.qvec, frame.tvec = q / norm, cameras[row, 4:7].copy()
+            frame.qvec, frame.tvec = q, cameras[row, 4:7].copy()
     if rig_problem:
         for row, (rig_id, camera_id) in enumerate(index.sensors.tolist()):
             sensor = new_rigs[rig_id].sensor(("CAMERA", camera_id))
             if sensor is not None:
-                q = sensor_rows[row, :4]
-                if not np.linalg.norm(q) > 0:
+                q = unit_quaternion(sensor_rows[row, :4])
+                if not q.any():
                     raise ValueError(f"params.groups['sensor_from_rig'][{row}] (camera {camera_id} of "
                                      f"rig {rig_id}) has a zero quaternion.")
-                sensor.qvec, sensor.tvec = q / np.linalg.norm(q), sensor_rows[row, 4:7].copy()
+                sensor.qvec, sensor.tvec = q, sensor_rows[row, 4:7].copy()
         # Every image of a frame follows it, those without observations (no rows) included.
         for iid, image in new_images.items():
             frame = new_frames[frame_of_image[iid]]

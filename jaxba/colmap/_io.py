@@ -37,11 +37,18 @@ def read(path, format: Optional[str] = None) -> Reconstruction:
         return read_text(directory)
     if format is not None:
         raise ValueError(f"format must be 'binary', 'text' or None, got {format!r}.")
+    return read_binary(directory) if model_format(directory) == "binary" else read_text(directory)
+
+
+def model_format(directory) -> str:
+    """``"binary"`` or ``"text"``: the format `read` reads `directory`'s model in (binary where
+    both are complete), so that a result is written back in the format that was read."""
+    directory = Path(directory)
     have = {suffix: [p.exists() for p in _paths(directory, suffix).values()] for suffix in (".bin", ".txt")}
     if all(have[".bin"]):
-        return read_binary(directory)
+        return "binary"
     if all(have[".txt"]):
-        return read_text(directory)
+        return "text"
     found = [f"{kind}{suffix}" for suffix in (".bin", ".txt")
              for kind, ok in zip(KINDS, have[suffix]) if ok]
     raise FileNotFoundError(
@@ -111,9 +118,15 @@ def _write(path, rec: Reconstruction, contents, suffix: str, overwrite: bool) ->
     frames files, which would pair them on reading: those are refused, or with `overwrite`
     removed."""
     check(rec)
+    directory = Path(path)
+    if directory.exists() and not directory.is_dir():
+        raise NotADirectoryError(f"{directory}: exists and is not a directory; a COLMAP model is written "
+                                 f"as files in a directory.")
+    blocker = next((p for p in directory.parents if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        raise NotADirectoryError(f"{directory}: cannot be created, {blocker} is a file, not a directory.")
     make_contents, make_rig_contents = contents
     data = make_contents(rec)
-    directory = Path(path)
     paths = _paths(directory, suffix)
     rig_paths = _paths(directory, suffix, RIG_KINDS)
     files = {paths[kind]: data[kind] for kind in KINDS}

@@ -6,6 +6,8 @@ from typing import Optional
 
 import numpy as np
 
+from .._geometry import unit_quaternion
+
 # The three parts every model has, in the order of its files.
 KINDS = ("cameras", "images", "points3D")
 # The two parts a COLMAP 3.12+ model adds: rigs of sensors, and frames (what one rig captured
@@ -57,7 +59,12 @@ class Image:
         self.id, self.camera_id, self.name = int(self.id), int(self.camera_id), str(self.name)
         self.qvec = np.asarray(self.qvec, dtype=np.float64).reshape(-1)
         self.tvec = np.asarray(self.tvec, dtype=np.float64).reshape(-1)
-        self.xys = np.asarray(self.xys, dtype=np.float64).reshape(-1, 2)
+        xys = np.asarray(self.xys, dtype=np.float64)
+        if xys.size and (xys.ndim != 2 or xys.shape[1] != 2):
+            # A reshape would pair (2, n) keypoints up wrongly without a word.
+            raise ValueError(f"image {self.id}: xys must have shape (n, 2), one row (x, y) per keypoint, "
+                             f"got {xys.shape}.")
+        self.xys = xys.reshape(-1, 2)
         self.point3D_ids = np.asarray(self.point3D_ids, dtype=np.int64).reshape(-1)
 
     def __eq__(self, other):
@@ -199,7 +206,7 @@ def _rotate(q, v):
 def compose_poses(first, second) -> np.ndarray:
     """``first ∘ second`` of two poses ``(qw, qx, qy, qz, tx, ty, tz)`` (apply `second` first),
     quaternions normalised, in float64 on the host."""
-    q1, q2 = first[:4] / np.linalg.norm(first[:4]), second[:4] / np.linalg.norm(second[:4])
+    q1, q2 = unit_quaternion(first[:4]), unit_quaternion(second[:4])
     return np.r_[_quaternion_product(q1, q2), _rotate(q1, second[4:]) + first[4:]]
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, COLMAP_SUPPORTED, colmap_unsupported_hint
+from .._files import odd_number_token
 from ._checks import INT32_MAX, UINT32_MAX, Locator
 from ._model import SENSOR_TYPES, Camera, Frame, Image, Point3D, Reconstruction, Rig, RigSensor
 
@@ -58,16 +59,24 @@ class _TextFile:
         return f"{self.path}:{line_no}"
 
 
+def _refuse_odd_numbers(tokens, where, what):
+    odd = odd_number_token(tokens)
+    if odd is not None:
+        raise ValueError(f"{where}: {what} must be a plain number (ASCII digits, no '_'), got {odd!r}.")
+
+
 def _parse_ints(tokens, where, what, low=None, high=None):
+    _refuse_odd_numbers(tokens, where, what)
     try:
         values = np.array(tokens, dtype=np.int64)
     except (ValueError, OverflowError):
         for t in tokens:
             try:
-                int(t)
+                value = int(t)
             except ValueError:
                 raise ValueError(f"{where}: {what} must be an integer, got {t!r}.") from None
-            raise ValueError(f"{where}: {what} {t} does not fit in 64 bits.") from None
+            if not -2**63 <= value < 2**63:
+                raise ValueError(f"{where}: {what} {t} does not fit in 64 bits.") from None
         raise
     values = values.reshape(-1)
     if low is not None and (values < low).any():
@@ -80,6 +89,7 @@ def _parse_ints(tokens, where, what, low=None, high=None):
 
 
 def _parse_floats(tokens, where, what):
+    _refuse_odd_numbers(tokens, where, what)
     try:
         values = np.array(tokens, dtype=np.float64).reshape(-1)
     except ValueError:
