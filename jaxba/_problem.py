@@ -304,6 +304,10 @@ class Problem(eqx.Module):
             raise TypeError(f"residual must be a function of one observation, got {type(residual).__name__}.")
         camera_index = np.asarray(camera_index)
         point_index = np.asarray(point_index)
+        if isinstance(observations, list) and all(
+                isinstance(leaf, (int, float)) for leaf in jax.tree_util.tree_leaves(observations)):
+            # A nested list of numbers is one array, as numpy reads it, not a pytree of scalars.
+            observations = np.asarray(observations, dtype=np.float64)
         observations = jax.tree_util.tree_map(np.asarray, observations)
         obs_leaves = jax.tree_util.tree_leaves(observations)
         if not obs_leaves:
@@ -316,6 +320,9 @@ class Problem(eqx.Module):
                     f"every observations array needs one entry per observation ({n_obs}), got "
                     f"shape {leaf.shape}."
                 )
+        for name, size in (("num_cameras", num_cameras), ("num_points", num_points)):
+            if size is not None and (isinstance(size, bool) or not isinstance(size, (int, np.integer))):
+                raise TypeError(f"{name} must be an int, got {type(size).__name__} {size!r}.")
         if num_cameras is None:
             # A camera may be named by a term row only.
             num_cameras = max([int(camera_index.max())] + [int(np.max(t.camera_index)) for t in terms

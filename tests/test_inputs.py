@@ -234,3 +234,22 @@ def test_a_text_model_beside_a_stray_binary_file_is_read_and_written_as_text(tmp
     assert model_format(model) == "text"
     colmap.write_binary(tmp_path / "binary", colmap.Reconstruction({}, {}, {}))
     assert model_format(tmp_path / "binary") == "binary"
+
+
+def test_problem_sizes_must_be_ints_and_nested_lists_of_observations_are_one_array():
+    import jaxba
+
+    for keyword in (dict(num_cameras=2.0), dict(num_points=True)):
+        with pytest.raises(TypeError, match=r"num_(cameras|points) must be an int, got (float 2.0|bool True)"):
+            jaxba.Problem.build(jaxba.SnavelyReprojection(), [0, 0], [0, 0], np.ones((2, 2)), **keyword)
+    problem = jaxba.Problem.build(jaxba.SnavelyReprojection(), [0, 0], [0, 1], [[1.0, 2.0], [3.0, 4.0]])
+    np.testing.assert_array_equal(problem.observations, [[1, 2], [3, 4]])
+
+
+def test_a_byte_order_mark_does_not_hide_the_first_colmap_record(tmp_path):
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "cameras.txt").write_text("\ufeff1 PINHOLE 640 480 500 500 320 240\n", encoding="utf-8")
+    (model / "images.txt").write_text("")
+    (model / "points3D.txt").write_text("")
+    assert colmap.read_text(model).cameras[1].params.tolist() == [500, 500, 320, 240]

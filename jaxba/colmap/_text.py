@@ -21,7 +21,8 @@ class _TextFile:
     def __init__(self, path: Path, kind: str):
         self.path = path
         try:
-            self.lines = path.read_text(encoding="utf-8").splitlines()
+            # utf-8-sig: a byte-order mark, as some Windows editors write, is not part of the first line.
+            self.lines = path.read_text(encoding="utf-8-sig").splitlines()
         except UnicodeDecodeError as e:
             raise ValueError(f"{path}: is not UTF-8 text ({e}); is it a binary file?") from e
         self.kind = kind
