@@ -617,7 +617,7 @@ TARGET_TOLERANCE = 1e-3  # "Ceres' final cost within 0.1 %"
 
 
 def time_to_reach(trace, target):
-    """The first time in `trace` ([[seconds, cost, accepted], ...]) at which the cost is at most
+    """The first time in `trace` ([[seconds, cost, accepted, ...], ...]) at which the cost is at most
     `target`, or None."""
     k = iterations_to_reach(trace, target)
     return None if k is None else trace[k][0]
@@ -625,7 +625,7 @@ def time_to_reach(trace, target):
 
 def iterations_to_reach(trace, target):
     """The first iteration of `trace` whose cost is at most `target`, or None."""
-    return next((i for i, (_, cost, _) in enumerate(trace or ()) if cost <= target), None)
+    return next((i for i, (_, cost, *_) in enumerate(trace or ()) if cost <= target), None)
 
 
 def compute_time_to_target(results, rerun_jaxba):

@@ -32,8 +32,8 @@ def cost_vs_time(report, out_dir, plt):
     for r in rows:
         style = STYLE.get(r["solver"], {})
         if r.get("trace"):
-            seconds = [max(t, 1e-3) for t, _, _ in r["trace"]]
-            costs = [c for _, c, _ in r["trace"]]
+            seconds = [max(step[0], 1e-3) for step in r["trace"]]
+            costs = [step[1] for step in r["trace"]]
             # A rejected step leaves the cost where it was: draw the best cost so far.
             best = [min(costs[: i + 1]) for i in range(len(costs))]
             ax.step(seconds, best, where="post", label=f"{r['solver']} ({r['iterations']} it)",
