@@ -253,3 +253,15 @@ def test_a_byte_order_mark_does_not_hide_the_first_colmap_record(tmp_path):
     (model / "images.txt").write_text("")
     (model / "points3D.txt").write_text("")
     assert colmap.read_text(model).cameras[1].params.tolist() == [500, 500, 320, 240]
+
+
+def test_an_image_name_without_its_nul_is_named_not_misread(tmp_path):
+    rec = colmap.Reconstruction(
+        {1: colmap.Camera(1, "PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])},
+        {1: colmap.Image(1, [1, 0, 0, 0], [0, 0, 0], 1, "a.png", [[1.0, 2.0]], [-1]),
+         2: colmap.Image(2, [1, 0, 0, 0], [0, 0, 1], 1, "b.png", [[3.0, 4.0]], [-1])}, {})
+    colmap.write_binary(tmp_path / "model", rec)
+    images = tmp_path / "model" / "images.bin"
+    images.write_bytes(images.read_bytes().replace(b"a.png\0", b"a.png", 1) + b"\0")
+    with pytest.raises(ValueError, match=r"the name of image 1 holds the control byte .*terminating NUL is missing"):
+        colmap.read_binary(tmp_path / "model")

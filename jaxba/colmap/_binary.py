@@ -49,6 +49,12 @@ class _BinaryFile:
         if end < 0:
             raise ValueError(f"{self.where()}: the file is truncated: {what} has no terminating NUL.")
         raw = self.data[self.pos:end]
+        control = next((i for i, byte in enumerate(raw) if byte < 0x20), None)
+        if control is not None:
+            # Names are file paths. Where a name's NUL is missing, the next NUL lies in the binary
+            # records after it, whose small integers are control bytes.
+            raise ValueError(f"{self.where()}: {what} holds the control byte 0x{raw[control]:02x} at its "
+                             f"byte {control}: its terminating NUL is missing, or the file is damaged.")
         try:
             text = raw.decode("utf-8")
         except UnicodeDecodeError as e:
