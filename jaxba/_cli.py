@@ -98,7 +98,8 @@ def _parser():
         p.add_argument(f"--perturb-{name}", type=_non_negative, default=0.0, metavar="SIGMA",
                        help=f"BAL: add Gaussian noise of standard deviation SIGMA to {what} "
                             f"before the solve, as Ceres' bundle_adjuster does (default 0)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of the --perturb-* noise (default 0; used only with a --perturb-* option)")
+    p.add_argument("--seed", type=_non_negative_int, default=0,
+                   help="seed of the --perturb-* noise (default 0; used only with a --perturb-* option)")
     p.add_argument("--eta", type=_forcing_tolerance, default=None,
                    help="PCG forcing tolerance, in (0, 1] (default 0.1 in float64, 0.01 in float32; used "
                         "only where PCG solves: --linear-solver pcg, or auto on a large or float32 problem)")
@@ -226,7 +227,8 @@ def _number(text, kind=float):
     try:
         return kind(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
 
 
 def _non_negative(text):

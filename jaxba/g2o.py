@@ -220,8 +220,9 @@ def _check_gauge(graph: PoseGraph, fixed) -> None:
     if loose:
         members = np.flatnonzero(label == loose[0])
         where = f"{graph.path}: " if graph.path else ""
+        holds = "holds" if len(loose) == 1 else "hold"
         raise ValueError(
-            f"{where}the graph has {count} connected parts, and {len(loose)} of them {'holds' if len(loose) == 1 else 'hold'} no fixed vertex "
+            f"{where}the graph has {count} connected parts, and {len(loose)} of them {holds} no fixed vertex "
             f"(vertex {graph.vertex_ids[members[0]]} and {members.size - 1} others are joined to none); their "
             f"poses are defined only up to a rigid motion. Add a FIX line for a vertex of each part, or pass "
             f"fixed= (the rows to hold; fixed=[] leaves the gauge free).")

@@ -152,8 +152,9 @@ def test_a_ply_file_must_hold_what_its_header_declares(tmp_path, text, message):
 
 def test_ply_vertices_after_another_element_and_with_colours_are_read(tmp_path):
     path = tmp_path / "p.ply"
+    colour = "property uchar red\nproperty uchar green\nproperty uchar blue\n"
     path.write_text(PLY_HEAD + "element face 1\nproperty list uchar int vertex_indices\nelement vertex 1\n" + XYZ
-                    + "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n3 0 0 0\n7 8 9 1 2 3\n")
+                    + colour + "end_header\n3 0 0 0\n7 8 9 1 2 3\n")
     np.testing.assert_array_equal(ply.read_points(path), [[7, 8, 9]])
     empty = tmp_path / "empty.ply"
     ply.write_points(empty, np.zeros((0, 3)), np.zeros((0, 3)))
@@ -222,7 +223,8 @@ def test_cli_refuses_a_dangling_output_link_and_sparse_on_a_colmap_model(tmp_pat
     model = tmp_path / "model"
     colmap.write_text(model, colmap.Reconstruction({}, {}, {}))
     assert main(["solve", str(model), "--linear-solver", "sparse"]) == 2
-    assert "--linear-solver sparse: solves problems whose only reduced unknowns are the cameras" in capsys.readouterr().err
+    refusal = "--linear-solver sparse: solves problems whose only reduced unknowns are the cameras"
+    assert refusal in capsys.readouterr().err
 
 
 def test_a_text_model_beside_a_stray_binary_file_is_read_and_written_as_text(tmp_path):
