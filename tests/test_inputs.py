@@ -267,3 +267,16 @@ def test_an_image_name_without_its_nul_is_named_not_misread(tmp_path):
     images.write_bytes(images.read_bytes().replace(b"a.png\0", b"a.png", 1) + b"\0")
     with pytest.raises(ValueError, match=r"the name of image 1 holds the control byte .*terminating NUL is missing"):
         colmap.read_binary(tmp_path / "model")
+
+
+def test_a_big_endian_count_in_a_colmap_binary_file_is_explained(tmp_path):
+    import struct
+
+    rec = colmap.Reconstruction({1: colmap.Camera(1, "PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0])}, {}, {})
+    colmap.write_binary(tmp_path / "model", rec)
+    cameras = tmp_path / "model" / "cameras.bin"
+    cameras.write_bytes(struct.pack(">Q", 1) + cameras.read_bytes()[8:])
+    with pytest.raises(ValueError, match=r"cameras.bin at byte \d+: the file is truncated: .*; the file claims "
+                                         r"72057594037927936 cameras, more than its 64 bytes can hold \(2\).*"
+                                         r"not a little-endian COLMAP cameras.bin"):
+        colmap.read_binary(tmp_path / "model")

@@ -20,6 +20,7 @@ class _BinaryFile:
         self.path = path
         self.data = path.read_bytes()
         self.pos = 0
+        self.hint = None  # added to the message of a truncated read
 
     def where(self, pos=None):
         return f"{self.path} at byte {self.pos if pos is None else pos}"
@@ -28,7 +29,7 @@ class _BinaryFile:
         if self.pos + size > len(self.data):
             raise ValueError(f"{self.where()}: the file is truncated: reading {what} needs {size} "
                              f"bytes but only {len(self.data) - self.pos} remain (file size "
-                             f"{len(self.data)}).")
+                             f"{len(self.data)})" + (f"; {self.hint}." if self.hint else "."))
 
     def unpack(self, fmt, what):
         size = struct.calcsize(fmt)
@@ -76,13 +77,20 @@ def _finite(values, f, pos, what):
     return values
 
 
-def _reader(kind: str, counted: str, last: str, parse):
+def _reader(kind: str, counted: str, last: str, parse, smallest: str):
     """The reader of one binary file: a u64 count of records, then `parse(f, i, count)` of
-    each, whose position goes to the locator (where a duplicate id raises)."""
+    each, whose position goes to the locator (where a duplicate id raises). `smallest` is the
+    struct format of a record's fixed part, its least size."""
 
     def read(path: Path, locate: Locator) -> dict:
         f = _BinaryFile(path)
         (count,) = f.unpack("<Q", f"the number of {counted}")
+        room = (len(f.data) - f.pos) // struct.calcsize(smallest)
+        if count > room:
+            # Truncation then says why: a big-endian count, or a damaged one, reads as ~1e17.
+            f.hint = (f"the file claims {count} {counted}, more than its {len(f.data)} bytes can hold "
+                      f"({room}): it is truncated, its count is damaged, or it is not a little-endian "
+                      f"COLMAP {kind}.bin")
         records = {}
         for i in range(count):
             start = f.pos
@@ -165,9 +173,9 @@ def _point(f: _BinaryFile, i: int, count: int) -> Point3D:
 
 # The readers of the three files, in the order of KINDS.
 READERS = (
-    _reader("cameras", "cameras", "camera", _camera),
-    _reader("images", "images", "image", _image),
-    _reader("points3D", "points", "point3D", _point),
+    _reader("cameras", "cameras", "camera", _camera, "<iiQQ"),
+    _reader("images", "images", "image", _image, "<i7dicQ"),
+    _reader("points3D", "points", "point3D", _point, "<Q3d3BdQ"),
 )
 
 
@@ -220,7 +228,7 @@ def _frame(f: _BinaryFile, i: int, count: int) -> Frame:
 
 
 # The readers of rigs.bin and frames.bin, in the order of RIG_KINDS.
-RIG_READERS = (_reader("rigs", "rigs", "rig", _rig), _reader("frames", "frames", "frame", _frame))
+RIG_READERS = (_reader("rigs", "rigs", "rig", _rig, "<II"), _reader("frames", "frames", "frame", _frame, "<II7dI"))
 
 
 def contents(rec: Reconstruction) -> dict:
