@@ -539,6 +539,13 @@ def _solve(args) -> int:
                          parameter_tolerance=args.parameter_tolerance, time_limit=args.time_limit,
                          callback=None if cache else monitor)
     chosen = type(structure.resolve_linear_solver(linear_solver, params.points.dtype)).__name__
+    # Options that this solve does not use are said to be unused, not dropped without a word.
+    if args.eta is not None and chosen != "SchurPCG":
+        print(f"note: --eta is PCG's forcing tolerance; this solve uses {chosen}, which does not use it.",
+              file=sys.stderr, flush=True)
+    if args.seed != 0 and _perturbation(args) is None:
+        print("note: --seed seeds the --perturb-* noise; without a --perturb-* option it does nothing.",
+              file=sys.stderr, flush=True)
     dtype = "float32" if args.float32 else "float64"
     device = jax.devices()[0]
     device_name = device.platform if device.device_kind.lower() == device.platform else (

@@ -55,9 +55,12 @@ def test_options_of_a_ba_user_reach_the_solve_and_the_json(small_file, capsys):
     assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--max-iterations", "6",
                  "--loss", "cauchy:2", "--pose", "se3", "--perturb-points", "0.05", "--seed", "1",
                  "--gradient-tolerance", "1e-12", "--parameter-tolerance", "1e-9",
-                 "--function-tolerance", "1e-9"]) == 0
+                 "--function-tolerance", "1e-9", "--eta", "0.5"]) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
+    # --eta is PCG's, and this small problem is solved by DenseSchur: said, not dropped silently.
+    assert "note: --eta is PCG's forcing tolerance; this solve uses DenseSchur" in captured.err
+    assert "--seed seeds" not in captured.err
     assert (summary["loss"], summary["pose"], summary["device"]) == ("cauchy:2", "se3", "cpu")
     assert summary["perturbation"] == {"rotation": 0.0, "translation": 0.0, "points": 0.05, "seed": 1}
     assert summary["cost_convention"] == "0.5*sum(rho(|residual|^2))"
@@ -81,8 +84,10 @@ def test_options_of_a_ba_user_reach_the_solve_and_the_json(small_file, capsys):
                                                ("--parameter-tolerance", "PARAMETER_TOLERANCE")])
 def test_gradient_and_parameter_tolerances_reach_the_solve(small_file, capsys, flag, termination):
     assert main(["solve", "--no-compilation-cache", str(small_file), "--json", "--quiet",
-                 "--max-iterations", "3", flag, "1e30"]) == 0
-    assert json.loads(capsys.readouterr().out)["termination"] == termination
+                 "--max-iterations", "3", flag, "1e30", "--seed", "3"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["termination"] == termination
+    assert "note: --seed seeds the --perturb-* noise; without a --perturb-* option it does nothing." in captured.err
 
 
 def test_time_limit_and_verbose_reach_the_solve(small_file, tmp_path, capsys):
