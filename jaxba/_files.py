@@ -226,6 +226,9 @@ def odd_number_token(tokens):
     """The first of `tokens` that Python's or numpy's number parsing accepts but no file format
     writes, or ``None``: digit separators (``float("1e5_0")`` is 1e50) and non-ASCII digits
     (``int("١")`` is 1)."""
+    joined = "".join(tokens)  # one C-speed test for the common case, where every token is plain
+    if "_" not in joined and joined.isascii():
+        return None
     for token in tokens:
         if "_" in token or not token.isascii():
             return token

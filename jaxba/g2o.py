@@ -199,9 +199,10 @@ def to_problem(graph: PoseGraph, *, fixed=None, dtype=None):
     values; by default the file's ``FIX`` vertices, or the first vertex when there are none (the
     gauge GTSAM's reference runs fix with a prior). An information matrix that is not positive
     definite is refused, naming its line."""
-    if fixed is None:
-        _check_gauge(graph, _fixed_or_default(graph, None))
+    chosen_by_default = fixed is None
     fixed = _fixed_or_default(graph, fixed)
+    if chosen_by_default:
+        _check_gauge(graph, fixed)
     return pose_graph_problem(graph.poses, graph.edges, graph.measurements, graph.information,
                               fixed=tuple(int(v) for v in fixed), dtype=dtype, where=_edge_line(graph))
 
