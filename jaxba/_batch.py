@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._problem import BAParams, CameraPairs, Fix, Problem
+from ._problem import BAParams, CameraPairs, Fix, Problem, default_pair_order, order_pairs
 from ._structure import structure_of
 
 
@@ -83,7 +83,7 @@ def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observ
             f"down to {num_pairs} pairs in {num_blocks} blocks."
         )
     dummy = np.full((extra_pairs,), dummy_observation, np.int32)
-    # Padded pairs go to the last block, so the block indices stay sorted.
+    # Padded pairs go to the last block, so block indices sorted by block stay sorted.
     last_block = np.full((extra_pairs,), num_blocks - 1, np.int32)
     zeros = np.zeros((extra_blocks,), np.int32)
     return CameraPairs(
@@ -93,6 +93,7 @@ def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observ
         block_row=_concatenate([pairs.block_row, zeros]),
         block_col=_concatenate([pairs.block_col, zeros]),
         num_blocks=num_blocks,
+        sorted_by_block=pairs.sorted_by_block,
     )
 
 
@@ -127,7 +128,10 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         num_pair_blocks = pairs.num_blocks if num_pair_blocks is None else num_pair_blocks
         if num_pairs > pairs.observation_a.shape[0] and extra == 0:
             raise ValueError("padding camera pairs needs at least one padded observation to point at.")
-        pairs = _pad_pairs(pairs, num_pairs, num_pair_blocks, num_observations - 1)
+        # The order the padded block count calls for: problems padded alike (a batch, one size
+        # class) then agree in it, which is static.
+        pairs = order_pairs(_pad_pairs(pairs, num_pairs, num_pair_blocks, num_observations - 1),
+                            default_pair_order(num_pair_blocks))
     dtype = params.points.dtype
     unknown = sorted(set(term_rows or {}) - {term.name for term in problem.terms})
     if unknown:

@@ -6,6 +6,7 @@ Everything it returns that depends on values (indices, observations) is a traced
 sizes are static, so a new problem of the same sizes does not recompile.
 """
 
+import dataclasses
 import warnings
 from typing import Callable, Optional
 
@@ -156,9 +157,13 @@ class FunctionResidual(eqx.Module):
 
 class CameraPairs(eqx.Module):
     """For each pair ``a < b`` of observations of one point, the off-diagonal block
-    ``(camera_index[a], camera_index[b])`` of the reduced camera matrix it adds to. Sorted by
-    block. ``S`` is symmetric, so the pairs ``b > a`` are implied (their blocks are the
-    transposes), and the pairs ``a == a`` are the Schur-Jacobi diagonal."""
+    ``(camera_index[a], camera_index[b])`` of the reduced camera matrix it adds to. ``S`` is
+    symmetric, so the pairs ``b > a`` are implied (their blocks are the transposes), and the
+    pairs ``a == a`` are the Schur-Jacobi diagonal.
+
+    The blocks are numbered in the order of their ``(row, column)``. The pairs are sorted by
+    block (`sorted_by_block`) or lie in the order of their observations, point by point (see
+    `build_camera_pairs`); each block's pairs come in the same order either way."""
 
     observation_a: Int[Array, " n_pairs"]
     observation_b: Int[Array, " n_pairs"]
@@ -166,6 +171,7 @@ class CameraPairs(eqx.Module):
     block_row: Int[Array, " n_blocks"]
     block_col: Int[Array, " n_blocks"]
     num_blocks: int = eqx.field(static=True)
+    sorted_by_block: bool = eqx.field(static=True, default=True)
 
 
 class Problem(eqx.Module):
@@ -680,10 +686,26 @@ def _check_all_used(index, size, what, by="observation"):
         )
 
 
-def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> CameraPairs:
-    """All pairs ``a < b`` of observations that share a point, grouped by camera block.
+# The most camera-pair blocks for which `build_camera_pairs` leaves the pairs in observation
+# order on CPU: 1024 blocks of 9×9 float64 sums are 650 KB, within a core's 1 MiB L2 cache.
+POINT_ORDER_MAX_BLOCKS = 1024
+
+
+def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
+                       sorted_by_block: Optional[bool] = None) -> CameraPairs:
+    """All pairs ``a < b`` of observations that share a point, and the camera block of each.
 
     ``camera_index``/``point_index`` must be sorted by point (as `Problem.build` leaves them).
+    `sorted_by_block`: the pairs sorted by block, or left in observation order, point by
+    point; ``None`` chooses the latter on CPU for at most `POINT_ORDER_MAX_BLOCKS` blocks, the
+    former otherwise. A pair's product gathers the Jacobian rows of its two observations, which
+    in observation order lie next to those of the pairs before it, and adds into its block's
+    sum, which is then written in no order: cheap while every block's sum stays in the L2
+    cache. Measured on 2 cores, solves of 10 iterations (`bench/pair_order.py`): 0.85× the
+    time of block order on problem-16 (120 blocks), 0.98-0.99× on problem-21 and -49, but
+    1.07-1.11× on the COLMAP models (2,119 and 8,874 blocks), which keep block order. The matrix
+    is the same to the bit (each block sums its pairs in the same order). Accelerators keep
+    block order, whose sorted scatter-add was not measured against the other there.
     """
     camera_index = np.asarray(camera_index)
     point_index = np.asarray(point_index)
@@ -702,17 +724,40 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points) -> Ca
     first_of_group = np.repeat(np.cumsum(later) - later, later)
     obs_b = obs_a + 1 + (np.arange(n_pairs) - first_of_group)
     block = camera_index[obs_a].astype(np.int64) * num_cameras + camera_index[obs_b]
-    order = np.argsort(block, kind="stable")
-    obs_a, obs_b, block = obs_a[order], obs_b[order], block[order]
     unique_blocks, block_index = np.unique(block, return_inverse=True)
-    return CameraPairs(
+    pairs = CameraPairs(
         observation_a=jnp.asarray(obs_a.astype(np.int32)),
         observation_b=jnp.asarray(obs_b.astype(np.int32)),
         block_index=jnp.asarray(block_index.astype(np.int32)),
         block_row=jnp.asarray((unique_blocks // num_cameras).astype(np.int32)),
         block_col=jnp.asarray((unique_blocks % num_cameras).astype(np.int32)),
         num_blocks=int(unique_blocks.shape[0]),
+        sorted_by_block=False,
     )
+    if sorted_by_block is None:
+        sorted_by_block = default_pair_order(pairs.num_blocks)
+    return order_pairs(pairs, sorted_by_block)
+
+
+def default_pair_order(num_blocks: int) -> bool:
+    """`CameraPairs.sorted_by_block` for pair lists of `num_blocks` blocks (`build_camera_pairs`;
+    `jaxba.pad` applies it to the padded count, so that problems padded alike agree)."""
+    return jax.default_backend() != "cpu" or num_blocks > POINT_ORDER_MAX_BLOCKS
+
+
+def order_pairs(pairs: CameraPairs, sorted_by_block: bool) -> CameraPairs:
+    """`pairs` sorted by block, or in observation order (by first, then second observation);
+    within each block the pairs keep their order either way."""
+    if pairs.sorted_by_block == sorted_by_block:
+        return pairs
+    a, b, block = pairs.observation_a, pairs.observation_b, pairs.block_index
+    if any(isinstance(x, jax.core.Tracer) for x in (a, b, block)):
+        order = jnp.argsort(block, stable=True) if sorted_by_block else jnp.lexsort((b, a))
+    else:
+        a, b, block = np.asarray(a), np.asarray(b), np.asarray(block)
+        order = np.argsort(block, kind="stable") if sorted_by_block else np.lexsort((b, a))
+    return dataclasses.replace(pairs, observation_a=jnp.asarray(a[order]), observation_b=jnp.asarray(b[order]),
+                               block_index=jnp.asarray(block[order]), sorted_by_block=bool(sorted_by_block))
 
 
 def gathered(problem: Problem, params: BAParams, k=None):

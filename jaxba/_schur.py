@@ -257,7 +257,7 @@ def _camera_pair_blocks(system: ReducedSystem):
     pairs = system.camera_pairs
     return system.normal.incidence.across_shards(blocks.chunked_segment_sum(
         lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
-        pairs.block_index, pairs.num_blocks, indices_are_sorted=True,
+        pairs.block_index, pairs.num_blocks, indices_are_sorted=pairs.sorted_by_block,
     ))
 
 
@@ -288,7 +288,8 @@ def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
         return gauss_newton_coupling(J_stacked, J_stacked, J.points, system.V_inv[point[a]], a, d)
 
     summed = normal.incidence.across_shards(
-        blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=True))
+        blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks,
+                                   indices_are_sorted=pairs.sorted_by_block))
     return summed, _member_slots(system.blocks, members)[1]
 
 

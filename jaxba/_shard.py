@@ -336,6 +336,7 @@ def _shard_problem(problem: Problem, o0: int, o1: int, p0: int, p1: int) -> Prob
             observation_b=jnp.asarray(np.asarray(pairs.observation_b)[mine] - o0),
             block_index=jnp.asarray(np.asarray(pairs.block_index)[mine]),
             block_row=pairs.block_row, block_col=pairs.block_col, num_blocks=pairs.num_blocks,
+            sorted_by_block=pairs.sorted_by_block,
         )
     return Problem(
         residual=problem.residual,

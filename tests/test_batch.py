@@ -40,6 +40,33 @@ def test_padded_solve_equals_unpadded():
     np.testing.assert_array_equal(grown.params.points[24:], padded_init.points[24:])
 
 
+def test_padding_orders_the_camera_pairs_by_the_padded_block_count(monkeypatch):
+    """The pair lists' order (by block, or by observation on CPU for few blocks) is static, so
+    `pad` takes it from the padded block count: problems on either side of the threshold stack
+    into one batch, and padding keeps every pair."""
+    from jaxba import _problem
+    small, small_init = small_problem(0, 4, 24)
+    large, large_init = small_problem(1, 6, 30)
+    monkeypatch.setattr(_problem, "POINT_ORDER_MAX_BLOCKS", small.camera_pairs.num_blocks)
+    rebuilt = [eqx.tree_at(lambda p: p.camera_pairs, p, _problem.build_camera_pairs(
+        p.camera_index, p.point_index, p.num_cameras, p.num_points)) for p in (small, large)]
+    assert [p.camera_pairs.sorted_by_block for p in rebuilt] == [jax.default_backend() != "cpu", True]
+    stacked, _ = jaxba.stack(rebuilt, [small_init, large_init])
+    assert stacked.camera_pairs.sorted_by_block and stacked.camera_pairs.block_index.shape[0] == 2
+
+    def pair_set(pairs, n):
+        rows = zip(*(np.asarray(x)[:n].tolist() for x in (pairs.observation_a, pairs.observation_b, pairs.block_index)))
+        return sorted(rows)
+    for p, x in zip(rebuilt, (small_init, large_init)):
+        padded, _ = jaxba.pad(p, x, num_observations=p.num_observations + 1,
+                              num_pairs=p.camera_pairs.observation_a.shape[0] + 3,
+                              num_pair_blocks=large.camera_pairs.num_blocks + 1)
+        pairs = padded.camera_pairs
+        assert pairs.sorted_by_block and np.all(np.diff(np.asarray(pairs.block_index)) >= 0)
+        n = p.camera_pairs.observation_a.shape[0]
+        assert pair_set(pairs, n) == pair_set(p.camera_pairs, n)
+
+
 def test_padded_rows_do_not_loosen_the_parameter_tolerance():
     # Padded rows are fixed copies of a real row. Counted in the step test's ||x||, they made a
     # padded solve call a step small that the plain solve did not; only free parameters count.

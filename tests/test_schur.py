@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import jaxba
+from jaxba._problem import build_camera_pairs
 from jaxba._schur import ReducedSystem, _inverse_3x3, reduced_camera_matrix, schur_solve
 from jaxba._structure import no_fixed
 from jaxba import _blocks as blocks
@@ -47,6 +48,8 @@ def test_schur_step_equals_dense_solve(setup, lam, which):
 
 
 def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
+    """Whichever order the pair lists are in (by block, or by observation as on CPU), and the
+    two orders give the same matrix to the bit."""
     problem, lin, diagonal, H, g, D = setup
     lam = 1e-2
     Hd = H + lam * np.diag(D)
@@ -54,13 +57,22 @@ def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
     S_expected = Hd[:n, :n] - Hd[:n, n:] @ np.linalg.solve(Hd[n:, n:], Hd[n:, :n])
 
     @jax.jit
-    def explicit(lin):
-        system = ReducedSystem.build(problem.structure, problem.camera_pairs, lin.normal, lin.gradient,
+    def explicit(pairs, lin):
+        system = ReducedSystem.build(problem.structure, pairs, lin.normal, lin.gradient,
                                      diagonal, lam, no_fixed(problem.structure))
         return reduced_camera_matrix(system, system.diagonal_blocks()[0])
 
-    S = explicit(lin)
-    np.testing.assert_allclose(S, S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
+    matrices = []
+    for sorted_by_block in (True, False):
+        pairs = build_camera_pairs(problem.camera_index, problem.point_index, problem.num_cameras,
+                                   problem.num_points, sorted_by_block=sorted_by_block)
+        assert pairs.sorted_by_block == sorted_by_block
+        a, b, block = (np.asarray(x) for x in (pairs.observation_a, pairs.observation_b, pairs.block_index))
+        ordered = block if sorted_by_block else a
+        assert np.all(np.diff(ordered) >= 0) and np.all(a < b)
+        matrices.append(explicit(pairs, lin))
+        np.testing.assert_allclose(matrices[-1], S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
+    np.testing.assert_array_equal(matrices[0], matrices[1])
 
 
 def test_truncated_pcg_approaches_cholesky_as_eta_shrinks(setup):
