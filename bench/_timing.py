@@ -12,7 +12,7 @@ def compile_and_solve(problem, params, solver, repeats=1):
     apart), then `repeats` warm solves with jaxba's BLAS thread limit; `solve_s` is the fastest."""
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
     compile_s = time.perf_counter() - t0
     solve_s = float("inf")
     with jaxba.limit_blas_threads():

@@ -68,7 +68,7 @@ def run_jaxba(path, linear_solver, repeats, eta, pose="angle_axis"):
     solver = jaxba.LevenbergMarquardt(linear_solver=ls)
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats + 1):  # the first run warms caches; the rest are timed

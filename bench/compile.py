@@ -5,7 +5,7 @@
 
 Each problem and dtype is measured in a fresh process (x64 is a process setting), with the
 automatic linear solver and the persistent compilation cache off, as `jaxba solve` compiles:
-``jax.jit(jaxba.solve, ...).lower(...).compile()``, repeated after ``jax.clear_caches()``; the
+``jax.jit(jaxba.solve, ...).lower(...).compile(jaxba.compiler_options())``, repeated after ``jax.clear_caches()``; the
 minimum of the repeats is reported, since compile times on a shared machine vary by 10-30 %.
 To compare two commits, run this file from a `git worktree` of each, alternating.
 """
@@ -36,7 +36,7 @@ def measure(path: str, float32: bool, repeats: int) -> dict:
         lowered = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
             problem, params, solver=jaxba.LevenbergMarquardt(), throw=False)
         t1 = time.perf_counter()
-        lowered.compile()
+        lowered.compile(jaxba.compiler_options())
         lowers.append(t1 - t0)
         compiles.append(time.perf_counter() - t1)
     solver = problem.structure.automatic_linear_solver(params.points.dtype)

@@ -66,7 +66,7 @@ def worker(args):
         low_memory={"auto": None, "on": True, "off": False}[args.low_memory])
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
     phases["compiled"] = (time.perf_counter() - t0, peak_mib())
     analysis = compiled.memory_analysis()
     start = [time.perf_counter()]

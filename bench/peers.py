@@ -193,7 +193,7 @@ def worker_jaxba(data, cfg, variant):
         parameter_tolerance=cfg["parameter_tolerance"])
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
     compile_s = time.perf_counter() - t0
     extras = cfg.get("extras", True)  # the cached compile and the traced run
     cached_compile_s = None
@@ -208,7 +208,7 @@ def worker_jaxba(data, cfg, variant):
             jax.clear_caches()
             t0 = time.perf_counter()
             jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-                problem, params, solver=solver, throw=False).compile()
+                problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
             cached_compile_s = time.perf_counter() - t0
         jax.config.update("jax_compilation_cache_dir", None)
         shutil.rmtree(cache_dir, ignore_errors=True)
@@ -252,7 +252,7 @@ def traced_run(jax, jaxba, problem, params, solver):
         trace.append([time.perf_counter(), float(info.cost), bool(info.accepted)])
 
     traced = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=dataclasses.replace(solver, callback=note), throw=False).compile()
+        problem, params, solver=dataclasses.replace(solver, callback=note), throw=False).compile(jaxba.compiler_options())
     jax.block_until_ready(traced(problem, params))
     trace.clear()
     t0 = time.perf_counter()

@@ -59,7 +59,7 @@ def worker(args):
     return_freed_host_memory()  # as jaxba.solve and the CLI do before a large solve
     t0 = time.perf_counter()
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(problem, params))
     t0 = time.perf_counter()

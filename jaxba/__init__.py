@@ -116,6 +116,7 @@ from ._solve import (
     Monitor as Monitor,
     RESULTS as RESULTS,
     Stats as Stats,
+    compiler_options as compiler_options,
     solve as solve,
 )
 from ._device_batch import solve_batch as solve_batch

@@ -569,7 +569,7 @@ def _solve(args) -> int:
     # throw=False: a failed solve is explained below; eqx.error_if's host callback would also
     # keep the executable out of the persistent compilation cache.
     compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile()
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
     compile_seconds = time.perf_counter() - t0
     print(f" {compile_seconds:.2f} s", file=log, flush=True)
     # The compiled function runs outside jaxba.solve's own BLAS limit (see jaxba/_blas.py).

@@ -620,7 +620,7 @@ def solve(
     with limit_blas_threads(blas_threads):
         # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
         # otherwise run after the limit is lifted.
-        solution = jax.block_until_ready(_solve(problem, params, solver, adjoint, False))
+        solution = jax.block_until_ready(_top_level_solve()(problem, params, solver, adjoint, False))
     if not is_concrete(solution.result):
         # Concrete inputs closed over by an outer jax.jit: the solve was staged into that trace,
         # so its failure can only be reported at run time.
@@ -799,8 +799,7 @@ def _check_sharded_params(sharded: ShardedProblem, params: BAParams):
             raise ValueError(f"the observations are {dtype} but the parameters hold {leaf.dtype}; use one dtype.")
 
 
-@eqx.filter_jit
-def _solve(problem, params, solver, adjoint, throw) -> Solution:
+def _solve_impl(problem, params, solver, adjoint, throw) -> Solution:
     if solver is None:
         solver = LevenbergMarquardt()
     if not isinstance(solver, LevenbergMarquardt):
@@ -832,6 +831,37 @@ def _solve(problem, params, solver, adjoint, throw) -> Solution:
     if throw:
         solution = RESULTS.non_finite_initial_cost.error_if(solution, solution.failed)
     return solution
+
+
+_solve = eqx.filter_jit(_solve_impl)
+
+# XLA:CPU options of a solve compiled on its own (a call of `jaxba.solve` with concrete arrays,
+# outside any jax.jit; the options of a solve inside the user's jax.jit are the user's, and
+# jax refuses them on a nested jit). No reductions offloaded to YNNPACK: the Jacobian's
+# transposed broadcasts are reductions over axes of 2 or 3, which ran slower there than as
+# XLA's own loops. Solves of 10 iterations in 0.88-0.92x the time (medians of 15, problem-16,
+# -21, -49 and coke-scene2mesh, both compiled in one process; docs/performance.md), compile
+# times within noise.
+CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+_solve_on_cpu = eqx.filter_jit(_solve_impl, compiler_options=CPU_COMPILER_OPTIONS)
+
+
+def compiler_options() -> dict:
+    """The XLA compiler options `jaxba.solve` compiles its own solves with on this backend
+    (``{}`` off CPU): pass them to your top-level compilation of a function that calls
+    `jaxba.solve`, ``jax.jit(f, compiler_options=jaxba.compiler_options())`` or
+    ``jax.jit(f).lower(...).compile(jaxba.compiler_options())``, for the same speed. jax
+    accepts them on a top-level jit only."""
+    return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
+def _top_level_solve():
+    """`_solve`, or on CPU and outside any trace its copy compiled with `CPU_COMPILER_OPTIONS`.
+    Concrete arrays closed over by an outer jax.jit reach `solve` as concrete arrays, but the
+    solve is staged into that trace: a new array is a tracer there."""
+    if jax.default_backend() != "cpu" or isinstance(jnp.zeros(()), jax.core.Tracer):
+        return _solve
+    return _solve_on_cpu
 
 
 def _error_if_out_of_range(problem: Problem) -> Problem:

@@ -60,6 +60,26 @@ def test_solve_under_jit_equals_direct(scene):
     assert bool(jitted.result == direct.result)
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the compiler options are XLA:CPU's")
+def test_a_direct_solve_compiles_with_jaxbas_cpu_options(scene, monkeypatch):
+    """Called with concrete arrays, `solve` compiles with `compiler_options()`, and equals the
+    solve compiled with them by hand; inside the user's jit (also on closed-over arrays, see
+    above) it takes the user's options, since jax refuses options on a nested jit."""
+    from jaxba import _solve
+    problem, truth, start = scene
+    assert jaxba.compiler_options() == {"xla_cpu_experimental_ynn_fusion_type": ""}
+    calls = []
+    on_cpu = _solve._solve_on_cpu
+    monkeypatch.setattr(_solve, "_solve_on_cpu", lambda *args: calls.append(1) or on_cpu(*args))
+    direct = jaxba.solve(problem, start, PCG)
+    assert calls == [1]
+    by_hand = jax.jit(jaxba.solve, static_argnames="solver").lower(problem, start, solver=PCG).compile(
+        jaxba.compiler_options())(problem, start)
+    assert calls == [1]
+    np.testing.assert_allclose(by_hand.params.points, direct.params.points, rtol=1e-12, atol=1e-12)
+    assert int(by_hand.iterations) == int(direct.iterations)
+
+
 def test_plain_function_residual_passes_through_jax_jit_and_vmap(scene):
     problem, truth, start = scene
 
