@@ -1,6 +1,10 @@
-"""The timing the benchmarks share: compile `jaxba.solve` for one problem apart, then run it warm."""
+"""What the benchmarks share: compile `jaxba.solve` for one problem apart, then run it warm; read
+the problems an A/B script is given."""
 
+import argparse
+import sys
 import time
+from pathlib import Path
 
 import jax
 
@@ -21,3 +25,25 @@ def compile_and_solve(problem, params, solver, repeats=1):
             solution = jax.block_until_ready(compiled(problem, params))
             solve_s = min(solve_s, time.perf_counter() - t0)
     return solution, compile_s, solve_s
+
+
+def load_problem(path: Path):
+    """``(problem, params)`` of a BAL file, or of a COLMAP model's folder."""
+    if path.is_dir():
+        problem, params, _ = jaxba.colmap.to_problem(jaxba.colmap.read(path))
+        return problem, params
+    return jaxba.bal.to_problem(jaxba.bal.read(path))
+
+
+def problems_and_repeats(doc: str, defaults: list, script: str):
+    """The command line of an A/B script over problems: ``(paths, repeats)``, the paths given or
+    those of `defaults` that exist; exits naming a path that does not."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("problems", nargs="*", type=Path)
+    parser.add_argument("--repeats", type=int, default=15)
+    args = parser.parse_args()
+    paths = args.problems or [p for p in defaults if p.exists()]
+    missing = [p for p in paths if not p.exists()]
+    if missing:
+        sys.exit(f"{script}: no such problem: {missing[0]}")
+    return paths, args.repeats

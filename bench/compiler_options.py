@@ -9,9 +9,7 @@ once, compiles it with and without the options, and alternates the two: compile 
 costs, and the median solve seconds. A ratio below 1 means the options are faster.
 """
 
-import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -23,6 +21,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxba  # noqa: E402
+from _timing import load_problem, problems_and_repeats  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
@@ -30,15 +29,8 @@ DEFAULTS = [SHARED / "bal" / "problem-16-22106-pre.txt.bz2", SHARED / "bal" / "p
             HERE.parent / "data" / "problem-49-7776-pre.txt.bz2", SHARED / "colmap" / "coke-scene2mesh"]
 
 
-def load(path: Path):
-    if path.is_dir():
-        problem, params, _ = jaxba.colmap.to_problem(jaxba.colmap.read(path))
-        return problem, params
-    return jaxba.bal.to_problem(jaxba.bal.read(path))
-
-
 def measure(path: Path, repeats: int) -> dict:
-    problem, params = load(path)
+    problem, params = load_problem(path)
     solver = jaxba.LevenbergMarquardt(max_iterations=10, function_tolerance=0.0, gradient_tolerance=0.0,
                                       parameter_tolerance=0.0)
     lowered = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(problem, params, solver=solver, throw=False)
@@ -60,20 +52,13 @@ def measure(path: Path, repeats: int) -> dict:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("problems", nargs="*", type=Path)
-    parser.add_argument("--repeats", type=int, default=15)
-    args = parser.parse_args()
-    paths = args.problems or [p for p in DEFAULTS if p.exists()]
-    missing = [p for p in paths if not p.exists()]
-    if missing:
-        sys.exit(f"compiler_options.py: no such problem: {missing[0]}")
+    paths, repeats = problems_and_repeats(__doc__, DEFAULTS, "compiler_options.py")
     print(f"{jax.default_backend()}, {os.cpu_count()} cores; jaxba.compiler_options() = {jaxba.compiler_options()}\n")
     print("| problem | compile s, default | with the options | 10 iterations s, default | with the options | ratio | "
           "final cost, default | with the options |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for path in paths:
-        r = measure(path, args.repeats)
+        r = measure(path, repeats)
         c, s, k = r["compile"], r["solve"], r["cost"]
         print(f"| {r['problem']} | {c['default']:.2f} | {c['jaxba']:.2f} | {s['default']:.3f} | {s['jaxba']:.3f} | "
               f"{s['jaxba'] / s['default']:.2f} | {k['default']:.10g} | {k['jaxba']:.10g} |", flush=True)

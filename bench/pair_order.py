@@ -12,9 +12,7 @@ both orders and alternates them: the reduced matrix alone (median of 3 × repeat
 solves take the same steps. A ratio below 1 means observation order is faster.
 """
 
-import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -27,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxba  # noqa: E402
-from jaxba import bal  # noqa: E402
+from _timing import load_problem, problems_and_repeats  # noqa: E402
 from jaxba._jacobian import linearize  # noqa: E402
 from jaxba._problem import POINT_ORDER_MAX_BLOCKS, build_camera_pairs  # noqa: E402
 from jaxba._schur import ReducedSystem  # noqa: E402
@@ -38,13 +36,6 @@ SHARED = HERE.parent.parent / "shared" / "data"
 DEFAULTS = [SHARED / "bal" / "problem-16-22106-pre.txt.bz2", SHARED / "bal" / "problem-21-11315-pre.txt.bz2",
             HERE.parent / "data" / "problem-49-7776-pre.txt.bz2",
             SHARED / "colmap" / "coke-scene2mesh", SHARED / "colmap" / "mouse-myhan1023"]
-
-
-def load(path: Path):
-    if path.is_dir():
-        problem, params, _ = jaxba.colmap.to_problem(jaxba.colmap.read(path))
-        return problem, params
-    return bal.to_problem(bal.read(path))
 
 
 def alternate(calls: dict, repeats: int) -> dict:
@@ -58,7 +49,7 @@ def alternate(calls: dict, repeats: int) -> dict:
 
 
 def measure(path: Path, repeats: int) -> dict:
-    problem, params = load(path)
+    problem, params = load_problem(path)
     structure = structure_of(problem, params)
     masks = fixed_masks(structure, problem.fixed, params.points.dtype)
     lin = jax.jit(lambda p, x: linearize(p, x, structure, masks))(problem, params)
@@ -87,21 +78,14 @@ def measure(path: Path, repeats: int) -> dict:
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("problems", nargs="*", type=Path)
-    parser.add_argument("--repeats", type=int, default=15)
-    args = parser.parse_args()
-    paths = args.problems or [p for p in DEFAULTS if p.exists()]
-    missing = [p for p in paths if not p.exists()]
-    if missing:
-        sys.exit(f"pair_order.py: no such problem: {missing[0]}")
+    paths, repeats = problems_and_repeats(__doc__, DEFAULTS, "pair_order.py")
     print(f"{jax.default_backend()}, {os.cpu_count()} cores; observation order by default up to "
           f"{POINT_ORDER_MAX_BLOCKS} blocks on CPU\n")
     print("| problem | pairs | blocks | default order | matrix ms, block | observation | ratio | "
           "10-iteration solve s, block | observation | ratio |")
     print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")
     for path in paths:
-        r = measure(path, args.repeats)
+        r = measure(path, repeats)
         f, s = r["form"], r["solve"]
         print(f"| {r['problem']} | {r['pairs']:,} | {r['blocks']:,} | {r['default']} | {f['block'] * 1e3:.1f} | "
               f"{f['observation'] * 1e3:.1f} | {f['observation'] / f['block']:.2f} | {s['block']:.3f} | "
