@@ -725,18 +725,20 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
     obs_b = obs_a + 1 + (np.arange(n_pairs) - first_of_group)
     block = camera_index[obs_a].astype(np.int64) * num_cameras + camera_index[obs_b]
     unique_blocks, block_index = np.unique(block, return_inverse=True)
-    pairs = CameraPairs(
+    if sorted_by_block is None:
+        sorted_by_block = default_pair_order(int(unique_blocks.shape[0]))
+    if sorted_by_block:  # they were made in observation order
+        order = _pair_permutation(obs_a, obs_b, block_index, True)
+        obs_a, obs_b, block_index = obs_a[order], obs_b[order], block_index[order]
+    return CameraPairs(
         observation_a=jnp.asarray(obs_a.astype(np.int32)),
         observation_b=jnp.asarray(obs_b.astype(np.int32)),
         block_index=jnp.asarray(block_index.astype(np.int32)),
         block_row=jnp.asarray((unique_blocks // num_cameras).astype(np.int32)),
         block_col=jnp.asarray((unique_blocks % num_cameras).astype(np.int32)),
         num_blocks=int(unique_blocks.shape[0]),
-        sorted_by_block=False,
+        sorted_by_block=bool(sorted_by_block),
     )
-    if sorted_by_block is None:
-        sorted_by_block = default_pair_order(pairs.num_blocks)
-    return order_pairs(pairs, sorted_by_block)
 
 
 def default_pair_order(num_blocks: int) -> bool:
@@ -751,13 +753,19 @@ def order_pairs(pairs: CameraPairs, sorted_by_block: bool) -> CameraPairs:
     if pairs.sorted_by_block == sorted_by_block:
         return pairs
     a, b, block = pairs.observation_a, pairs.observation_b, pairs.block_index
-    if any(isinstance(x, jax.core.Tracer) for x in (a, b, block)):
-        order = jnp.argsort(block, stable=True) if sorted_by_block else jnp.lexsort((b, a))
-    else:
+    if not any(isinstance(x, jax.core.Tracer) for x in (a, b, block)):
         a, b, block = np.asarray(a), np.asarray(b), np.asarray(block)
-        order = np.argsort(block, kind="stable") if sorted_by_block else np.lexsort((b, a))
+    order = _pair_permutation(a, b, block, sorted_by_block)
     return dataclasses.replace(pairs, observation_a=jnp.asarray(a[order]), observation_b=jnp.asarray(b[order]),
                                block_index=jnp.asarray(block[order]), sorted_by_block=bool(sorted_by_block))
+
+
+def _pair_permutation(a, b, block, sorted_by_block: bool):
+    """The permutation that sorts pairs by block (stably) or by observations, in NumPy for
+    host arrays and in jax for traced ones."""
+    if isinstance(a, np.ndarray):
+        return np.argsort(block, kind="stable") if sorted_by_block else np.lexsort((b, a))
+    return jnp.argsort(block, stable=True) if sorted_by_block else jnp.lexsort((b, a))
 
 
 def gathered(problem: Problem, params: BAParams, k=None):
