@@ -839,9 +839,9 @@ _solve = eqx.filter_jit(_solve_impl)
 # outside any jax.jit; the options of a solve inside the user's jax.jit are the user's, and
 # jax refuses them on a nested jit). No reductions offloaded to YNNPACK: the Jacobian's
 # transposed broadcasts are reductions over axes of 2 or 3, which ran slower there than as
-# XLA's own loops. Solves of 10 iterations in 0.88-0.92x the time (medians of 15, problem-16,
-# -21, -49 and coke-scene2mesh, both compiled in one process; docs/performance.md), compile
-# times within noise.
+# XLA's own loops. Solves of 10 iterations in 0.85-1.00x the time in two runs of
+# bench/compiler_options.py (medians of 15 on problem-16, -21, -49 and coke-scene2mesh, both
+# compiled in one process; docs/performance.md), compile times within noise.
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 _solve_on_cpu = eqx.filter_jit(_solve_impl, compiler_options=CPU_COMPILER_OPTIONS)
 
