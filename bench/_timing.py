@@ -11,12 +11,18 @@ import jax
 import jaxba
 
 
+def compiled_solve(problem, params, solver):
+    """`jaxba.solve` for `problem` with `solver`, lowered and compiled ahead of time as `jaxba
+    solve` compiles it: ``throw=False``, with `jaxba.compiler_options()`."""
+    return jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
+        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+
+
 def compile_and_solve(problem, params, solver, repeats=1):
     """``(solution, compile_s, solve_s)``: `jaxba.solve` lowered and compiled for `problem` (timed
     apart), then `repeats` warm solves with jaxba's BLAS thread limit; `solve_s` is the fastest."""
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+    compiled = compiled_solve(problem, params, solver)
     compile_s = time.perf_counter() - t0
     solve_s = float("inf")
     with jaxba.limit_blas_threads():

@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import jaxba  # noqa: E402
 from jaxba import bal  # noqa: E402
+from _timing import compiled_solve  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "bal"
 
@@ -67,8 +68,7 @@ def run_jaxba(path, linear_solver, repeats, eta, pose="angle_axis"):
         ls = jaxba.SchurPCG(eta=eta)
     solver = jaxba.LevenbergMarquardt(linear_solver=ls)
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+    compiled = compiled_solve(problem, params, solver)
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats + 1):  # the first run warms caches; the rest are timed

@@ -37,6 +37,7 @@ def worker(args):
     jax.config.update("jax_enable_x64", True)
     import jaxba
     from jaxba._memory import return_freed_host_memory
+    from _timing import compiled_solve
 
     peak_mib = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     phases = {}
@@ -65,8 +66,7 @@ def worker(args):
         gradient_tolerance=0.0, parameter_tolerance=0.0, callback=monitor,
         low_memory={"auto": None, "on": True, "off": False}[args.low_memory])
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+    compiled = compiled_solve(problem, params, solver)
     phases["compiled"] = (time.perf_counter() - t0, peak_mib())
     analysis = compiled.memory_analysis()
     start = [time.perf_counter()]

@@ -174,6 +174,7 @@ def worker_jaxba(data, cfg, variant):
     sys.path.insert(0, str(ROOT))
     import jaxba
     from jaxba import bal
+    from _timing import compiled_solve
 
     bal_data = bal.BALData(data["camera_index"], data["point_index"], data["observations"],
                            data["cameras"], data["points"])
@@ -192,8 +193,7 @@ def worker_jaxba(data, cfg, variant):
         function_tolerance=cfg["function_tolerance"], gradient_tolerance=cfg["gradient_tolerance"],
         parameter_tolerance=cfg["parameter_tolerance"])
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+    compiled = compiled_solve(problem, params, solver)
     compile_s = time.perf_counter() - t0
     extras = cfg.get("extras", True)  # the cached compile and the traced run
     cached_compile_s = None
@@ -207,8 +207,7 @@ def worker_jaxba(data, cfg, variant):
         for _ in range(2):
             jax.clear_caches()
             t0 = time.perf_counter()
-            jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-                problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+            compiled_solve(problem, params, solver)
             cached_compile_s = time.perf_counter() - t0
         jax.config.update("jax_compilation_cache_dir", None)
         shutil.rmtree(cache_dir, ignore_errors=True)
@@ -246,13 +245,14 @@ def traced_run(jax, jaxba, problem, params, solver):
     iteration (the same solver with a callback, compiled apart). Returns the trace
     ``[[seconds, cost, accepted], ...]`` (entry 0: the start) and that run's total seconds; the
     callbacks make it slower than the timed runs (the difference is printed)."""
+    from _timing import compiled_solve
+
     trace = []
 
     def note(info):
         trace.append([time.perf_counter(), float(info.cost), bool(info.accepted)])
 
-    traced = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=dataclasses.replace(solver, callback=note), throw=False).compile(jaxba.compiler_options())
+    traced = compiled_solve(problem, params, dataclasses.replace(solver, callback=note))
     jax.block_until_ready(traced(problem, params))
     trace.clear()
     t0 = time.perf_counter()

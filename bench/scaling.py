@@ -46,6 +46,7 @@ def worker(args):
     jax.config.update("jax_enable_x64", not args.float32)
     import jaxba
     from peers import traced_run
+    from _timing import compiled_solve
 
     data, _ = jaxba.synthetic.bal_scene(args.seed, args.cameras, args.points)
     if args.write_bal:
@@ -58,8 +59,7 @@ def worker(args):
 
     return_freed_host_memory()  # as jaxba.solve and the CLI do before a large solve
     t0 = time.perf_counter()
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+    compiled = compiled_solve(problem, params, solver)
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(problem, params))
     t0 = time.perf_counter()

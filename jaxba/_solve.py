@@ -859,7 +859,7 @@ def _top_level_solve():
     """`_solve`, or on CPU and outside any trace its copy compiled with `CPU_COMPILER_OPTIONS`.
     Concrete arrays closed over by an outer jax.jit reach `solve` as concrete arrays, but the
     solve is staged into that trace: a new array is a tracer there."""
-    if jax.default_backend() != "cpu" or isinstance(jnp.zeros(()), jax.core.Tracer):
+    if not compiler_options() or isinstance(jnp.zeros(()), jax.core.Tracer):
         return _solve
     return _solve_on_cpu
 
