@@ -103,9 +103,15 @@ def worker(args) -> None:
     import_seconds = time.perf_counter() - started
     compiles = []
     hits = []
-    monitoring.register_event_duration_secs_listener(
-        lambda event, seconds, **_: compiles.append(seconds)
-        if event == "/jax/core/compile/backend_compile_duration" else None)
+    staging = {"/jax/core/compile/jaxpr_trace_duration": [], "/jax/core/compile/jaxpr_to_mlir_module_duration": []}
+
+    def on_duration(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(seconds)
+        elif event in staging:
+            staging[event].append(seconds)
+
+    monitoring.register_event_duration_secs_listener(on_duration)
     monitoring.register_event_listener(
         lambda event, **_: hits.append(1) if event == "/jax/compilation_cache/cache_hits" else None)
 
@@ -126,6 +132,7 @@ def worker(args) -> None:
         if args.write_bal:
             bal.write(Path(args.write_bal) / f"call-{i:03d}.txt", sub, overwrite=True)
         n_compiles, n_hits = len(compiles), len(hits)
+        n_staging = {event: len(seconds) for event, seconds in staging.items()}
         t = time.perf_counter()
         problem, params = bal.to_problem(sub, fixed={"cameras": [0]} if args.fix_first_camera else None)
         if args.capacity == "none":
@@ -146,7 +153,10 @@ def worker(args) -> None:
             iterations=int(solution.stats.iterations), result=solution.result_name,
             linear_solver=type(solution.stats.linear_solver).__name__,
             compilations=sum(1 for s in new if s >= SOLVER_COMPILE_SECONDS),
-            compile_seconds=sum(new), small_compilations=sum(1 for s in new if s < SOLVER_COMPILE_SECONDS),
+            compile_seconds=sum(new),
+            trace_seconds=sum(staging["/jax/core/compile/jaxpr_trace_duration"][n_staging["/jax/core/compile/jaxpr_trace_duration"]:]),
+            lower_seconds=sum(staging["/jax/core/compile/jaxpr_to_mlir_module_duration"][n_staging["/jax/core/compile/jaxpr_to_mlir_module_duration"]:]),
+            small_compilations=sum(1 for s in new if s < SOLVER_COMPILE_SECONDS),
             cache_hits=len(hits) - n_hits))
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     json.dump({"import_seconds": import_seconds, "calls": rows}, open(args.out, "w"))
@@ -244,7 +254,8 @@ def report(path, args, runs) -> None:
     print(f"jaxba, empty cache: {total(cold):.2f} s over the calls ({total(cold, 'compilations')} solver compilations, "
           f"{total(cold, 'compile_seconds'):.2f} s compiling), import {runs['jaxba_empty_cache']['import_seconds']:.2f} s")
     print(f"jaxba, warm cache:  {total(warm):.2f} s ({total(warm, 'compilations')} solver compilations, "
-          f"{total(warm, 'cache_hits')} cache hits)")
+          f"{total(warm, 'cache_hits')} cache hits, {total(warm, 'trace_seconds'):.2f} s tracing, "
+          f"{total(warm, 'lower_seconds'):.2f} s lowering to StableHLO)")
     rel = [c["final_cost"] / r["final_cost"] - 1 for c, r in zip(cold, ceres or [])]
     summary = {"problem": path.name, "calls": len(cold), "capacity": args.capacity, "growth": args.growth,
                "jaxba_empty_cache_seconds": total(cold), "jaxba_warm_cache_seconds": total(warm),

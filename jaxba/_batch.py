@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._problem import BAParams, CameraPairs, Fix, Problem, default_pair_order, order_pairs
 from ._structure import structure_of
 
@@ -42,7 +43,7 @@ def _concatenate(parts):
     """``jnp.concatenate`` along axis 0, in NumPy when nothing is traced (no kernel to compile
     for each new shape)."""
     if is_concrete(parts):
-        return jnp.asarray(np.concatenate([np.asarray(p) for p in parts]))
+        return device_array(np.concatenate([np.asarray(p) for p in parts]))
     return jnp.concatenate(parts)
 
 
@@ -55,12 +56,12 @@ def _pad_rows(x, n):
         return x
     if is_concrete(x):
         host = np.asarray(x)
-        return jnp.asarray(np.concatenate([host, np.repeat(host[-1:], extra, axis=0)]))
+        return device_array(np.concatenate([host, np.repeat(host[-1:], extra, axis=0)]))
     return jnp.concatenate([x, jnp.repeat(x[-1:], extra, axis=0)], axis=0)
 
 
 def _first_rows(x, n):
-    return jnp.asarray(np.asarray(x)[:n]) if is_concrete(x) else x[:n]
+    return device_array(np.asarray(x)[:n]) if is_concrete(x) else x[:n]
 
 
 def _fix_from(fix: Optional[Fix], old_rows: int, new_rows: int, dim: int) -> Fix:

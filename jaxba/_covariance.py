@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._host import device_array
 from . import _blocks as blocks
 from ._jacobian import linearize
 from ._problem import BAParams, Problem, _check_groups
@@ -142,8 +143,8 @@ def covariance(problem: Problem, params: BAParams, *, points=None, gauge="auto",
                          f"undefined; fix parameters or pass gauge= the null space's dimension.")
     projected = k if gauge_condition == "minimum-norm" else 0
     cameras, groups, point_blocks, reduced = _blocks_of(problem, params, structure, spectrum, vectors, scale,
-                                                        jnp.asarray(point_rows), k, projected, int(point_chunk))
-    return Covariance(cameras, groups, point_blocks, jnp.asarray(point_rows), reduced, spectrum, k)
+                                                        device_array(point_rows), k, projected, int(point_chunk))
+    return Covariance(cameras, groups, point_blocks, device_array(point_rows), reduced, spectrum, k)
 
 
 @eqx.filter_jit
@@ -324,7 +325,7 @@ def selected_covariance(problem: Problem, params: BAParams, *, cameras=None, poi
     point_rows = _rows(points, problem.num_points, "points")
     if camera_rows.size + point_rows.size == 0:
         raise ValueError("selected_covariance needs camera rows or point rows (cameras=..., points=...).")
-    out = _selected(problem, params, structure, jnp.asarray(camera_rows), jnp.asarray(point_rows),
+    out = _selected(problem, params, structure, device_array(camera_rows), device_array(point_rows),
                     rtol, int(max_iterations))
     residual = float(out.residual)
     if not bool(out.converged):

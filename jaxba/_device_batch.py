@@ -9,10 +9,10 @@ from typing import Optional
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from ._host import device_array
 from ._problem import BAParams, Problem
 from ._shard import one_axis_mesh
 from ._solve import LevenbergMarquardt, Solution, _solve
@@ -44,7 +44,7 @@ def solve_batch(problems: Problem, params: BAParams, solver: Optional[LevenbergM
 @eqx.filter_jit
 def _solve_batch(problems, params, solver, mesh, batch):
     padded = -(-batch // mesh.size) * mesh.size
-    take = jnp.asarray(np.minimum(np.arange(padded), batch - 1))
+    take = device_array(np.minimum(np.arange(padded), batch - 1))
     arrays, static = eqx.partition((problems, params), eqx.is_array)
     arrays = jax.tree_util.tree_map(lambda x: jax.lax.stop_gradient(x[take]), arrays)
 

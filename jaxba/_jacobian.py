@@ -27,6 +27,7 @@ import numpy as np
 from jax.experimental import sparse
 from jaxtyping import Array, Float
 
+from ._host import device_array
 from . import _blocks as blocks
 from ._loss import robustify
 from ._problem import BAParams, Problem, _check_groups, across_shards, is_plain_least_squares, max_across_shards
@@ -490,7 +491,7 @@ def jacobian_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
                                             row_offset=n_rows))
             data.append(term.J[:, :, s * d:(s + 1) * d].reshape(-1))
         n_rows += rows * r_t
-    indices = jnp.asarray(np.concatenate(index).astype(np.int32))
+    indices = device_array(np.concatenate(index).astype(np.int32))
     return sparse.BCOO((jnp.concatenate(data), indices), shape=(n_rows, n_cols))
 
 
@@ -526,7 +527,7 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
                                                 np.asarray(term.camera_index[:, t]), dims[0], dims[0]))
                 data.append(term.block(s, t).reshape(-1))
     index = np.concatenate(index)
-    matrix = sparse.BCOO((jnp.concatenate(data), jnp.asarray(index.astype(np.int32))), shape=(n, n))
+    matrix = sparse.BCOO((jnp.concatenate(data), device_array(index.astype(np.int32))), shape=(n, n))
     return matrix.sum_duplicates(nse=int(index.shape[0]))
 
 

@@ -3,8 +3,8 @@
 from typing import Optional
 
 import equinox as eqx
-import jax.numpy as jnp
 
+from ._host import device_array
 from ._implicit import ImplicitAdjoint, UnrolledAdjoint
 from ._problem import BAParams, Problem
 from ._solve import LevenbergMarquardt, Solution, solve
@@ -28,7 +28,7 @@ class BundleAdjustment(eqx.Module):
     def __call__(self, problem: Problem, params: BAParams, *, weights=None, observations=None) -> Solution:
         order = problem.observation_order
         if weights is not None:
-            weights = jnp.asarray(weights)
+            weights = device_array(weights)
             if weights.shape != (problem.num_observations,):
                 raise ValueError(
                     f"weights must have one entry per observation, shape ({problem.num_observations},), "
@@ -37,7 +37,7 @@ class BundleAdjustment(eqx.Module):
             problem = eqx.tree_at(lambda p: p.weights, problem, weights[order], is_leaf=lambda x: x is None)
         if observations is not None:
             shape = problem.observations.shape
-            observations = jnp.asarray(observations)
+            observations = device_array(observations)
             if observations.shape != shape:
                 raise ValueError(f"observations must have shape {shape}, got {observations.shape}.")
             problem = eqx.tree_at(lambda p: p.observations, problem, observations[order])

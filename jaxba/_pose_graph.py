@@ -18,6 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._geometry import se2_compose, se2_inverse, se2_log, se3_compose, se3_inverse, se3_log
 from ._manifold import SE2, SE3Prefix
 from ._terms import CameraTerm
@@ -109,5 +110,5 @@ def pose_graph_problem(poses, edges, measurements, information, *, fixed=(0,), d
     problem = Problem.build_without_points(
         [term], num_cameras=poses.shape[0], camera_manifold=SE2() if planar else SE3Prefix(),
         camera_dim=poses.shape[1], fixed=None if fixed is None or len(fixed) == 0 else {"cameras": list(fixed)})
-    params = BAParams(jnp.asarray(poses.astype(dtype)), jnp.zeros((0, 3), dtype))
+    params = BAParams(device_array(poses.astype(dtype)), jnp.zeros((0, 3), dtype))
     return problem, params

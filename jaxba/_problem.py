@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._host import device_array
 from . import _blocks as blocks
 from ._loss import AbstractLoss, TrivialLoss
 from ._manifold import AbstractManifold, Euclidean
@@ -370,7 +371,7 @@ class Problem(eqx.Module):
         camera_index = camera_index[order].astype(np.int32)
         point_index = point_index[order].astype(np.int32)
         observations = jax.tree_util.tree_map(lambda leaf: leaf[order], observations)
-        group_index = {name: jnp.asarray(index[order]) for name, index in group_index.items()}
+        group_index = {name: device_array(index[order]) for name, index in group_index.items()}
 
         if camera_manifold is None:
             camera_manifold = getattr(residual, "camera_manifold", Euclidean())
@@ -416,14 +417,14 @@ class Problem(eqx.Module):
             )
         problem = cls(
             residual=residual if isinstance(residual, eqx.Module) else FunctionResidual(residual),
-            camera_index=jnp.asarray(camera_index),
-            point_index=jnp.asarray(point_index),
-            observations=jax.tree_util.tree_map(jnp.asarray, observations),
-            observation_order=jnp.asarray(order.astype(np.int32)),
+            camera_index=device_array(camera_index),
+            point_index=device_array(point_index),
+            observations=jax.tree_util.tree_map(device_array, observations),
+            observation_order=device_array(order.astype(np.int32)),
             camera_manifold=camera_manifold,
             camera_pairs=pairs,
             loss=TrivialLoss() if loss is None else loss,
-            weights=None if weights is None else jnp.asarray(weights[order]),
+            weights=None if weights is None else device_array(weights[order]),
             group_index=group_index,
             group_manifolds=group_manifolds,
             fixed=fixed,
@@ -459,8 +460,8 @@ class Problem(eqx.Module):
         empty = np.zeros((0,), np.int32)
         return cls(
             residual=FunctionResidual(_no_residual),
-            camera_index=jnp.asarray(empty), point_index=jnp.asarray(empty),
-            observations=jnp.zeros((0, 1), dtype), observation_order=jnp.asarray(empty),
+            camera_index=device_array(empty), point_index=device_array(empty),
+            observations=jnp.zeros((0, 1), dtype), observation_order=device_array(empty),
             camera_manifold=camera_manifold,
             camera_pairs=build_camera_pairs(empty, empty, num_cameras, 0),
             loss=TrivialLoss(), weights=None, group_index={}, group_manifolds={}, fixed=fixed,
@@ -617,7 +618,7 @@ def _as_fix(name, spec, sizes) -> Fix:
         if array.dtype == bool and array.ndim == 2:
             if array.shape[0] != n:
                 raise ValueError(f"fixed[{name!r}] mask has {array.shape[0]} rows, expected {n}.")
-            return Fix(mask=jnp.asarray(array))
+            return Fix(mask=device_array(array))
         if array.dtype == bool:
             if array.shape != (n,):
                 raise ValueError(f"fixed[{name!r}] row mask must have shape ({n},), got {array.shape}.")
@@ -630,7 +631,7 @@ def _as_fix(name, spec, sizes) -> Fix:
         bad = (rows < 0) | (rows >= n)
         if bad.any():
             raise ValueError(f"fixed[{name!r}] names row {int(rows[bad][0])}, outside 0..{n - 1}.")
-        rows = jnp.asarray(rows.astype(np.int32))
+        rows = device_array(rows.astype(np.int32))
     if fix is None:
         return Fix(rows=rows)
     return Fix(rows=rows, coordinates=fix.coordinates, mask=fix.mask)
@@ -731,11 +732,11 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
         order = _pair_permutation(obs_a, obs_b, block_index, True)
         obs_a, obs_b, block_index = obs_a[order], obs_b[order], block_index[order]
     return CameraPairs(
-        observation_a=jnp.asarray(obs_a.astype(np.int32)),
-        observation_b=jnp.asarray(obs_b.astype(np.int32)),
-        block_index=jnp.asarray(block_index.astype(np.int32)),
-        block_row=jnp.asarray((unique_blocks // num_cameras).astype(np.int32)),
-        block_col=jnp.asarray((unique_blocks % num_cameras).astype(np.int32)),
+        observation_a=device_array(obs_a.astype(np.int32)),
+        observation_b=device_array(obs_b.astype(np.int32)),
+        block_index=device_array(block_index.astype(np.int32)),
+        block_row=device_array((unique_blocks // num_cameras).astype(np.int32)),
+        block_col=device_array((unique_blocks % num_cameras).astype(np.int32)),
         num_blocks=int(unique_blocks.shape[0]),
         sorted_by_block=bool(sorted_by_block),
     )
@@ -756,8 +757,8 @@ def order_pairs(pairs: CameraPairs, sorted_by_block: bool) -> CameraPairs:
     if not any(isinstance(x, jax.core.Tracer) for x in (a, b, block)):
         a, b, block = np.asarray(a), np.asarray(b), np.asarray(block)
     order = _pair_permutation(a, b, block, sorted_by_block)
-    return dataclasses.replace(pairs, observation_a=jnp.asarray(a[order]), observation_b=jnp.asarray(b[order]),
-                               block_index=jnp.asarray(block[order]), sorted_by_block=bool(sorted_by_block))
+    return dataclasses.replace(pairs, observation_a=device_array(a[order]), observation_b=device_array(b[order]),
+                               block_index=device_array(block[order]), sorted_by_block=bool(sorted_by_block))
 
 
 def _pair_permutation(a, b, block, sorted_by_block: bool):

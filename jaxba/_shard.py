@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._host import device_array
 from ._batch import is_concrete, pad
 from ._problem import BAParams, CameraPairs, Fix, Problem
 
@@ -77,7 +78,7 @@ class ShardedProblem(eqx.Module):
     def shard_points(self, points):
         """The problem's ``(num_points, ...)`` array laid out by shards: each shard's run, padded
         with copies of its last row."""
-        return points[jnp.asarray(self._gather_index())]
+        return points[device_array(self._gather_index())]
 
     def shard_cotangent(self, points):
         """`shard_points` for a cotangent: each padded row is zero, not a copy, so that the
@@ -88,7 +89,7 @@ class ShardedProblem(eqx.Module):
         """The inverse of `shard_points`: the problem's rows from the shards' layout."""
         n = self.points_per_shard
         index = np.concatenate([k * n + np.arange(count) for k, count in enumerate(self.point_counts)])
-        return points[jnp.asarray(index)]
+        return points[device_array(index)]
 
     def addressable_points(self, points):
         """This process's points of `points` laid out by shards (the points of a solution of a
@@ -213,9 +214,9 @@ def shard_part(part: Problem, mesh: Mesh, starts, num_points: int, observation_c
         for k, s in shards.items():
             block = codes[np.asarray(s.camera_pairs.block_index)]
             shards[k] = dataclasses.replace(s, camera_pairs=dataclasses.replace(
-                s.camera_pairs, block_index=jnp.asarray(np.searchsorted(union, block).astype(np.int32)),
-                block_row=jnp.asarray((union // part.num_cameras).astype(np.int32)),
-                block_col=jnp.asarray((union % part.num_cameras).astype(np.int32)), num_blocks=int(union.shape[0])))
+                s.camera_pairs, block_index=device_array(np.searchsorted(union, block).astype(np.int32)),
+                block_row=device_array((union // part.num_cameras).astype(np.int32)),
+                block_col=device_array((union % part.num_cameras).astype(np.int32)), num_blocks=int(union.shape[0])))
         local_pairs = max(s.camera_pairs.observation_a.shape[0] for s in shards.values())
         num_pairs = int(_all_processes(np.asarray([local_pairs])).max())
     elif pairs is not None:
@@ -322,26 +323,26 @@ def _point_runs_of_counts(per_point, num_shards: int):
 def _shard_problem(problem: Problem, o0: int, o1: int, p0: int, p1: int) -> Problem:
     """The problem of observations ``o0:o1`` and points ``p0:p1`` (whole tracks), indexed
     locally; cameras, groups and camera-pair blocks as in `problem`."""
-    rows = lambda x: jnp.asarray(np.asarray(x)[o0:o1])
+    rows = lambda x: device_array(np.asarray(x)[o0:o1])
     fixed = dict(problem.fixed)
     if "points" in fixed:
         mask = fixed["points"].resolve(problem.num_points, 3, bool, xp=np)
-        fixed["points"] = Fix(mask=jnp.asarray(mask[p0:p1]))
+        fixed["points"] = Fix(mask=device_array(mask[p0:p1]))
     pairs = problem.camera_pairs
     if pairs is not None:
         a = np.asarray(pairs.observation_a)
         mine = (a >= o0) & (a < o1)
         pairs = CameraPairs(
-            observation_a=jnp.asarray(a[mine] - o0),
-            observation_b=jnp.asarray(np.asarray(pairs.observation_b)[mine] - o0),
-            block_index=jnp.asarray(np.asarray(pairs.block_index)[mine]),
+            observation_a=device_array(a[mine] - o0),
+            observation_b=device_array(np.asarray(pairs.observation_b)[mine] - o0),
+            block_index=device_array(np.asarray(pairs.block_index)[mine]),
             block_row=pairs.block_row, block_col=pairs.block_col, num_blocks=pairs.num_blocks,
             sorted_by_block=pairs.sorted_by_block,
         )
     return Problem(
         residual=problem.residual,
         camera_index=rows(problem.camera_index),
-        point_index=jnp.asarray(np.asarray(problem.point_index)[o0:o1] - p0),
+        point_index=device_array(np.asarray(problem.point_index)[o0:o1] - p0),
         observations=jax.tree_util.tree_map(rows, problem.observations),
         observation_order=rows(problem.observation_order),
         camera_manifold=problem.camera_manifold,

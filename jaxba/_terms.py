@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from ._host import device_array
 from . import _blocks as blocks
 from ._geometry import angle_axis_rotate, so3_act, so3_inverse
 from ._loss import AbstractLoss, TrivialLoss, robustify
@@ -83,11 +84,11 @@ class CameraTerm(eqx.Module):
             weights = np.asarray(weights)
             if weights.shape != (rows,):
                 raise ValueError(f"term {name!r}: weights must have shape ({rows},), got {weights.shape}.")
-            weights = jnp.asarray(weights)
+            weights = device_array(weights)
         term = cls(
             residual=residual if isinstance(residual, eqx.Module) else _StaticFunction(residual),
-            camera_index=jnp.asarray(index.astype(np.int32)),
-            data=jax.tree_util.tree_map(jnp.asarray, data),
+            camera_index=device_array(index.astype(np.int32)),
+            data=jax.tree_util.tree_map(device_array, data),
             loss=TrivialLoss() if loss is None else loss,
             weights=weights,
             name=name,

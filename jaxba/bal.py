@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from ._host import device_array
 from ._camera import SnavelyReprojection, SnavelySE3Reprojection
 from ._files import odd_number_token, text_lines, write_atomically
 from ._geometry import angle_axis_rotate, angle_axis_to_quaternion, quaternion_to_angle_axis
@@ -381,7 +381,7 @@ def load_sharded(path, mesh=None, pose: str = "angle_axis", camera_pairs="auto",
     problem, params = _to_problem(BALData(camera_index, local_point, observations, cameras, points), pose,
                                   camera_pairs, dtype, None, None, every_camera_observed=False)
     # Observations are named by their position in the file, as in the whole problem.
-    problem = dataclasses.replace(problem, observation_order=jnp.asarray(
+    problem = dataclasses.replace(problem, observation_order=device_array(
         position[np.asarray(problem.observation_order)].astype(np.int32)))
     sharded = shard_part(problem, mesh, starts, n_pt, observation_counts)
     return sharded, _laid_out_params(sharded, params, mesh)

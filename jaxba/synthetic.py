@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._camera import PinholeIntrinsicsReprojection
 from ._problem import BAParams, ParameterGroup, Problem
 from .bal import BALData, _add_noise
@@ -45,8 +46,8 @@ def pinhole_scene(seed=0, num_cameras=6, num_points=30, num_intrinsics=2, radial
     residual = PinholeIntrinsicsReprojection(radial=radial)
     zeros = jnp.zeros((len(cam_idx), 2))
     obs = np.asarray(jax.vmap(lambda c, p, o, k: residual(c, p, o, intrinsics=k))(
-        jnp.asarray(cameras[cam_idx]), jnp.asarray(points[pt_idx]), zeros,
-        jnp.asarray(intrinsics[camera_intrinsics[cam_idx]])))
+        device_array(cameras[cam_idx]), device_array(points[pt_idx]), zeros,
+        device_array(intrinsics[camera_intrinsics[cam_idx]])))
     obs = obs + pixel_noise * rng.standard_normal(obs.shape)
     outlier = rng.random(len(cam_idx)) < outlier_fraction
     obs[outlier] += rng.uniform(-80, 80, (int(outlier.sum()), 2))
@@ -85,8 +86,8 @@ def pinhole_problem(scene, fixed=None, camera_pairs=True, loss=None, weights=Non
         groups={"intrinsics": ParameterGroup(scene["camera_intrinsics"], per="camera")},
         fixed=fixed, camera_pairs=camera_pairs, loss=loss, weights=weights,
     )
-    truth = BAParams(jnp.asarray(scene["cameras"]), jnp.asarray(scene["points"]),
-                     {"intrinsics": jnp.asarray(scene["intrinsics"])})
+    truth = BAParams(device_array(scene["cameras"]), device_array(scene["points"]),
+                     {"intrinsics": device_array(scene["intrinsics"])})
     return problem, truth
 
 
@@ -138,7 +139,7 @@ def bal_scene(seed=0, num_cameras=50, num_points=10_000, min_views=4, max_views=
     camera_index = (np.repeat(anchor - views // 2, views) + offset) % num_cameras
     project = jax.jit(jax.vmap(snavely_project))
     observations = np.concatenate([
-        np.asarray(project(jnp.asarray(cameras[camera_index[s:s + chunk]]), jnp.asarray(points[point_index[s:s + chunk]])))
+        np.asarray(project(device_array(cameras[camera_index[s:s + chunk]]), device_array(points[point_index[s:s + chunk]])))
         for s in range(0, point_index.size, chunk)
     ])
     observations += pixel_noise * rng.standard_normal(observations.shape)

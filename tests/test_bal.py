@@ -248,6 +248,32 @@ def test_problem_build_sorts_by_point_and_remembers_the_order():
     np.testing.assert_array_equal(problem.camera_index, cam[np.asarray(problem.observation_order)])
 
 
+def test_building_a_problem_compiles_nothing_and_keeps_no_view_of_the_callers_arrays():
+    # jax 0.10 compiles one XLA program per new shape for jnp.asarray of a NumPy array: a growing
+    # problem, a new size at every call, paid a dozen of them before each solve.
+    data = bal.BALData(*synthetic_bal(seed=3, num_cameras=3, num_points=37))
+    compiled = []
+
+    def listen(event, seconds, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(seconds)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        problem, params = bal.to_problem(data)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiled == []
+    # jax.device_put may alias a NumPy buffer and copy it later: a write just after the call
+    # must not reach the device array.
+    from jaxba._host import device_array
+
+    host = np.arange(1000.0)
+    on_device = device_array(host)
+    host[:] = -1.0
+    np.testing.assert_array_equal(on_device, np.arange(1000.0))
+
+
 def test_precision_is_explicit_when_x64_is_off(tmp_path, monkeypatch):
     import jax
     import warnings

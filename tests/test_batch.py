@@ -136,13 +136,13 @@ def _growing_scene(num_points):
 GROWING_SOLVER = jaxba.LevenbergMarquardt(max_iterations=30)
 
 
-def _compilations(function):
-    """How many XLA compilations of at least 0.1 s (a solver, not an eager kernel) `function`
-    caused."""
+def _compilations(function, at_least=0.1):
+    """How many XLA compilations of at least `at_least` seconds (by default a solver, not an
+    eager kernel) `function` caused."""
     seen = []
 
     def listen(event, seconds, **_):
-        if event == "/jax/core/compile/backend_compile_duration" and seconds >= 0.1:
+        if event == "/jax/core/compile/backend_compile_duration" and seconds >= at_least:
             seen.append(seconds)
 
     jax.monitoring.register_event_duration_secs_listener(listen)
@@ -211,10 +211,12 @@ def test_growing_capacity_solve_equals_the_unpadded_solve_and_compiles_once_per_
     for got, want in zip(jax.tree_util.tree_leaves(padded.value), jax.tree_util.tree_leaves(plain.value)):
         assert got.shape == want.shape
         np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-9)
-    # The next sizes of the growing scene fit: no compilation.
+    # The next sizes of the growing scene fit: no compilation, not even of a small kernel to pad
+    # the new sizes (jnp.asarray of a NumPy array would be one per shape).
     for n in (17, 18):
         bigger, bigger_init = _growing_scene(n)
-        grown, compilations = _compilations(lambda: jaxba.solve(bigger, bigger_init, GROWING_SOLVER, capacity=capacity))
+        grown, compilations = _compilations(
+            lambda: jaxba.solve(bigger, bigger_init, GROWING_SOLVER, capacity=capacity), at_least=0.0)
         assert compilations == 0 and capacity.changes == 1 and grown.value.points.shape == (n, 3)
 
 
