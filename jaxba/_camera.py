@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._colmap_cameras import colmap_distort_to_pixels, colmap_model_params
-from ._geometry import angle_axis_rotate, se3_act, se3_compose
+from ._geometry import angle_axis_rotate, angle_axis_rotate_with_jacobians, se3_act, se3_compose
 from ._manifold import AbstractManifold, Euclidean, SE3Prefix
 
 
@@ -39,6 +39,28 @@ def snavely_project(camera: Float[Array, "9"], p_world: Float[Array, "3"]) -> Fl
     return snavely_distort_project(p_cam, camera[6], camera[7], camera[8])
 
 
+def snavely_value_and_jacobians(camera: Float[Array, "9"], p_world: Float[Array, "3"],
+                                observation: Float[Array, "2"]):
+    """``(r, (J_camera, J_point))``: the BAL residual ``snavely_project(camera, p_world) -
+    observation`` (to the bit) and its ``2×9`` and ``2×3`` Jacobians, in closed form."""
+    rotated, d_rotated, R = angle_axis_rotate_with_jacobians(camera[:3], p_world)
+    p_cam = rotated + camera[3:6]
+    f, k1, k2 = camera[6], camera[7], camera[8]
+    residual = snavely_distort_project(p_cam, f, k1, k2) - observation
+    inv_z = 1.0 / p_cam[2]
+    p = -p_cam[:2] * inv_z
+    r2 = jnp.dot(p, p)
+    distortion = 1.0 + r2 * (k1 + k2 * r2)
+    eye = jnp.eye(2, dtype=p.dtype)
+    # pixel = f·distortion(|p|²)·p, with ∂distortion/∂p = 2 (k1 + 2 k2 |p|²) p.
+    d_pixel_d_p = f * (distortion * eye + jnp.outer(p, 2.0 * (k1 + 2.0 * k2 * r2) * p))
+    # p = -P[:2]/P[2]: ∂p/∂P[:2] = -I/P[2], ∂p/∂P[2] = P[:2]/P[2]² = -p/P[2].
+    d_pixel_d_P = d_pixel_d_p @ jnp.concatenate([-inv_z * eye, (-inv_z * p)[:, None]], axis=1)
+    J_camera = jnp.concatenate([d_pixel_d_P @ d_rotated, d_pixel_d_P, (distortion * p)[:, None],
+                                (f * r2 * p)[:, None], (f * r2 * r2 * p)[:, None]], axis=1)
+    return residual, (J_camera, d_pixel_d_P @ R)
+
+
 class SnavelyReprojection(eqx.Module):
     """The BAL reprojection error: 9 numbers per camera, ``(angle_axis, t, f, k1, k2)``, all
     Euclidean (the angle-axis is updated by addition, as in Ceres' BAL example)."""
@@ -49,6 +71,13 @@ class SnavelyReprojection(eqx.Module):
 
     def __call__(self, camera, point, observation):
         return snavely_project(camera, point) - observation
+
+    def value_and_jacobians(self, camera, point, observation):
+        """The residual and its Jacobians in the camera's stored coordinates and the point's,
+        in closed form (`snavely_value_and_jacobians`). jaxba linearizes with it, instead of
+        ``jax.jacrev`` of `__call__`, where the camera rows are Euclidean and the problem has no
+        parameter groups: half the time of the reverse-mode Jacobian on BAL problems."""
+        return snavely_value_and_jacobians(camera, point, observation)
 
 
 class SnavelySE3Reprojection(eqx.Module):

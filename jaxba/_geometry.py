@@ -52,6 +52,25 @@ def angle_axis_rotate(
     return cos_theta * p + sinc * w_cross_p + c2 * jnp.dot(angle_axis, p) * angle_axis
 
 
+def angle_axis_rotate_with_jacobians(angle_axis: Float[Array, "3"], p: Float[Array, "3"]):
+    """``(R p, ∂(R p)/∂angle_axis, R)`` for ``R = R(angle_axis)``, in closed form.
+
+    ``R(w + δ) ≈ exp(J_l(w) δ) R(w)`` with the left Jacobian of SO(3)
+    ``J_l = I + (1 - cos θ)/θ² W + (θ - sin θ)/θ³ W²`` (``W = hat(w)``), so
+    ``∂(R p)/∂w = -hat(R p) J_l``. ``R p`` is `angle_axis_rotate`'s, to the bit."""
+    rotated = angle_axis_rotate(angle_axis, p)
+    theta2 = jnp.dot(angle_axis, angle_axis)
+    cos_theta, sinc, c2 = _rodrigues_coefficients(theta2)
+    small = theta2 < _small_angle_threshold(theta2.dtype)
+    # (θ - sin θ)/θ³ = (1 - sinc)/θ²; its series below the threshold, as in _rodrigues_coefficients.
+    c3 = jnp.where(small, 1.0 / 6.0 - theta2 / 120.0, (1.0 - sinc) / jnp.where(small, 1.0, theta2))
+    W = hat(angle_axis)
+    eye = jnp.eye(3, dtype=p.dtype)
+    R = cos_theta * eye + sinc * W + c2 * jnp.outer(angle_axis, angle_axis)
+    left_jacobian = eye + c2 * W + c3 * (W @ W)
+    return rotated, -hat(rotated) @ left_jacobian, R
+
+
 def hat(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
     """The skew-symmetric matrix with ``hat(w) @ v == cross(w, v)``."""
     zero = jnp.zeros_like(w[0])

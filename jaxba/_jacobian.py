@@ -30,6 +30,7 @@ from jaxtyping import Array, Float
 from ._host import device_array
 from . import _blocks as blocks
 from ._loss import robustify
+from ._manifold import Euclidean
 from ._problem import BAParams, Problem, _check_groups, across_shards, is_plain_least_squares, max_across_shards
 from ._terms import linearize_term, zero_term_linearization
 from ._structure import (
@@ -346,8 +347,17 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     """Residuals ``(n, r)`` and the `BlockJacobian`; fixed columns are zero. With `chunk_size`,
     evaluated that many observations at a time (`blocks.chunked_map`), which bounds the
     temporaries of the evaluation to one chunk's; the values are the same."""
-    f = observation_function(problem, structure, lambda r: (r, r))
-    jac = jax.vmap(jax.jacrev(f, argnums=(0, 1), has_aux=True), in_axes=(None, None, 0, 0, 0))
+    closed_form = getattr(problem.residual, "value_and_jacobians", None)
+    if closed_form is not None and not structure.group_blocks and isinstance(problem.camera_manifold, Euclidean):
+        # Euclidean rows: the Jacobian in the tangent at zero is the one in the stored coordinates.
+        def f(deltas, delta_point, row_values, point, observation):
+            r, (J_camera, J_point) = closed_form(row_values[0], point, observation)
+            return ((J_camera,), J_point), r
+
+        jac = jax.vmap(f, in_axes=(None, None, 0, 0, 0))
+    else:
+        f = observation_function(problem, structure, lambda r: (r, r))
+        jac = jax.vmap(jax.jacrev(f, argnums=(0, 1), has_aux=True), in_axes=(None, None, 0, 0, 0))
     dtype = params.points.dtype
     zeros = (tuple(jnp.zeros((b.dim,), dtype) for b in structure.blocks), jnp.zeros((3,), dtype))
     incidence = Incidence.of(problem, structure)

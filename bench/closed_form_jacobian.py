@@ -1,0 +1,93 @@
+"""The BAL Jacobian in closed form against ``jax.jacrev`` of the residual, in one process.
+
+    python bench/closed_form_jacobian.py                 # shared BAL problems and the shipped one
+    python bench/closed_form_jacobian.py PROBLEM ... [--repeats 15]
+
+`SnavelyReprojection.value_and_jacobians` gives the residual and its two Jacobian blocks in
+closed form, and `jacobian_blocks` uses it instead of ``vmap(jacrev(residual))`` (for Euclidean
+camera rows and no parameter groups). For each BAL problem this compiles a solve of 10
+iterations both ways (the reverse-mode one through a subclass of the residual without the
+method) and alternates them: the linearization alone (median of 3 × repeats) and the solve
+(median of repeats). A ratio below 1 means the closed form is faster.
+"""
+
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import dataclasses  # noqa: E402
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import numpy as np  # noqa: E402
+
+import jaxba  # noqa: E402
+from _timing import compiled_solve, load_problem, problems_and_repeats  # noqa: E402
+from jaxba._jacobian import linearize  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+SHARED = HERE.parent.parent / "shared" / "data" / "bal"
+DEFAULTS = [SHARED / "problem-16-22106-pre.txt.bz2", SHARED / "problem-21-11315-pre.txt.bz2",
+            HERE.parent / "data" / "problem-49-7776-pre.txt.bz2"]
+
+
+class ReverseMode(jaxba.SnavelyReprojection):
+    """The BAL residual without its closed-form Jacobian: linearized by ``jax.jacrev``."""
+
+    value_and_jacobians = None
+
+
+def alternate(calls: dict, repeats: int) -> dict:
+    seconds = {name: [] for name in calls}
+    with jaxba.limit_blas_threads():
+        for _ in range(repeats):
+            for name, call in calls.items():
+                start = time.perf_counter()
+                jax.block_until_ready(call())
+                seconds[name].append(time.perf_counter() - start)
+    return {name: float(np.median(s)) for name, s in seconds.items()}
+
+
+def measure(path: Path, repeats: int) -> dict:
+    problem, params = load_problem(path)
+    if type(problem.residual) is not jaxba.SnavelyReprojection:
+        raise SystemExit(f"closed_form_jacobian.py: {path.name} is not a BAL problem")
+    solver = jaxba.LevenbergMarquardt(max_iterations=10, function_tolerance=0.0, gradient_tolerance=0.0,
+                                      parameter_tolerance=0.0)
+    options = jaxba.compiler_options()
+    variants = {"reverse": dataclasses.replace(problem, residual=ReverseMode()), "closed": problem}
+    linearizations, solves, compile_s, lins = {}, {}, {}, {}
+    for name, p in variants.items():
+        lin = jax.jit(linearize).lower(p, params).compile(options)
+        start = time.perf_counter()
+        solve = compiled_solve(p, params, solver)
+        compile_s[name] = time.perf_counter() - start
+        lins[name] = lin(p, params)
+        linearizations[name] = lambda lin=lin, p=p: lin(p, params).gradient
+        solves[name] = lambda solve=solve, p=p: solve(p, params).value
+    np.testing.assert_array_equal(lins["closed"].residuals, lins["reverse"].residuals)
+    for a, b in zip(jax.tree_util.tree_leaves(lins["closed"].jacobian), jax.tree_util.tree_leaves(lins["reverse"].jacobian)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(np.max(np.abs(b))))
+    return dict(problem=path.name, observations=problem.num_observations, compile=compile_s,
+                linearize=alternate(linearizations, 3 * repeats), solve=alternate(solves, repeats))
+
+
+def main():
+    paths, repeats = problems_and_repeats(__doc__, DEFAULTS, "closed_form_jacobian.py")
+    print(f"{jax.default_backend()}, {os.cpu_count()} cores\n")
+    print("| problem | observations | linearize ms, jacrev | closed form | ratio | 10 iterations s, jacrev | "
+          "closed form | ratio | compile s, jacrev | closed form |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for path in paths:
+        r = measure(path, repeats)
+        lin, s, c = r["linearize"], r["solve"], r["compile"]
+        print(f"| {r['problem']} | {r['observations']:,} | {lin['reverse'] * 1e3:.1f} | {lin['closed'] * 1e3:.1f} | "
+              f"{lin['closed'] / lin['reverse']:.2f} | {s['reverse']:.3f} | {s['closed']:.3f} | "
+              f"{s['closed'] / s['reverse']:.2f} | {c['reverse']:.2f} | {c['closed']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
