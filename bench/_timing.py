@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
 import jaxba
 
@@ -16,6 +17,20 @@ def compiled_solve(problem, params, solver):
     solve` compiles it: ``throw=False``, with `jaxba.compiler_options()`."""
     return jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
         problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+
+
+def alternate(calls: dict, repeats: int) -> dict:
+    """The median seconds of each of `calls` (``{name: function of no arguments}``), called in
+    turn `repeats` times with jaxba's BLAS thread limit, so that a shared machine's load falls on
+    all of them alike."""
+    seconds = {name: [] for name in calls}
+    with jaxba.limit_blas_threads():
+        for _ in range(repeats):
+            for name, call in calls.items():
+                start = time.perf_counter()
+                jax.block_until_ready(call())
+                seconds[name].append(time.perf_counter() - start)
+    return {name: float(np.median(s)) for name, s in seconds.items()}
 
 
 def compile_and_solve(problem, params, solver, repeats=1):

@@ -25,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxba  # noqa: E402
-from _timing import compiled_solve, load_problem, problems_and_repeats  # noqa: E402
+from _timing import alternate, compiled_solve, load_problem, problems_and_repeats  # noqa: E402
 from jaxba._jacobian import linearize  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -38,17 +38,6 @@ class ReverseMode(jaxba.SnavelyReprojection):
     """The BAL residual without its closed-form Jacobian: linearized by ``jax.jacrev``."""
 
     value_and_jacobians = None
-
-
-def alternate(calls: dict, repeats: int) -> dict:
-    seconds = {name: [] for name in calls}
-    with jaxba.limit_blas_threads():
-        for _ in range(repeats):
-            for name, call in calls.items():
-                start = time.perf_counter()
-                jax.block_until_ready(call())
-                seconds[name].append(time.perf_counter() - start)
-    return {name: float(np.median(s)) for name, s in seconds.items()}
 
 
 def measure(path: Path, repeats: int) -> dict:
@@ -66,7 +55,9 @@ def measure(path: Path, repeats: int) -> dict:
         solve = compiled_solve(p, params, solver)
         compile_s[name] = time.perf_counter() - start
         lins[name] = lin(p, params)
-        linearizations[name] = lambda lin=lin, p=p: lin(p, params).gradient
+        # The whole linearization: of the gradient alone, XLA would drop the Jacobian blocks
+        # that only the normal equations use.
+        linearizations[name] = lambda lin=lin, p=p: lin(p, params)
         solves[name] = lambda solve=solve, p=p: solve(p, params).value
     np.testing.assert_array_equal(lins["closed"].residuals, lins["reverse"].residuals)
     for a, b in zip(jax.tree_util.tree_leaves(lins["closed"].jacobian), jax.tree_util.tree_leaves(lins["reverse"].jacobian)):

@@ -18,10 +18,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-import numpy as np  # noqa: E402
 
 import jaxba  # noqa: E402
-from _timing import load_problem, problems_and_repeats  # noqa: E402
+from _timing import alternate, load_problem, problems_and_repeats  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data"
@@ -40,15 +39,8 @@ def measure(path: Path, repeats: int) -> dict:
         compiled[name] = lowered.compile(options)
         compile_s[name] = time.perf_counter() - start
     costs = {name: float(c(problem, params).final_cost) for name, c in compiled.items()}
-    seconds = {name: [] for name in compiled}
-    with jaxba.limit_blas_threads():
-        for _ in range(repeats):
-            for name, c in compiled.items():
-                start = time.perf_counter()
-                jax.block_until_ready(c(problem, params).value)
-                seconds[name].append(time.perf_counter() - start)
-    return dict(problem=path.name, compile=compile_s, cost=costs,
-                solve={name: float(np.median(s)) for name, s in seconds.items()})
+    solves = {name: lambda c=c: c(problem, params).value for name, c in compiled.items()}
+    return dict(problem=path.name, compile=compile_s, cost=costs, solve=alternate(solves, repeats))
 
 
 def main():

@@ -13,7 +13,6 @@ solves take the same steps. A ratio below 1 means observation order is faster.
 """
 
 import os
-import time
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -25,7 +24,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxba  # noqa: E402
-from _timing import load_problem, problems_and_repeats  # noqa: E402
+from _timing import alternate, load_problem, problems_and_repeats  # noqa: E402
 from jaxba._jacobian import linearize  # noqa: E402
 from jaxba._problem import POINT_ORDER_MAX_BLOCKS, build_camera_pairs  # noqa: E402
 from jaxba._schur import ReducedSystem  # noqa: E402
@@ -36,16 +35,6 @@ SHARED = HERE.parent.parent / "shared" / "data"
 DEFAULTS = [SHARED / "bal" / "problem-16-22106-pre.txt.bz2", SHARED / "bal" / "problem-21-11315-pre.txt.bz2",
             HERE.parent / "data" / "problem-49-7776-pre.txt.bz2",
             SHARED / "colmap" / "coke-scene2mesh", SHARED / "colmap" / "mouse-myhan1023"]
-
-
-def alternate(calls: dict, repeats: int) -> dict:
-    seconds = {name: [] for name in calls}
-    for _ in range(repeats):
-        for name, call in calls.items():
-            start = time.perf_counter()
-            jax.block_until_ready(call())
-            seconds[name].append(time.perf_counter() - start)
-    return {name: float(np.median(s)) for name, s in seconds.items()}
 
 
 def measure(path: Path, repeats: int) -> dict:
