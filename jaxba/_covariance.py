@@ -142,9 +142,10 @@ def covariance(problem: Problem, params: BAParams, *, points=None, gauge="auto",
                          f"removing {k} gauge dimensions (smallest kept {spectrum_host[k]:.3g}): the covariance is "
                          f"undefined; fix parameters or pass gauge= the null space's dimension.")
     projected = k if gauge_condition == "minimum-norm" else 0
+    point_rows = device_array(point_rows)
     cameras, groups, point_blocks, reduced = _blocks_of(problem, params, structure, spectrum, vectors, scale,
-                                                        device_array(point_rows), k, projected, int(point_chunk))
-    return Covariance(cameras, groups, point_blocks, device_array(point_rows), reduced, spectrum, k)
+                                                        point_rows, k, projected, int(point_chunk))
+    return Covariance(cameras, groups, point_blocks, point_rows, reduced, spectrum, k)
 
 
 @eqx.filter_jit

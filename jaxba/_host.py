@@ -6,9 +6,10 @@ CPU. Building a problem converts a dozen index and data arrays, so every problem
 paid 0.1-0.3 s of compilations before its solve (4.5 s over the 45 calls of
 ``bench/incremental.py``), and a test suite of small problems paid it for every test.
 
-``jax.device_put`` compiles nothing. On CPU it may alias the NumPy buffer and copy it only when
-the transfer runs, so a caller's later write to its own array could reach the device array; it
-is given a private copy instead, which no one else can write.
+``jax.device_put`` compiles nothing. On CPU it may keep using the NumPy buffer itself (zero-copy
+for an aligned array) or read it only when the asynchronous transfer runs, and ``may_alias=False``
+does not prevent either for NumPy input in jax 0.10; a caller's later write to its own array
+could then reach the device array. It is given a private copy instead, which no one else writes.
 """
 
 import jax

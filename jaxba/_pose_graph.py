@@ -110,5 +110,5 @@ def pose_graph_problem(poses, edges, measurements, information, *, fixed=(0,), d
     problem = Problem.build_without_points(
         [term], num_cameras=poses.shape[0], camera_manifold=SE2() if planar else SE3Prefix(),
         camera_dim=poses.shape[1], fixed=None if fixed is None or len(fixed) == 0 else {"cameras": list(fixed)})
-    params = BAParams(device_array(poses.astype(dtype)), jnp.zeros((0, 3), dtype))
+    params = BAParams(device_array(poses, dtype), jnp.zeros((0, 3), dtype))
     return problem, params

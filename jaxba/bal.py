@@ -317,7 +317,7 @@ def _to_problem(data: BALData, pose, camera_pairs, dtype, fixed, loss, every_cam
         cameras = np.concatenate([q, data.cameras[:, 3:]], axis=1)
     else:
         raise ValueError(f"pose must be 'angle_axis' or 'se3', got {pose!r}.")
-    params = BAParams(cameras=jax.numpy.asarray(cameras, dtype), points=jax.numpy.asarray(data.points, dtype))
+    params = BAParams(cameras=device_array(cameras, dtype), points=device_array(data.points, dtype))
     problem = Problem._build(
         residual, data.camera_index, data.point_index, data.observations.astype(dtype),
         num_cameras=data.num_cameras, num_points=data.num_points, camera_manifold=None,

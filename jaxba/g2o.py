@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._host import device_array
 from ._chordal import chordal_poses
 from ._files import odd_number_token, read_text, write_atomically
 from ._geometry import se2_compose, se3_compose, unit_quaternion
@@ -89,7 +90,7 @@ def _chain(edges, measurements, kind) -> dict:
     identity = np.r_[1.0, 0, 0, 0, 0, 0, 0] if kind == "se3" else np.zeros(3)
     parent, child, k = (np.array(column, dtype=np.int32) for column in zip(*steps))
     with jax.enable_x64(True):
-        poses = np.asarray(_chain_scan(jnp.asarray(np.tile(identity, (len(seen), 1))), parent, child,
+        poses = np.asarray(_chain_scan(device_array(np.tile(identity, (len(seen), 1))), parent, child,
                                        jnp.asarray(np.asarray(measurements)[k], jnp.float64), kind))
     return {v: poses[r] for v, r in seen.items()}
 

@@ -261,9 +261,11 @@ def test_building_a_problem_compiles_nothing_and_keeps_no_view_of_the_callers_ar
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
         problem, params = bal.to_problem(data)
+        problem32, params32 = bal.to_problem(data, dtype=np.float32)  # a conversion on the way
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert compiled == []
+    assert params32.points.dtype == problem32.observations.dtype == np.float32
     # jax.device_put may alias a NumPy buffer and copy it later: a write just after the call
     # must not reach the device array.
     from jaxba._host import device_array

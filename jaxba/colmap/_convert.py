@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._host import device_array
 from .._camera import ColmapReprojection, MixedColmapReprojection, RigColmapReprojection
 from .._colmap_cameras import COLMAP_CAMERA_MODELS, colmap_model_params
 from .._geometry import se3_inverse, unit_quaternion
@@ -253,9 +254,9 @@ def to_problem(rec: Reconstruction, *, refine_intrinsics: bool = True, refine_fo
         poses = np.stack([_pose_row(rec.frames[f]) for f in frame_ids.tolist()])
 
     params = BAParams(
-        cameras=jnp.asarray(poses, dtype),
-        points=jnp.asarray(points, dtype),
-        groups={name: jnp.asarray(rows, dtype) for name, rows in group_rows.items()},
+        cameras=device_array(poses, dtype),
+        points=device_array(points, dtype),
+        groups={name: device_array(rows, dtype) for name, rows in group_rows.items()},
     )
     problem = Problem.build(
         residual,
