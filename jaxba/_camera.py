@@ -26,10 +26,15 @@ def snavely_distort_project(p_cam: Float[Array, "3"], f, k1, k2) -> Float[Array,
     point exactly on the camera plane gives a non-finite residual, which the solver treats as a
     failed step.
     """
+    p, r2, distortion = _snavely_distortion(p_cam, k1, k2)
+    return f * distortion * p
+
+
+def _snavely_distortion(p_cam, k1, k2):
+    """``(p, |p|², 1 + k1·|p|² + k2·|p|⁴)`` for ``p = -P[:2]/P[2]``."""
     p = -p_cam[:2] / p_cam[2]
     r2 = jnp.dot(p, p)
-    distortion = 1.0 + r2 * (k1 + k2 * r2)
-    return f * distortion * p
+    return p, r2, 1.0 + r2 * (k1 + k2 * r2)
 
 
 def snavely_project(camera: Float[Array, "9"], p_world: Float[Array, "3"]) -> Float[Array, "2"]:
@@ -46,11 +51,9 @@ def snavely_value_and_jacobians(camera: Float[Array, "9"], p_world: Float[Array,
     rotated, d_rotated, R = angle_axis_rotate_with_jacobians(camera[:3], p_world)
     p_cam = rotated + camera[3:6]
     f, k1, k2 = camera[6], camera[7], camera[8]
-    residual = snavely_distort_project(p_cam, f, k1, k2) - observation
+    p, r2, distortion = _snavely_distortion(p_cam, k1, k2)
+    residual = f * distortion * p - observation
     inv_z = 1.0 / p_cam[2]
-    p = -p_cam[:2] * inv_z
-    r2 = jnp.dot(p, p)
-    distortion = 1.0 + r2 * (k1 + k2 * r2)
     eye = jnp.eye(2, dtype=p.dtype)
     # pixel = f·distortion(|p|²)·p, with ∂distortion/∂p = 2 (k1 + 2 k2 |p|²) p.
     d_pixel_d_p = f * (distortion * eye + jnp.outer(p, 2.0 * (k1 + 2.0 * k2 * r2) * p))
@@ -75,8 +78,10 @@ class SnavelyReprojection(eqx.Module):
     def value_and_jacobians(self, camera, point, observation):
         """The residual and its Jacobians in the camera's stored coordinates and the point's,
         in closed form (`snavely_value_and_jacobians`). jaxba linearizes with it, instead of
-        ``jax.jacrev`` of `__call__`, where the camera rows are Euclidean and the problem has no
-        parameter groups: half the time of the reverse-mode Jacobian on BAL problems."""
+        ``jax.jacrev`` of `__call__`, where the camera rows are `Euclidean` and the problem has
+        no parameter groups (`closed_form_jacobians`): half the time of the reverse-mode
+        Jacobian on BAL problems. A subclass that overrides `__call__` is linearized by
+        ``jax.jacrev`` unless it defines this method too."""
         return snavely_value_and_jacobians(camera, point, observation)
 
 

@@ -47,9 +47,11 @@ def angle_axis_rotate(
     Finite, with finite derivatives of every order used by Gauss-Newton, at zero rotation.
     """
     theta2 = jnp.dot(angle_axis, angle_axis)
-    cos_theta, sinc, c2 = _rodrigues_coefficients(theta2)
-    w_cross_p = jnp.cross(angle_axis, p)
-    return cos_theta * p + sinc * w_cross_p + c2 * jnp.dot(angle_axis, p) * angle_axis
+    return _rodrigues(angle_axis, p, *_rodrigues_coefficients(theta2))
+
+
+def _rodrigues(angle_axis, p, cos_theta, sinc, c2):
+    return cos_theta * p + sinc * jnp.cross(angle_axis, p) + c2 * jnp.dot(angle_axis, p) * angle_axis
 
 
 def angle_axis_rotate_with_jacobians(angle_axis: Float[Array, "3"], p: Float[Array, "3"]):
@@ -58,9 +60,9 @@ def angle_axis_rotate_with_jacobians(angle_axis: Float[Array, "3"], p: Float[Arr
     ``R(w + δ) ≈ exp(J_l(w) δ) R(w)`` with the left Jacobian of SO(3)
     ``J_l = I + (1 - cos θ)/θ² W + (θ - sin θ)/θ³ W²`` (``W = hat(w)``), so
     ``∂(R p)/∂w = -hat(R p) J_l``. ``R p`` is `angle_axis_rotate`'s, to the bit."""
-    rotated = angle_axis_rotate(angle_axis, p)
     theta2 = jnp.dot(angle_axis, angle_axis)
     cos_theta, sinc, c2 = _rodrigues_coefficients(theta2)
+    rotated = _rodrigues(angle_axis, p, cos_theta, sinc, c2)
     small = theta2 < _small_angle_threshold(theta2.dtype)
     # (θ - sin θ)/θ³ = (1 - sinc)/θ²; its series below the threshold, as in _rodrigues_coefficients.
     c3 = jnp.where(small, 1.0 / 6.0 - theta2 / 120.0, (1.0 - sinc) / jnp.where(small, 1.0, theta2))

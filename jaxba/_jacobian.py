@@ -342,13 +342,24 @@ def _mask_columns(J, fixed, index):
     return J * (1 - fixed[index])[:, None, :]
 
 
+def closed_form_jacobians(residual):
+    """The residual's ``value_and_jacobians`` (``(r, (J_camera, J_point))`` in closed form), or
+    ``None``: also where a subclass overrides ``__call__`` but not it, whose inherited closed
+    form would be the Jacobian of another residual."""
+    method = getattr(residual, "value_and_jacobians", None)
+    if method is None:
+        return None
+    defines = lambda name: next(c for c in type(residual).__mro__ if name in vars(c))
+    return method if defines("__call__") is defines("value_and_jacobians") else None
+
+
 def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, masks: FixedMasks,
                     chunk_size: Optional[int] = None):
     """Residuals ``(n, r)`` and the `BlockJacobian`; fixed columns are zero. With `chunk_size`,
     evaluated that many observations at a time (`blocks.chunked_map`), which bounds the
     temporaries of the evaluation to one chunk's; the values are the same."""
-    closed_form = getattr(problem.residual, "value_and_jacobians", None)
-    if closed_form is not None and not structure.group_blocks and isinstance(problem.camera_manifold, Euclidean):
+    closed_form = closed_form_jacobians(problem.residual)
+    if closed_form is not None and not structure.group_blocks and type(problem.camera_manifold) is Euclidean:
         # Euclidean rows: the Jacobian in the tangent at zero is the one in the stored coordinates.
         def f(deltas, delta_point, row_values, point, observation):
             r, (J_camera, J_point) = closed_form(row_values[0], point, observation)

@@ -65,9 +65,10 @@ def _closed_form_and_autodiff(cameras, points, observations):
     closed = jax.vmap(model.value_and_jacobians)(cameras, points, observations)
     value = jax.vmap(model)(cameras, points, observations)
     autodiff = jax.vmap(jax.jacrev(model, argnums=(0, 1)))(cameras, points, observations)
-    # Second derivatives, which the implicit gradient takes of the Jacobian.
-    second = jax.vmap(jax.jacfwd(lambda c, p, o: model.value_and_jacobians(c, p, o)[1][0]))(cameras, points, observations)
-    second_autodiff = jax.vmap(jax.jacfwd(jax.jacrev(model)))(cameras, points, observations)
+    # Second derivatives, which an UnrolledAdjoint or a gradient through jaxba.linearize takes.
+    second = jax.vmap(jax.jacfwd(lambda c, p, o: model.value_and_jacobians(c, p, o)[1], argnums=(0, 1)))(
+        cameras, points, observations)
+    second_autodiff = jax.vmap(jax.jacfwd(jax.jacrev(model, argnums=(0, 1)), argnums=(0, 1)))(cameras, points, observations)
     return closed, value, autodiff, second, second_autodiff
 
 
@@ -78,7 +79,8 @@ def test_snavely_closed_form_jacobians_equal_autodiff_and_finite_differences():
     np.testing.assert_array_equal(r, value)  # the residual is __call__'s, to the bit
     np.testing.assert_allclose(J_camera, A_camera, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(J_point, A_point, rtol=1e-10, atol=1e-9)
-    np.testing.assert_allclose(second, second_autodiff, rtol=1e-8, atol=1e-6)
+    for got, want in zip(jax.tree_util.tree_leaves(second), jax.tree_util.tree_leaves(second_autodiff)):
+        np.testing.assert_allclose(got, want, rtol=1e-8, atol=1e-6)
     # Central differences of the NumPy formula, an oracle independent of JAX.
     k = 7
     h = 1e-6 * np.maximum(1.0, np.abs(cameras[k]))

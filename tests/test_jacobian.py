@@ -6,7 +6,7 @@ import pytest
 import jaxba
 import equinox as eqx
 
-from helpers import dense_jacobian, flat_tangent, linearize, perturbed, synthetic_problem, tangent_from_flat
+from helpers import dense_jacobian, flat_tangent, linearize, perturbed, synthetic_bal, synthetic_problem, tangent_from_flat
 
 
 @pytest.fixture(scope="module")
@@ -70,3 +70,51 @@ def test_se3_blocks_are_tangent_derivatives():
     central = jax.jit(jax.vmap(lambda e: (f(h * e) - f(-h * e)) / (2 * h)))  # one jitted call, not 18 eager ones
     fd = np.asarray(central(jnp.eye(9))).T
     np.testing.assert_allclose(lin.jacobian.reduced[0][k], fd, rtol=1e-5, atol=1e-4)
+
+
+class _ReverseMode(jaxba.SnavelyReprojection):
+    value_and_jacobians = None
+
+
+class _Doubled(jaxba.SnavelyReprojection):
+    """Overrides __call__ only: its inherited closed form is another residual's Jacobian."""
+
+    def __call__(self, camera, point, observation):
+        return 2.0 * super().__call__(camera, point, observation)
+
+
+class _DoubledReverse(_Doubled):
+    value_and_jacobians = None
+
+
+@jax.jit
+def _linearizations(closed, reverse, doubled, doubled_reverse, params):
+    from jaxba._jacobian import linearize as linearize_blocks
+
+    return (linearize_blocks(closed, params), linearize_blocks(reverse, params),
+            linearize_blocks(closed, params, chunk_size=16), linearize_blocks(doubled, params),
+            linearize_blocks(doubled_reverse, params))
+
+
+def test_closed_form_linearization_equals_jacrev_with_fixed_rows_weights_loss_and_chunks():
+    import dataclasses
+
+    cam, pt, obs, cameras, points = synthetic_bal(seed=6, num_cameras=4, num_points=15, obs_fraction=0.8)
+    weights = np.random.default_rng(2).uniform(0.5, 2.0, len(cam))
+    closed = jaxba.Problem.build(jaxba.SnavelyReprojection(), cam, pt, obs, loss=jaxba.CauchyLoss(2.0),
+                                 weights=weights, fixed={"cameras": jaxba.Fix(rows=[0]), "points": jaxba.Fix(rows=[3])})
+    params = perturbed(jaxba.BAParams(jnp.asarray(cameras), jnp.asarray(points)))
+    reverse, doubled, doubled_reverse = (dataclasses.replace(closed, residual=r)
+                                         for r in (_ReverseMode(), _Doubled(), _DoubledReverse()))
+    lin, lin_reverse, lin_chunked, lin_doubled, lin_doubled_reverse = _linearizations(
+        closed, reverse, doubled, doubled_reverse, params)
+    for got, want in zip(jax.tree_util.tree_leaves(lin), jax.tree_util.tree_leaves(lin_reverse)):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-9)
+    for got, want in zip(jax.tree_util.tree_leaves(lin_chunked), jax.tree_util.tree_leaves(lin)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert np.all(np.asarray(lin.jacobian.reduced[0])[np.asarray(closed.camera_index) == 0] == 0)  # fixed camera
+    # A subclass that overrides __call__ alone is linearized by jacrev of its own residual, not
+    # by the closed form it inherits.
+    for got, want in zip(jax.tree_util.tree_leaves(lin_doubled), jax.tree_util.tree_leaves(lin_doubled_reverse)):
+        np.testing.assert_array_equal(got, want)
+    assert not np.allclose(lin_doubled.jacobian.points, lin.jacobian.points)
