@@ -1,5 +1,6 @@
 """Seeded synthetic scenes with known ground truth, for tests, notebooks and benchmarks."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +9,14 @@ from ._host import device_array
 from ._camera import PinholeIntrinsicsReprojection
 from ._problem import BAParams, ParameterGroup, Problem
 from .bal import BALData, _add_noise
+
+
+@eqx.filter_jit
+def _pinhole_pixels(residual, cameras, points, intrinsics):
+    """The pixels of every observation (the residual against zero), compiled: op by op, a new
+    scene size compiled each of the projection's operations apart (1.5 s)."""
+    zeros = jnp.zeros((cameras.shape[0], 2), cameras.dtype)
+    return jax.vmap(lambda c, p, o, k: residual(c, p, o, intrinsics=k))(cameras, points, zeros, intrinsics)
 
 
 def pinhole_scene(seed=0, num_cameras=6, num_points=30, num_intrinsics=2, radial=False, obs_fraction=0.8,
@@ -43,11 +52,8 @@ def pinhole_scene(seed=0, num_cameras=6, num_points=30, num_intrinsics=2, radial
             intrinsics[j, 4:] = [-0.05 + 0.01 * j, 0.01]
     camera_intrinsics = np.arange(num_cameras) % num_intrinsics
     cam_idx, pt_idx = random_views(rng, num_cameras, num_points, obs_fraction)
-    residual = PinholeIntrinsicsReprojection(radial=radial)
-    zeros = jnp.zeros((len(cam_idx), 2))
-    obs = np.asarray(jax.vmap(lambda c, p, o, k: residual(c, p, o, intrinsics=k))(
-        device_array(cameras[cam_idx]), device_array(points[pt_idx]), zeros,
-        device_array(intrinsics[camera_intrinsics[cam_idx]])))
+    obs = np.asarray(_pinhole_pixels(PinholeIntrinsicsReprojection(radial=radial), device_array(cameras[cam_idx]),
+                                     device_array(points[pt_idx]), device_array(intrinsics[camera_intrinsics[cam_idx]])))
     obs = obs + pixel_noise * rng.standard_normal(obs.shape)
     outlier = rng.random(len(cam_idx)) < outlier_fraction
     obs[outlier] += rng.uniform(-80, 80, (int(outlier.sum()), 2))

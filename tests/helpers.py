@@ -34,6 +34,12 @@ def tangent_from_flat(structure, x):
     return Tangent(tuple(reduced), x[cameras.size:cameras.size + num_points].reshape(-1, 3))
 
 
+# Compiled once per shape: op by op, a vmapped projection of a new size compiled each of its
+# operations apart (1.6 s against 0.3 s).
+_project = jax.jit(jax.vmap(jaxba.snavely_project))
+_rotate = jax.jit(jax.vmap(jaxba.angle_axis_rotate, in_axes=(0, None)))
+
+
 def synthetic_bal(seed=0, num_cameras=5, num_points=40, obs_fraction=1.0, pixel_noise=0.0):
     """Cameras on an arc looking down -z at points near the origin (Snavely model).
 
@@ -53,9 +59,7 @@ def synthetic_bal(seed=0, num_cameras=5, num_points=40, obs_fraction=1.0, pixel_
         cameras[i, 7] = 1e-2 * rng.standard_normal()
         cameras[i, 8] = 1e-3 * rng.standard_normal()
     cam_idx, pt_idx = jaxba.synthetic.random_views(rng, num_cameras, num_points, obs_fraction)
-    obs = np.asarray(
-        jax.vmap(jaxba.snavely_project)(jnp.asarray(cameras[cam_idx]), jnp.asarray(points[pt_idx]))
-    )
+    obs = np.asarray(_project(cameras[cam_idx], points[pt_idx]))
     obs = obs + pixel_noise * rng.standard_normal(obs.shape)
     return cam_idx, pt_idx, obs, cameras, points
 
@@ -97,8 +101,7 @@ def moved_bal(data, offset):
     pixel is unchanged (``t' = t - R offset``)."""
     offset = np.asarray(offset, dtype=np.float64)
     cameras = data.cameras.copy()
-    cameras[:, 3:6] -= np.asarray(jax.vmap(jaxba.angle_axis_rotate, in_axes=(0, None))(
-        jnp.asarray(cameras[:, :3]), jnp.asarray(offset)))
+    cameras[:, 3:6] -= np.asarray(_rotate(cameras[:, :3], offset))
     return jaxba.bal.BALData(data.camera_index, data.point_index, data.observations, cameras,
                              data.points + offset)
 
