@@ -30,6 +30,12 @@ from ._shard import AXIS_NAME as SHARD_AXIS, _point_runs_of_counts as point_runs
 __all__ = ["BALData", "read", "load", "load_sharded", "to_problem", "from_params", "write", "save", "camera_centers",
            "normalize", "denormalize", "offset_ratio", "perturb"]
 
+# Compiled once per shape: op by op, a vmapped rotation of a new camera count compiled each of
+# its operations apart, about 1 s on CPU, which every `jaxba solve` paid to write its cameras.
+_quaternions_of = jax.jit(jax.vmap(angle_axis_to_quaternion))
+_angle_axes_of = jax.jit(jax.vmap(quaternion_to_angle_axis))
+_rotated = jax.jit(jax.vmap(angle_axis_rotate))
+
 
 class BALData:
     """The raw contents of a BAL file, as numpy arrays, in file order."""
@@ -312,7 +318,7 @@ def _to_problem(data: BALData, pose, camera_pairs, dtype, fixed, loss, every_cam
     if pose == "angle_axis":
         residual, cameras = SnavelyReprojection(), data.cameras
     elif pose == "se3":
-        q = np.asarray(jax.vmap(angle_axis_to_quaternion)(data.cameras[:, :3]))
+        q = np.asarray(_quaternions_of(data.cameras[:, :3]))
         residual = SnavelySE3Reprojection()
         cameras = np.concatenate([q, data.cameras[:, 3:]], axis=1)
     else:
@@ -405,7 +411,7 @@ def from_params(problem: Problem, params: BAParams) -> BALData:
     """`BALData` holding `params` (SE(3) cameras are converted back to angle-axis)."""
     cameras = np.asarray(params.cameras, dtype=np.float64)
     if cameras.shape[1] == 10:
-        aa = np.asarray(jax.vmap(quaternion_to_angle_axis)(jax.numpy.asarray(cameras[:, :4])))
+        aa = np.asarray(_angle_axes_of(cameras[:, :4]))
         cameras = np.concatenate([aa, cameras[:, 4:]], axis=1)
     if cameras.shape[1] != 9:
         raise ValueError(f"BAL cameras have 9 values, got rows of {cameras.shape[1]}.")
@@ -455,8 +461,8 @@ def save(path, problem: Problem, params: BAParams, overwrite: bool = False) -> P
 
 def camera_centers(cameras: np.ndarray) -> np.ndarray:
     """Camera centres ``c = -Rᵀ t`` of BAL (angle-axis) cameras."""
-    cameras = jax.numpy.asarray(cameras)
-    return np.asarray(jax.vmap(lambda c: angle_axis_rotate(-c[:3], -c[3:6]))(cameras))
+    cameras = np.asarray(cameras)
+    return np.asarray(_rotated(-cameras[:, :3], -cameras[:, 3:6]))
 
 
 def _median_and_spread(points):
@@ -476,9 +482,8 @@ def _similarity(data: BALData):
 
 def _transformed(data: BALData, points, centers) -> BALData:
     """`data` with new points and camera centres (rotations and intrinsics kept)."""
-    angle_axis = jax.numpy.asarray(data.cameras[:, :3])
     cameras = data.cameras.copy()
-    cameras[:, 3:6] = -np.asarray(jax.vmap(angle_axis_rotate)(angle_axis, jax.numpy.asarray(centers)))
+    cameras[:, 3:6] = -np.asarray(_rotated(data.cameras[:, :3], np.asarray(centers)))
     return BALData(data.camera_index, data.point_index, data.observations, cameras, points)
 
 
@@ -529,8 +534,7 @@ def perturb(
     )
     cameras = data.cameras.copy()
     cameras[:, :3] = rotations
-    aa = jax.numpy.asarray(cameras[:, :3])
-    cameras[:, 3:6] = -np.asarray(jax.vmap(angle_axis_rotate)(aa, jax.numpy.asarray(centers)))
+    cameras[:, 3:6] = -np.asarray(_rotated(cameras[:, :3], np.asarray(centers)))
     return BALData(data.camera_index, data.point_index, data.observations, cameras, points)
 
 
