@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from ._jacobian import Incidence, NormalBlocks, gathered_rows, linearize, observation_function
 from ._linear_solvers import AbstractReducedSolver, SchurPCG
-from ._problem import BAParams, Problem, cost, is_plain_least_squares, retract
+from ._problem import BAParams, Problem, _cost as cost, is_plain_least_squares, retract
 from ._schur import schur_solve
 from ._static import require_python_numbers
 from ._structure import FixedMasks, Structure, Tangent, block_manifolds, fixed_masks

@@ -779,6 +779,10 @@ def gathered(problem: Problem, params: BAParams, k=None):
     return cameras, points, rows
 
 
+# `residuals` and `cost` are compiled: called op by op, they compiled each operation of the
+# residual apart for every new problem size (2.3 s for problem-49's cost, 0.4 s compiled).
+# jaxba's own code calls `_residuals` and `_cost`, inside its traces.
+@eqx.filter_jit
 def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
     """The residual of every observation, in the problem's (point-sorted) order."""
     _check_groups(problem, params)
@@ -883,6 +887,7 @@ def is_plain_least_squares(problem: Problem) -> bool:
     return isinstance(problem.loss, TrivialLoss) and problem.weights is None
 
 
+@eqx.filter_jit
 def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
     """``½·Σ w·ρ(‖r‖²)``; for plain least squares ``0.5·Σ‖r‖²``, the convention Ceres reports.
     The costs of the problem's further `terms` are added."""
