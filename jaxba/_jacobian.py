@@ -512,7 +512,7 @@ def jacobian_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
                                             row_offset=n_rows))
             data.append(term.J[:, :, s * d:(s + 1) * d].reshape(-1))
         n_rows += rows * r_t
-    indices = device_array(np.concatenate(index).astype(np.int32))
+    indices = device_array(np.concatenate(index), np.int32)
     return sparse.BCOO((jnp.concatenate(data), indices), shape=(n_rows, n_cols))
 
 
@@ -548,7 +548,7 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
                                                 np.asarray(term.camera_index[:, t]), dims[0], dims[0]))
                 data.append(term.block(s, t).reshape(-1))
     index = np.concatenate(index)
-    matrix = sparse.BCOO((jnp.concatenate(data), device_array(index.astype(np.int32))), shape=(n, n))
+    matrix = sparse.BCOO((jnp.concatenate(data), device_array(index, np.int32)), shape=(n, n))
     return matrix.sum_duplicates(nse=int(index.shape[0]))
 
 

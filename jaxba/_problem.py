@@ -420,7 +420,7 @@ class Problem(eqx.Module):
             camera_index=device_array(camera_index),
             point_index=device_array(point_index),
             observations=jax.tree_util.tree_map(device_array, observations),
-            observation_order=device_array(order.astype(np.int32)),
+            observation_order=device_array(order, np.int32),
             camera_manifold=camera_manifold,
             camera_pairs=pairs,
             loss=TrivialLoss() if loss is None else loss,
@@ -631,7 +631,7 @@ def _as_fix(name, spec, sizes) -> Fix:
         bad = (rows < 0) | (rows >= n)
         if bad.any():
             raise ValueError(f"fixed[{name!r}] names row {int(rows[bad][0])}, outside 0..{n - 1}.")
-        rows = device_array(rows.astype(np.int32))
+        rows = device_array(rows, np.int32)
     if fix is None:
         return Fix(rows=rows)
     return Fix(rows=rows, coordinates=fix.coordinates, mask=fix.mask)
@@ -732,11 +732,11 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
         order = _pair_permutation(obs_a, obs_b, block_index, True)
         obs_a, obs_b, block_index = obs_a[order], obs_b[order], block_index[order]
     return CameraPairs(
-        observation_a=device_array(obs_a.astype(np.int32)),
-        observation_b=device_array(obs_b.astype(np.int32)),
-        block_index=device_array(block_index.astype(np.int32)),
-        block_row=device_array((unique_blocks // num_cameras).astype(np.int32)),
-        block_col=device_array((unique_blocks % num_cameras).astype(np.int32)),
+        observation_a=device_array(obs_a, np.int32),
+        observation_b=device_array(obs_b, np.int32),
+        block_index=device_array(block_index, np.int32),
+        block_row=device_array(unique_blocks // num_cameras, np.int32),
+        block_col=device_array(unique_blocks % num_cameras, np.int32),
         num_blocks=int(unique_blocks.shape[0]),
         sorted_by_block=bool(sorted_by_block),
     )

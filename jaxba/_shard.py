@@ -214,9 +214,9 @@ def shard_part(part: Problem, mesh: Mesh, starts, num_points: int, observation_c
         for k, s in shards.items():
             block = codes[np.asarray(s.camera_pairs.block_index)]
             shards[k] = dataclasses.replace(s, camera_pairs=dataclasses.replace(
-                s.camera_pairs, block_index=device_array(np.searchsorted(union, block).astype(np.int32)),
-                block_row=device_array((union // part.num_cameras).astype(np.int32)),
-                block_col=device_array((union % part.num_cameras).astype(np.int32)), num_blocks=int(union.shape[0])))
+                s.camera_pairs, block_index=device_array(np.searchsorted(union, block), np.int32),
+                block_row=device_array(union // part.num_cameras, np.int32),
+                block_col=device_array(union % part.num_cameras, np.int32), num_blocks=int(union.shape[0])))
         local_pairs = max(s.camera_pairs.observation_a.shape[0] for s in shards.values())
         num_pairs = int(_all_processes(np.asarray([local_pairs])).max())
     elif pairs is not None:

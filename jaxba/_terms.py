@@ -87,7 +87,7 @@ class CameraTerm(eqx.Module):
             weights = device_array(weights)
         term = cls(
             residual=residual if isinstance(residual, eqx.Module) else _StaticFunction(residual),
-            camera_index=device_array(index.astype(np.int32)),
+            camera_index=device_array(index, np.int32),
             data=jax.tree_util.tree_map(device_array, data),
             loss=TrivialLoss() if loss is None else loss,
             weights=weights,
