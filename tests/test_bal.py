@@ -1,7 +1,6 @@
 import bz2
 import gzip
 import os
-import stat
 
 import jax
 import numpy as np
