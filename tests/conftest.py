@@ -16,6 +16,17 @@ import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+# Most of the suite's time is XLA compiling programs of small problems that then run for
+# milliseconds. With most optimizations off (LLVM at -O0) a compilation takes a third to a half
+# of the time and a tiny problem runs as fast, but a real BAL problem's solve runs 10x longer:
+# tests that solve real problems carry the `optimized` mark and compile as users do (the
+# fixture below; `fully_optimized` in helpers.py for module fixtures). It is jax's own option,
+# read at every compilation, and it stays in this process: the command lines, notebooks and
+# scripts that tests start compile as users' do unless they choose otherwise.
+# JAXBA_TEST_XLA_DEFAULTS=1 turns this off too.
+if os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
+    jax.config.update("jax_disable_most_optimizations", True)
+
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_BAL = ROOT / "data" / "problem-49-7776-pre.txt.bz2"
 INPUT_DATA = (ROOT / "data", ROOT.parent / "shared" / "data")
@@ -35,3 +46,15 @@ def input_files_are_never_changed():
     after = _digests(INPUT_DATA)
     changed = sorted(str(p) for p in before.keys() | after.keys() if before.get(p) != after.get(p))
     assert not changed, f"the suite changed, added or removed input files: {changed}"
+
+
+@pytest.fixture(autouse=True)
+def _optimized_compilation_for_real_problems(request):
+    """Tests marked `optimized` compile with XLA's full optimization."""
+    if request.node.get_closest_marker("optimized") is None:
+        yield
+        return
+    from helpers import fully_optimized
+
+    with fully_optimized():
+        yield

@@ -1,5 +1,7 @@
 """A seeded synthetic BAL-style scene, and dense oracles for the block-sparse operations."""
 
+import contextlib
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,18 @@ import jaxba
 # against 1 s jitted (op-by-op dispatch), and eager calls dominated the suite.
 linearize = eqx.filter_jit(jaxba.linearize)
 cost_gradient = eqx.filter_jit(jax.grad(jaxba.cost, argnums=1))
+
+
+@contextlib.contextmanager
+def fully_optimized():
+    """Compile with XLA's full optimization inside: the suite turns most of it off (conftest.py),
+    which a real problem's solve pays for with 10x its run time."""
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
 
 
 def flat_tangent(tangent):

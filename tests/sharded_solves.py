@@ -109,9 +109,14 @@ def gradient_check():
 
 def main():
     assert len(jax.devices()) == 4, jax.devices()
+    # The small problems compile with most of XLA's optimizations off, as the suite's own do
+    # (tests/conftest.py); the Ladybug problem as users' solves do.
+    small_programs = os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1"
+    jax.config.update("jax_disable_most_optimizations", small_programs)
     gradient_check()
     batch_check()
     for name, problem, start, solver in [*cases(), *bal_cases(sys.argv[1])]:
+        jax.config.update("jax_disable_most_optimizations", small_programs and not name.startswith("bal"))
         sharded = jaxba.shard(problem, params=start)
         one = jaxba.solve(problem, start, solver)
         many = jaxba.solve(sharded, start, solver)

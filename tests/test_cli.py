@@ -236,6 +236,7 @@ def test_compilation_cache_is_written_and_reused(small_file, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 def test_cli_on_the_shipped_problem(tmp_path, capsys):
     assert main(["solve", "--no-compilation-cache", "--size-class", str(SHIPPED_BAL), "--json", "--quiet",
                  "--output", str(tmp_path)]) == 0

@@ -19,7 +19,7 @@ from jaxba import bal, colmap, ply
 from jaxba._colmap_cameras import colmap_distort_to_pixels
 from jaxba._files import write_all_atomically, write_atomically
 from conftest import ROOT
-from helpers import cost_gradient, synthetic_bal
+from helpers import cost_gradient, fully_optimized, synthetic_bal
 
 residuals = eqx.filter_jit(jaxba.residuals)
 
@@ -278,7 +278,8 @@ def test_to_problem_structure(scenes, name):
 def solved(request, scenes):
     rec = scenes[request.param]
     problem, params, index = colmap.to_problem(rec)
-    solution = jaxba.solve(problem, params, jaxba.LevenbergMarquardt(max_iterations=3))
+    with fully_optimized():  # a real model: its run time outweighs its compile time
+        solution = jaxba.solve(problem, params, jaxba.LevenbergMarquardt(max_iterations=3))
     return request.param, rec, problem, params, index, solution
 
 

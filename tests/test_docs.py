@@ -53,8 +53,12 @@ def test_relative_links_resolve():
                 assert anchor in _anchors(linked), f"{page.name} links {target}#{anchor}, no such heading"
 
 
+# Pages that solve the shipped Ladybug problem to convergence.
+OPTIMIZED = {"getting-started", "scaling"}
+
+
 def _params(page):
-    marks = [pytest.mark.slow] if page.stem in SLOW else []
+    marks = ([pytest.mark.slow] if page.stem in SLOW else []) + ([pytest.mark.optimized] if page.stem in OPTIMIZED else [])
     return pytest.param(page, id=page.stem, marks=marks)
 
 

@@ -124,7 +124,7 @@ def test_solve_with_shared_intrinsics_reaches_zero_cost(scene, which):
     init = perturb_pinhole(exact)
     solver = jaxba.LevenbergMarquardt(
         linear_solver=jaxba.DenseSchur() if which == "dense" else jaxba.SchurPCG(eta=1e-3),
-        max_iterations=100, function_tolerance=1e-14)
+        max_iterations=100, function_tolerance=1e-14, parameter_tolerance=1e-14)
     sol = jaxba.solve(problem, init, solver)
     assert sol.initial_cost > 1e3
     assert float(sol.final_cost) < 1e-10, (which, float(sol.final_cost), sol.message)

@@ -135,11 +135,13 @@ def test_optimal_cost_gradient_is_the_envelope(robust_setup, max_iterations):
 
     def final_cost(theta):
         problem, x0 = with_theta(theta)
-        return jaxba.solve(problem, x0, solver).final_cost
+        solution = jaxba.solve(problem, x0, solver)
+        return solution.final_cost, solution.params
 
-    grad = jax.jit(jax.grad(final_cost))(theta)
+    # The solution the differentiated program found: a solve compiled apart may stop elsewhere
+    # in the flat valley where the cost no longer changes (1e-8 apart, within sqrt(eps)).
+    grad, x = jax.jit(jax.grad(final_cost, has_aux=True))(theta)
     problem, x0 = with_theta(theta)
-    x = jaxba.solve(problem, x0, solver).params
     assert max_iterations == 60 or float(jnp.max(jnp.abs(cost_gradient(problem, x).points))) > 1e-3  # not an optimum
 
     def cost_at_solution(theta):

@@ -115,6 +115,7 @@ def test_closed_form_linearization_equals_jacrev_with_fixed_rows_weights_loss_an
     assert np.all(np.asarray(lin.jacobian.reduced[0])[np.asarray(closed.camera_index) == 0] == 0)  # fixed camera
     # A subclass that overrides __call__ alone is linearized by jacrev of its own residual, not
     # by the closed form it inherits.
+    # (The same jacrev twice in one program: XLA may round the two apart, at -O0 by 1e-13.)
     for got, want in zip(jax.tree_util.tree_leaves(lin_doubled), jax.tree_util.tree_leaves(lin_doubled_reverse)):
-        np.testing.assert_array_equal(got, want)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
     assert not np.allclose(lin_doubled.jacobian.points, lin.jacobian.points)

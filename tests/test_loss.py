@@ -41,6 +41,7 @@ def test_weights_are_validated():
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 def test_robust_losses_resist_gross_outliers_on_ladybug():
     data = jaxba.bal.read(SHIPPED_BAL)
     rng = np.random.default_rng(0)

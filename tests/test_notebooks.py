@@ -8,6 +8,7 @@ draws a plot where none is stored, or no longer draws one that is. Refresh them 
 
 import base64
 import importlib.util
+import os
 
 import pytest
 
@@ -55,9 +56,13 @@ def test_notebook_is_stored_with_current_outputs(path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs_and_draws_what_it_stores(path):
+def test_notebook_runs_and_draws_what_it_stores(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     pytest.importorskip("nbclient")
+    if path.stem != "01_quickstart" and os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
+        # Small problems: the kernel compiles them with most optimizations off, as the suite's
+        # own process does (conftest.py). The quickstart solves the shipped Ladybug problem.
+        monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
     stored = nbformat.read(path, as_version=4)
     # Raises CellExecutionError naming the cell on any failure. The inline backend (not Agg)
     # turns every plt.show() into an image output, so a plot that stops appearing is seen.

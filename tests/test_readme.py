@@ -9,6 +9,7 @@ from helpers import non_finite_names
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 def test_readme_python_blocks_run(monkeypatch):
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)

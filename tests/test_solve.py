@@ -260,6 +260,7 @@ def test_bad_arguments_raise_clear_errors(scene):
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 @pytest.mark.parametrize("linear_solver", [None, jaxba.DenseSchur()], ids=["pcg", "dense"])
 def test_shipped_ladybug_problem_reaches_the_ceres_cost(linear_solver):
     problem, params = jaxba.bal.load(SHIPPED_BAL, camera_pairs=linear_solver is not None)
@@ -296,6 +297,7 @@ SHARED_BAL = ROOT.parent / "shared" / "data" / "bal"
 
 
 @pytest.mark.slow
+@pytest.mark.optimized
 @pytest.mark.parametrize("name", ["problem-16-22106-pre.txt.bz2", "problem-73-11032-pre.txt.bz2"],
                          ids=["problem-16", "problem-73"])
 def test_float32_converges_like_float64(name):
