@@ -7,7 +7,8 @@ from pathlib import Path
 # pipeline, set before jax starts so that notebook kernels and command-line subprocesses
 # inherit it: 27 % less time on test_solve, test_docs and test_batch. JAXBA_TEST_XLA_DEFAULTS=1
 # runs the suite with XLA's defaults, as users' solves and the benchmarks run.
-if os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
+XLA_DEFAULTS = os.environ.get("JAXBA_TEST_XLA_DEFAULTS") == "1"
+if not XLA_DEFAULTS:
     os.environ["XLA_FLAGS"] = " ".join(
         filter(None, [os.environ.get("XLA_FLAGS"), "--xla_cpu_use_fusion_emitters=false"]))
 
@@ -24,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 # read at every compilation, and it stays in this process: the command lines, notebooks and
 # scripts that tests start compile as users' do unless they choose otherwise.
 # JAXBA_TEST_XLA_DEFAULTS=1 turns this off too.
-if os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
+if not XLA_DEFAULTS:
     jax.config.update("jax_disable_most_optimizations", True)
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,11 +8,10 @@ draws a plot where none is stored, or no longer draws one that is. Refresh them 
 
 import base64
 import importlib.util
-import os
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, XLA_DEFAULTS
 
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 REFRESH = "run `python notebooks/execute.py` and commit the result"
@@ -59,7 +58,7 @@ def test_notebook_is_stored_with_current_outputs(path):
 def test_notebook_runs_and_draws_what_it_stores(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     pytest.importorskip("nbclient")
-    if path.stem != "01_quickstart" and os.environ.get("JAXBA_TEST_XLA_DEFAULTS") != "1":
+    if path.stem != "01_quickstart" and not XLA_DEFAULTS:
         # Small problems: the kernel compiles them with most optimizations off, as the suite's
         # own process does (conftest.py). The quickstart solves the shipped Ladybug problem.
         monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
