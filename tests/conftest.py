@@ -18,8 +18,10 @@ import pytest  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 # Most of the suite's time is XLA compiling programs of small problems that then run for
-# milliseconds. With most optimizations off (LLVM at -O0) a compilation takes a third to a half
-# of the time and a tiny problem runs as fast, but a real BAL problem's solve runs 10x longer:
+# milliseconds. With most optimizations off (LLVM at -O0) XLA compiles in half the time and the
+# programs run 8-12x slower: a 6-camera solve of 20 iterations compiled in 1.30 s against 2.62 s
+# and ran 0.13 s against 0.01 s, but a real BAL problem's solve runs seconds longer
+# (bench/optimization_level.py, docs/performance.md):
 # tests that solve real problems carry the `optimized` mark and compile as users do (the
 # fixture below; `fully_optimized` in helpers.py for module fixtures). It is jax's own option,
 # read at every compilation, and it stays in this process: the command lines, notebooks and
