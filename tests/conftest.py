@@ -21,12 +21,11 @@ jax.config.update("jax_enable_x64", True)
 # milliseconds. With most optimizations off (LLVM at -O0) XLA compiles in half the time and the
 # programs run 8-12x slower: a 6-camera solve of 20 iterations compiled in 1.30 s against 2.62 s
 # and ran 0.13 s against 0.01 s, but a real BAL problem's solve runs seconds longer
-# (bench/optimization_level.py, docs/performance.md):
-# tests that solve real problems carry the `optimized` mark and compile as users do (the
-# fixture below; `fully_optimized` in helpers.py for module fixtures). It is jax's own option,
-# read at every compilation, and it stays in this process: the command lines, notebooks and
-# scripts that tests start compile as users' do unless they choose otherwise.
-# JAXBA_TEST_XLA_DEFAULTS=1 turns this off too.
+# (bench/optimization_level.py, docs/performance.md). So tests that solve real problems carry
+# the `optimized` mark and compile as users do (the fixture below; `fully_optimized` in
+# helpers.py for module fixtures). It is jax's own option, read at every compilation, and it
+# stays in this process: the command lines, notebooks and scripts that tests start compile as
+# users' do unless they choose otherwise. JAXBA_TEST_XLA_DEFAULTS=1 turns this off too.
 if not XLA_DEFAULTS:
     jax.config.update("jax_disable_most_optimizations", True)
 
