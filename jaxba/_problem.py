@@ -845,7 +845,7 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
         if k is not None:
             raise ValueError(f"params.{name}[{k}] is not finite: {np.asarray(x)[k]}.")
     if residuals_too:
-        r = np.asarray(_residuals_jit(problem, params))
+        r = np.asarray(residuals(problem, params))
         r = r.reshape(problem.num_observations, int(np.prod(r.shape[1:])))
         k = _first_non_finite(r)
         if k is not None:
@@ -855,8 +855,6 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
                 f"initial parameters: {r[k]}."
             )
 
-
-_residuals_jit = eqx.filter_jit(residuals)
 
 
 def _check_groups(problem: Problem, params: BAParams):
