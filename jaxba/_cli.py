@@ -507,6 +507,7 @@ def _solve(args) -> int:
 
     import jaxba
     from jaxba._blas import blas_thread_counts
+    from jaxba._solve import compiled_solve
 
     if args.max_iterations < 0:
         raise ValueError(f"--max-iterations must be >= 0, got {args.max_iterations}.")
@@ -566,12 +567,13 @@ def _solve(args) -> int:
     print("compiling the solver" + (f" (cache {cache})" if cache else not_cached)
           + " ...", end="", file=log, flush=True)
     t0 = time.perf_counter()
-    # throw=False: a failed solve is explained below; eqx.error_if's host callback would also
-    # keep the executable out of the persistent compilation cache.
-    compiled = jax.jit(jaxba.solve, static_argnames=("solver", "throw")).lower(
-        problem, params, solver=solver, throw=False).compile(jaxba.compiler_options())
+    # Without throw (a failed solve is explained below): eqx.error_if's host callback would keep
+    # the executable out of the caches. With the cache on, a solver compiled by an earlier run
+    # is loaded without tracing the solve (jaxba/_executables.py).
+    compiled = compiled_solve(problem, params, solver)
     compile_seconds = time.perf_counter() - t0
-    print(f" {compile_seconds:.2f} s", file=log, flush=True)
+    loaded = " (loaded: compiled by an earlier run)" if compiled.origin == "disk" else ""
+    print(f" {compile_seconds:.2f} s{loaded}", file=log, flush=True)
     # The compiled function runs outside jaxba.solve's own BLAS limit (see jaxba/_blas.py).
     with jaxba.limit_blas_threads(args.blas_threads):
         blas_threads = blas_thread_counts()
@@ -641,6 +643,7 @@ def _solve(args) -> int:
         "linear_solve_seconds": None if cache else monitor.linear_solve_seconds,
         "evaluation_seconds": None if cache else monitor.evaluation_seconds,
         "compilation_cache": cache,
+        "solver_loaded_from_cache": compiled.origin == "disk",
         "blas_threads": blas_threads,
         "cost_convention": convention,
         "cost_as_reported_by": reporter,

@@ -22,6 +22,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._batch import GrowingCapacity, capacity_of, is_concrete, pad, unpad
 from ._blas import limit_blas_threads
+from ._executables import cached as cached_executable
 from ._jacobian import Linearization, linearize, zero_linearization
 from ._implicit import (ImplicitAdjoint, UnrolledAdjoint, _stop_gradient, implicit_solution,
                         optimal_cost, shard_cotangents)
@@ -620,7 +621,7 @@ def solve(
     with limit_blas_threads(blas_threads):
         # Blocking inside the limit: jax dispatches asynchronously, so the LAPACK calls would
         # otherwise run after the limit is lifted.
-        solution = jax.block_until_ready(_top_level_solve()(problem, params, solver, adjoint, False))
+        solution = jax.block_until_ready(_solve_top_level(problem, params, solver, adjoint))
     if not is_concrete(solution.result):
         # Concrete inputs closed over by an outer jax.jit: the solve was staged into that trace,
         # so its failure can only be reported at run time.
@@ -859,9 +860,43 @@ def _top_level_solve():
     """`_solve`, or on CPU and outside any trace its copy compiled with `CPU_COMPILER_OPTIONS`.
     Concrete arrays closed over by an outer jax.jit reach `solve` as concrete arrays, but the
     solve is staged into that trace: a new array is a tracer there."""
-    if not compiler_options() or isinstance(jnp.zeros(()), jax.core.Tracer):
+    if _inside_a_trace():
         return _solve
-    return _solve_on_cpu
+    return _solve_on_cpu if compiler_options() else _solve
+
+
+def _inside_a_trace() -> bool:
+    return isinstance(jnp.zeros(()), jax.core.Tracer)
+
+
+def compiled_solve(problem: Problem, params: BAParams, solver: Optional[LevenbergMarquardt] = None,
+                   adjoint=None) -> Callable[[Problem, BAParams], Solution]:
+    """The solve of problems of this kind (shapes, dtypes, residual, solver), compiled: a function
+    of ``(problem, params)`` that returns the `Solution` of ``solve(..., throw=False)``, to call
+    outside any transformation (and inside `jaxba.limit_blas_threads`, as `solve` itself does).
+
+    Where JAX's persistent compilation cache is on, the executable is kept in it and found
+    again by a later process without tracing the solve (`_executables`); otherwise, and for
+    arguments it cannot describe, this is ``jax.jit(...).lower(...).compile(...)``."""
+    args = (problem, params, solver, adjoint, False)
+    run = None if _inside_a_trace() else cached_executable(_solve_impl, args, compiler_options())
+    origin = getattr(run, "origin", "compiled")
+    if run is None:
+        run = _solve.lower(*args).compile(compiler_options())
+
+    def compiled(problem, params):
+        return run(problem, params, solver, adjoint, False)
+
+    compiled.origin = origin  # "memory", "disk" (compiled by an earlier process) or "compiled"
+    return compiled
+
+
+def _solve_top_level(problem, params, solver, adjoint) -> Solution:
+    """`_solve_impl` without `throw`, from the executables kept on disk where that applies, else
+    through `_top_level_solve`."""
+    args = (problem, params, solver, adjoint, False)
+    run = None if _inside_a_trace() else cached_executable(_solve_impl, args, compiler_options())
+    return (run or _top_level_solve())(*args)
 
 
 def _error_if_out_of_range(problem: Problem) -> Problem:

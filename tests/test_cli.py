@@ -200,7 +200,7 @@ def test_module_entry_point_in_float32(small_file, tmp_path):
     # The persistent compilation cache is on by default, in the user's cache directory.
     cache = tmp_path / "xdg" / "jaxba" / "xla"
     assert summary["compilation_cache"] == str(cache)
-    assert any(p.name.startswith("jit_solve") for p in cache.iterdir()), sorted(cache.iterdir())
+    assert len(list((cache / "jaxba-executables").iterdir())) == 1, sorted(cache.rglob("*"))
     assert "compiling the solver (cache" in run.stderr and " s\n" in run.stderr
     # A fresh process with nothing exported: every BLAS, the OpenBLAS behind jax's LAPACK among
     # them, runs on the one thread jaxba chose (setting OPENBLAS_NUM_THREADS after numpy had
@@ -215,21 +215,27 @@ def test_module_entry_point_in_float32(small_file, tmp_path):
 
 def test_compilation_cache_is_written_and_reused(small_file, tmp_path):
     """Two processes with --compilation-cache: the first writes the solver into the cache, the
-    second (same sizes) gets the same result and adds no new solver entry; iteration lines come
-    from the history. Subprocesses, because the cache is global JAX configuration."""
+    second (same sizes) loads it without compiling or tracing (jaxba's own key, stable across
+    processes; the LAPACK kernels of its Cholesky prepared without a lowering), gets the same
+    result and adds no new solver entry; iteration lines come from the history. Subprocesses,
+    because the cache is global JAX configuration."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     cache = tmp_path / "cache"
     cmd = [sys.executable, "-m", "jaxba", "solve", str(small_file), "--max-iterations", "5",
            "--compilation-cache", str(cache)]
     first = subprocess.run(cmd + ["--json"], capture_output=True, text=True, env=env, timeout=600)
     assert first.returncode == 0, first.stderr
-    solver_entries = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_solve"))
-    assert len(solver_entries) == 1, sorted(p.name for p in cache.iterdir())
+    # jaxba keeps the solver itself (jaxba/_executables.py), JAX's cache the small programs.
+    executables = sorted((cache / "jaxba-executables").iterdir())
+    assert len(executables) == 1, executables
+    assert not [p for p in cache.iterdir() if p.name.startswith("jit_solve")]
     second = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert second.returncode == 0, second.stderr
-    assert sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_solve")) == solver_entries
+    assert sorted((cache / "jaxba-executables").iterdir()) == executables
+    assert "(loaded: compiled by an earlier run)" in second.stdout, second.stdout
     summary = json.loads(first.stdout)
     assert summary["compilation_cache"] == str(cache) and summary["linear_solve_seconds"] is None
+    assert summary["solver_loaded_from_cache"] is False
     assert f"{summary['final_cost']:.6e}" in second.stdout
     lines = [l for l in second.stdout.splitlines() if l.strip().split(" ")[0] in {"1", "2"}]
     assert len(lines) == 2, second.stdout

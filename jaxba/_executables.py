@@ -1,0 +1,378 @@
+"""Compiled solvers kept on disk and found again without tracing the solve.
+
+JAX's persistent compilation cache keys an executable by its lowered program, so a hit still
+traces and lowers the whole LM loop first: 0.7-0.9 s of a 1.3-2.1 s warm-cache call on problem-49
+(`bench/incremental.py`), where the solve itself takes 0.2-1 s. jaxba knows what its program
+depends on: the kind of the arguments (classes, static values, array shapes and dtypes), jaxba's
+own source, the versions of what it traces through, the jax configuration and the machine. A key
+made of those finds the executable before anything is traced.
+
+The cache is on where JAX's is (``jax_compilation_cache_dir`` set, ``jax_enable_compilation_cache``
+true) and the default backend is the CPU. It keeps its files in a ``jaxba-executables`` folder
+inside that directory. A solve whose arguments hold anything without a stable description (a
+residual, loss or callback defined outside jaxba, equinox, lineax, optimistix and jax; an array
+on another device) goes through JAX's cache as before. One whose program calls back to Python
+(a time limit) is compiled and kept in memory only. A file that cannot be read is reported once
+and replaced.
+"""
+
+import contextlib
+import dataclasses
+import enum
+import functools
+import hashlib
+import importlib.metadata
+import os
+import pickle
+import platform
+import re
+import sys
+import tempfile
+import threading
+import types
+import warnings
+from collections import OrderedDict
+from pathlib import Path
+from typing import Callable, Optional
+
+import equinox as eqx
+import jax
+import jax.extend
+import jax.monitoring
+import numpy as np
+
+FOLDER = "jaxba-executables"
+# Packages whose functions and classes are described by their name: their code is fixed by the
+# versions in the key (jaxba's by a hash of its source).
+TRUSTED = ("jaxba", "jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxtyping", "numpy")
+# Executables held in memory, most recently used last; each is a few MB.
+MEMORY_SLOTS = 32
+
+_memory: "OrderedDict[str, _Executable]" = OrderedDict()
+_memory_lock = threading.Lock()  # solves may be called from several threads
+_warned: set = set()
+# How each executable asked for in this process was found ("memory", "disk") or made.
+counts = {"memory": 0, "disk": 0, "compiled": 0}
+
+
+class _Unkeyable(Exception):
+    """The arguments hold something whose description could name two different programs."""
+
+
+class _Executable:
+    """A compiled flat function of the arguments' array leaves, and the output's skeleton (its
+    pytree with a `jax.ShapeDtypeStruct` for every array) to rebuild the output from its leaves.
+    The skeleton is kept rather than the output's treedef: equinox's treedefs hold sentinel
+    objects that do not survive pickling."""
+
+    def __init__(self, compiled: Callable, out_skeleton):
+        self.compiled = compiled
+        self.out_skeleton = out_skeleton
+        is_leaf = lambda x: isinstance(x, jax.ShapeDtypeStruct)
+        dynamic, self._out_static = eqx.partition(out_skeleton, is_leaf, is_leaf=is_leaf)
+        self._out_treedef = jax.tree_util.tree_structure(dynamic, is_leaf=is_leaf)
+
+    def __call__(self, leaves):
+        out = self.compiled(*leaves)
+        return eqx.combine(jax.tree_util.tree_unflatten(self._out_treedef, out), self._out_static)
+
+
+def directory() -> Optional[Path]:
+    """Where the executables are kept, or None while JAX's persistent cache is off or the
+    default backend is not the CPU (the only one this was tested on; elsewhere JAX's cache
+    keeps the solvers, as before)."""
+    cache_dir = jax.config.jax_compilation_cache_dir
+    if (not cache_dir or not jax.config.jax_enable_compilation_cache or "://" in str(cache_dir)
+            or jax.default_backend() != "cpu"):
+        return None
+    return Path(cache_dir).expanduser() / FOLDER
+
+
+def cached(function: Callable, args: tuple, compiler_options: dict) -> Optional[Callable]:
+    """``function(*args)`` compiled once per kind of `args` and kept on disk: a callable of
+    ``args`` (the same kind) that runs it, or None where this cache does not apply (it is off,
+    or `args` have no stable description); `function` is a module-level function of jaxba.
+    The callable's ``origin`` says where the executable came from: "memory", "disk" (an
+    earlier process compiled it) or "compiled"."""
+    folder = directory()
+    if folder is None:
+        return None
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+    try:
+        key = _key(function, args, compiler_options)
+    except _Unkeyable:
+        return None
+    with _memory_lock:
+        executable, origin = _memory.get(key), "memory"
+        if executable is not None:
+            _memory.move_to_end(key)
+    if executable is None:
+        executable, origin = _load(folder, key), "disk"
+        if executable is None:
+            executable, origin = _compile(folder, key, function, static, treedef, leaves, compiler_options), "compiled"
+    with _memory_lock:
+        _memory[key] = executable
+        while len(_memory) > MEMORY_SLOTS:
+            _memory.popitem(last=False)
+        counts[origin] += 1
+
+    def run(*same_kind_args):
+        return executable(jax.tree_util.tree_leaves(eqx.filter(same_kind_args, eqx.is_array)))
+
+    run.origin = origin
+    return run
+
+
+def _compile(folder, key, function, static, treedef, leaves, compiler_options) -> _Executable:
+    skeleton = []
+
+    def flat(*leaves):
+        out = function(*eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static))
+        skeleton.append(jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if eqx.is_array(x) else x, out))
+        return jax.tree_util.tree_leaves(eqx.filter(out, eqx.is_array))
+
+    # JAX's cache names its entries after the function: "jit_solve-…" for `_solve_impl`.
+    flat.__name__ = function.__name__.strip("_").removesuffix("_impl")
+    lowered = jax.jit(flat).trace(*leaves).lower()
+    # Compiled here, not taken from JAX's cache: an executable that JAX loaded from its cache
+    # and this module serialised again could not be run by a later process ("Function
+    # bitcast_concatenate_fusion.6 not found"). JAX's cache is not written either (the copy
+    # would only be read back by this path), and an executable it hands over is not stored.
+    _listen_for_jax_cache_hits()
+    _compiling.hit = False
+    with _no_jax_cache_writes():
+        compiled = lowered.compile(compiler_options)
+    executable = _Executable(compiled, skeleton[0])
+    if not _compiling.hit and _storable(lowered):
+        _store(folder, key, compiled, executable)
+    return executable
+
+
+_compiling = threading.local()  # .hit: whether JAX's cache answered this thread's compilation
+
+
+@functools.cache
+def _listen_for_jax_cache_hits() -> None:
+    def on_event(event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            _compiling.hit = True
+
+    jax.monitoring.register_event_listener(on_event)
+
+
+def _no_jax_cache_writes():
+    """A context in which this thread's compilations are not written to JAX's cache: JAX keeps
+    none that compiled in less than its minimum time."""
+    try:
+        from jax._src import config
+
+        return config.persistent_cache_min_compile_time_secs(float("inf"))
+    except Exception:  # noqa: BLE001 - then JAX keeps a copy too, which does no harm
+        return contextlib.nullcontext()
+
+
+def _storable(lowered) -> bool:
+    """Whether a later process can run the program without lowering it: no host callbacks or
+    effects (their Python side lives in this process only), and custom calls only into LAPACK
+    (`_prepare_lapack`). Unknown (a jax without these fields): not stored."""
+    compile_args = getattr(getattr(lowered, "_lowering", None), "compile_args", None)
+    if not isinstance(compile_args, dict) or any(
+            compile_args.get(name, True) for name in ("host_callbacks", "ordered_effects", "unordered_effects")):
+        return False
+    targets = set(re.findall(r"custom_call @([\w.]+)", lowered.as_text()))
+    return all(target.startswith("lapack_") for target in targets)
+
+
+@functools.cache
+def _prepare_lapack() -> None:
+    """Point jax's LAPACK kernels at SciPy's LAPACK, which jax does when it first lowers a
+    linear-algebra operation: a loaded program that calls them before that crashes."""
+    try:
+        from jax._src.lax.linalg import initialize_lapack
+
+        initialize_lapack()
+    except ImportError:
+        jax.jit(jax.numpy.linalg.cholesky).lower(np.eye(2))
+
+
+def _store(folder: Path, key: str, compiled, executable: _Executable) -> None:
+    from jax.experimental import serialize_executable
+
+    try:
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        blob = pickle.dumps(dict(key=key, payload=payload, in_tree=in_tree, out_tree=out_tree,
+                                 out_skeleton=executable.out_skeleton))
+    except Exception as error:  # noqa: BLE001 - what cannot be serialised is compiled again
+        _warn_once(f"serialise:{type(error).__name__}", f"jaxba: this solver cannot be kept on disk "
+                   f"({type(error).__name__}: {error}); it is compiled again in the next process.")
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        # Written aside and renamed: another process reading the file sees all of it or none.
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{key}.", delete=False) as file:
+            file.write(blob)
+        os.replace(file.name, folder / f"{key}.pkl")
+    except OSError as error:
+        _warn_once(f"write:{folder}", f"jaxba: cannot write compiled solvers to {folder} ({error}); "
+                   f"they are compiled again in the next process.")
+
+
+def _load(folder: Path, key: str) -> Optional[_Executable]:
+    path = folder / f"{key}.pkl"
+    try:
+        blob = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    except OSError as error:
+        _warn_once(f"read:{path}", f"jaxba: cannot read the compiled solver {path} ({error}); compiling it.")
+        return None
+    from jax.experimental import serialize_executable
+
+    try:
+        stored = pickle.loads(blob)
+        if stored["key"] != key:
+            raise ValueError("the file holds another key")
+        _prepare_lapack()
+        compiled = serialize_executable.deserialize_and_load(stored["payload"], stored["in_tree"], stored["out_tree"])
+        return _Executable(compiled, stored["out_skeleton"])
+    except Exception as error:  # noqa: BLE001 - a damaged or foreign file is compiled afresh
+        _warn_once(f"load:{path}", f"jaxba: the compiled solver {path} could not be loaded "
+                   f"({type(error).__name__}: {error}); compiling it again and replacing the file.")
+        return None
+
+
+def _warn_once(tag: str, message: str) -> None:
+    if tag not in _warned:
+        _warned.add(tag)
+        warnings.warn(message, RuntimeWarning, stacklevel=4)
+
+
+def _key(function, args, compiler_options) -> str:
+    tokens = [_environment(), repr(sorted(jax.config.values.items())), _trace_context(),
+              os.environ.get("XLA_FLAGS", ""), repr(sorted(compiler_options.items()))]
+    _describe(function, tokens)
+    _describe(args, tokens)
+    return hashlib.sha256("\x00".join(tokens).encode()).hexdigest()[:40]
+
+
+def _trace_context() -> str:
+    # Thread-local settings (`with jax.default_matmul_precision(...)`) that jax.jit keys on too.
+    # Outside any trace its objects (the axis environment) are empty; their reprs hold addresses.
+    try:
+        from jax._src import config
+
+        context = config.trace_context()
+    except Exception as error:  # noqa: BLE001 - without it no key is sound
+        raise _Unkeyable from error
+    return repr([type(item).__name__ if " at 0x" in repr(item) else item for item in context])
+
+
+@functools.cache
+def _environment() -> str:
+    """What fixes the program besides its arguments: versions, jaxba's source, the machine."""
+    versions = []
+    for name in ("jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxtyping", "numpy"):
+        try:
+            versions.append(f"{name}={importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            versions.append(f"{name}=?")
+    source = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        source.update(str(path.relative_to(package)).encode())
+        source.update(path.read_bytes())
+    device = jax.devices()[0]
+    backend = jax.extend.backend.get_backend()
+    return "\x00".join([*versions, source.hexdigest(), sys.version, platform.machine(), _cpu_flags(),
+                        device.platform, device.device_kind, backend.platform_version,
+                        str(jax.device_count())])
+
+
+def _cpu_flags() -> str:
+    # An executable for the CPU is built for this CPU's instruction set: a cache directory shared
+    # between machines must not hand it to another.
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _trusted(module: Optional[str]) -> bool:
+    return bool(module) and module.split(".")[0] in TRUSTED
+
+
+def _describe(x, tokens: list, static: bool = False) -> None:
+    """Append a description of `x` to `tokens` that differs wherever the programs would: the
+    pytree structure, every static value, every traced array's shape and dtype. `static`: `x`
+    is held in the program (an equinox static field, or inside a value that is no pytree), so
+    its arrays count by value. Raises `_Unkeyable` for what it cannot describe so."""
+    if x is None or type(x) in (bool, int, float, complex, str, bytes):
+        tokens.append(f"{type(x).__name__}:{x!r}")
+    elif isinstance(x, jax.Array):
+        if static or isinstance(x, jax.core.Tracer):
+            raise _Unkeyable
+        devices = x.devices()
+        if len(devices) != 1 or next(iter(devices)) != jax.devices()[0]:
+            raise _Unkeyable  # compiled for the default device only
+        tokens.append(f"array:{x.shape}:{x.dtype}:{x.weak_type}")
+    elif isinstance(x, (np.ndarray, np.generic)):
+        value = f":{hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()}" if static else ""
+        tokens.append(f"ndarray:{np.shape(x)}:{x.dtype}{value}")
+    elif type(x) in (tuple, list):
+        tokens.append(f"{type(x).__name__}:{len(x)}")
+        for item in x:
+            _describe(item, tokens, static)
+    elif type(x) is dict:
+        keys = sorted(x)
+        if not all(type(k) is str for k in keys):
+            raise _Unkeyable
+        tokens.append(f"dict:{keys!r}")
+        for k in keys:
+            _describe(x[k], tokens, static)
+    elif isinstance(x, np.dtype):
+        tokens.append(f"dtype:{x}")
+    elif isinstance(x, type):
+        _require_trusted(x)
+        tokens.append(f"type:{x.__module__}.{x.__qualname__}")
+    elif isinstance(x, enum.Enum):
+        _require_trusted(type(x))
+        tokens.append(f"enum:{type(x).__module__}.{type(x).__qualname__}.{x.name}")
+    elif isinstance(x, functools.partial):
+        tokens.append("partial")
+        _describe((x.func, x.args, dict(x.keywords)), tokens, static or jax.tree_util.all_leaves([x]))
+    elif isinstance(x, types.MethodType):
+        tokens.append(f"method:{x.__func__.__qualname__}")
+        _describe(x.__func__, tokens, static)
+        _describe(x.__self__, tokens, True)
+    elif isinstance(x, (types.FunctionType, types.BuiltinFunctionType)) or type(x).__name__ in (
+            "PjitFunction", "ufunc", "custom_jvp", "custom_vjp"):
+        module, name = getattr(x, "__module__", None), getattr(x, "__qualname__", None) or getattr(x, "__name__", None)
+        # A function made inside another (a closure) may hold anything; its name says nothing.
+        if not _trusted(module) or not name or "<" in name:
+            raise _Unkeyable
+        tokens.append(f"function:{module}.{name}")
+    elif dataclasses.is_dataclass(x):
+        _require_trusted(type(x))
+        tokens.append(f"object:{type(x).__module__}.{type(x).__qualname__}")
+        # A dataclass that is no pytree (a leaf) is held whole in the program.
+        held = static or jax.tree_util.all_leaves([x])
+        for field in dataclasses.fields(x):
+            tokens.append(f"field:{field.name}")
+            _describe(getattr(x, field.name, None), tokens, held or bool(field.metadata.get("static")))
+    elif isinstance(x, tuple) and hasattr(x, "_fields"):  # a namedtuple
+        _require_trusted(type(x))
+        tokens.append(f"namedtuple:{type(x).__module__}.{type(x).__qualname__}")
+        for item in x:
+            _describe(item, tokens, static)
+    else:
+        raise _Unkeyable
+
+
+def _require_trusted(cls: type) -> None:
+    if not _trusted(cls.__module__) or "<" in cls.__qualname__:
+        raise _Unkeyable
