@@ -83,7 +83,7 @@ def directory() -> Optional[Path]:
     keeps the solvers, as before)."""
     cache_dir = jax.config.jax_compilation_cache_dir
     if (not cache_dir or not jax.config.jax_enable_compilation_cache or "://" in str(cache_dir)
-            or jax.default_backend() != "cpu"):
+            or jax.config.jax_compilation_cache_max_size == 0 or jax.default_backend() != "cpu"):
         return None
     return Path(cache_dir).expanduser() / FOLDER
 
@@ -214,9 +214,32 @@ def _store(folder: Path, key: str, compiled, executable: _Executable) -> None:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{key}.", delete=False) as file:
             file.write(blob)
         os.replace(file.name, folder / f"{key}.pkl")
+        _evict(folder, jax.config.jax_compilation_cache_max_size)
     except OSError as error:
         _warn_once(f"write:{folder}", f"jaxba: cannot write compiled solvers to {folder} ({error}); "
                    f"they are compiled again in the next process.")
+
+
+def _evict(folder: Path, max_bytes: int) -> None:
+    """Delete the least recently used executables until the folder holds at most `max_bytes`
+    (JAX's ``jax_compilation_cache_max_size``, which bounds JAX's own entries the same way; -1:
+    no bound). A load marks its file as used."""
+    if max_bytes < 0:
+        return
+    files = []
+    for path in folder.glob("*.pkl"):
+        try:
+            status = path.stat()
+        except FileNotFoundError:  # evicted by another process meanwhile
+            continue
+        files.append((status.st_mtime, status.st_size, path))
+    files.sort(key=lambda f: f[0])
+    total = sum(size for _, size, _ in files)
+    for _, size, path in files[:-1]:  # the newest is the one just stored
+        if total <= max_bytes:
+            break
+        path.unlink(missing_ok=True)
+        total -= size
 
 
 def _load(folder: Path, key: str) -> Optional[_Executable]:
@@ -236,11 +259,16 @@ def _load(folder: Path, key: str) -> Optional[_Executable]:
             raise ValueError("the file holds another key")
         _prepare_lapack()
         compiled = serialize_executable.deserialize_and_load(stored["payload"], stored["in_tree"], stored["out_tree"])
-        return _Executable(compiled, stored["out_skeleton"])
+        executable = _Executable(compiled, stored["out_skeleton"])
     except Exception as error:  # noqa: BLE001 - a damaged or foreign file is compiled afresh
         _warn_once(f"load:{path}", f"jaxba: the compiled solver {path} could not be loaded "
                    f"({type(error).__name__}: {error}); compiling it again and replacing the file.")
         return None
+    try:
+        os.utime(path)  # used now: the last to be evicted (`_evict`)
+    except OSError:
+        pass
+    return executable
 
 
 def _warn_once(tag: str, message: str) -> None:

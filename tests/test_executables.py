@@ -2,6 +2,7 @@
 solve compiled afresh, never handed to a program they were not compiled for."""
 
 import contextlib
+import os
 import warnings
 
 import jax
@@ -146,3 +147,16 @@ def test_only_self_contained_programs_are_stored():
 
     assert not _executables._storable(jax.jit(with_callback).trace(x).lower())
     assert _executables._storable(jax.jit(lambda a: jnp.linalg.cholesky(a)).trace(jnp.eye(3)).lower())
+
+
+def test_the_least_recently_used_files_go_beyond_jax_s_size_limit(tmp_path):
+    for age, name in enumerate(["newest", "middle", "oldest"]):
+        path = tmp_path / f"{name}.pkl"
+        path.write_bytes(b"x" * 100)
+        os.utime(path, (1e9 - age, 1e9 - age))
+    _executables._evict(tmp_path, -1)  # JAX's default: no limit
+    assert len(list(tmp_path.glob("*.pkl"))) == 3
+    _executables._evict(tmp_path, 250)
+    assert sorted(p.stem for p in tmp_path.glob("*.pkl")) == ["middle", "newest"]
+    _executables._evict(tmp_path, 0)  # the newest stays: it was just stored
+    assert [p.stem for p in tmp_path.glob("*.pkl")] == ["newest"]
