@@ -120,6 +120,7 @@ from ._solve import (
     solve as solve,
 )
 from ._device_batch import solve_batch as solve_batch
+from . import _executables
 
 
 def _version() -> str:
@@ -132,3 +133,7 @@ def _version() -> str:
 
 
 __version__ = _version()
+
+# The modules whose constants (chunk sizes, thresholds) the solve reads while tracing, and so
+# the keys of compiled solvers include: those that `import jaxba` loads, the same in every process.
+_executables.record_engine_modules()

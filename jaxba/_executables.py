@@ -4,8 +4,12 @@ JAX's persistent compilation cache keys an executable by its lowered program, so
 traces and lowers the whole LM loop first: 0.7-0.9 s of a 1.3-2.1 s warm-cache call on problem-49
 (`bench/incremental.py`), where the solve itself takes 0.2-1 s. jaxba knows what its program
 depends on: the kind of the arguments (classes, static values, array shapes and dtypes), jaxba's
-own source, the versions of what it traces through, the jax configuration and the machine. A key
-made of those finds the executable before anything is traced.
+own source and module constants, the versions of what it traces through, the jax configuration,
+XLA's flags and the machine (its CPU's instruction set). A key made of those finds the
+executable before anything is traced. A function counts by its name only where its module
+holds it under that name (not a closure, not a wrapper that copied the name); arrays held in
+the program count by value; a stored payload is checked against its checksum before XLA reads
+it; and a compiled solve refuses arguments of another kind.
 
 The cache is on where JAX's is (``jax_compilation_cache_dir`` set, ``jax_enable_compilation_cache``
 true) and the default backend is the CPU. It keeps its files in a ``jaxba-executables`` folder
@@ -46,7 +50,7 @@ FOLDER = "jaxba-executables"
 # versions in the key (jaxba's by a hash of its source).
 TRUSTED = ("jaxba", "jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxtyping", "numpy")
 # Executables held in memory, most recently used last; each is a few MB.
-MEMORY_SLOTS = 32
+MEMORY_SLOTS = 64
 
 _memory: "OrderedDict[str, _Executable]" = OrderedDict()
 _memory_lock = threading.Lock()  # solves may be called from several threads
@@ -59,18 +63,28 @@ class _Unkeyable(Exception):
     """The arguments hold something whose description could name two different programs."""
 
 
+class _ArraySlot:
+    """Where an output array goes in `_Executable.out_skeleton` (a class of its own, so that
+    nothing else in the output is mistaken for one)."""
+
+    __slots__ = ()
+
+
+def _is_slot(x) -> bool:
+    return isinstance(x, _ArraySlot)
+
+
 class _Executable:
     """A compiled flat function of the arguments' array leaves, and the output's skeleton (its
-    pytree with a `jax.ShapeDtypeStruct` for every array) to rebuild the output from its leaves.
-    The skeleton is kept rather than the output's treedef: equinox's treedefs hold sentinel
-    objects that do not survive pickling."""
+    pytree with an `_ArraySlot` for every array) to rebuild the output from its leaves. The
+    skeleton is kept rather than the output's treedef: equinox's treedefs hold sentinel objects
+    that do not survive pickling."""
 
     def __init__(self, compiled: Callable, out_skeleton):
         self.compiled = compiled
         self.out_skeleton = out_skeleton
-        is_leaf = lambda x: isinstance(x, jax.ShapeDtypeStruct)
-        dynamic, self._out_static = eqx.partition(out_skeleton, is_leaf, is_leaf=is_leaf)
-        self._out_treedef = jax.tree_util.tree_structure(dynamic, is_leaf=is_leaf)
+        dynamic, self._out_static = eqx.partition(out_skeleton, _is_slot, is_leaf=_is_slot)
+        self._out_treedef = jax.tree_util.tree_structure(dynamic, is_leaf=_is_slot)
 
     def __call__(self, leaves):
         out = self.compiled(*leaves)
@@ -84,6 +98,9 @@ def directory() -> Optional[Path]:
     cache_dir = jax.config.jax_compilation_cache_dir
     if (not cache_dir or not jax.config.jax_enable_compilation_cache or "://" in str(cache_dir)
             or jax.config.jax_compilation_cache_max_size == 0 or jax.default_backend() != "cpu"):
+        return None
+    # Debugging runs the solve as the settings ask (op by op, or checked for NaNs).
+    if jax.config.jax_disable_jit or jax.config.jax_debug_nans or jax.config.jax_debug_infs:
         return None
     return Path(cache_dir).expanduser() / FOLDER
 
@@ -118,6 +135,14 @@ def cached(function: Callable, args: tuple, compiler_options: dict) -> Optional[
         counts[origin] += 1
 
     def run(*same_kind_args):
+        if not (len(same_kind_args) == len(args) and all(a is b for a, b in zip(same_kind_args, args))):
+            try:
+                same = _key(function, same_kind_args, compiler_options) == key
+            except _Unkeyable:
+                same = False
+            if not same:
+                raise ValueError("this compiled solve was compiled for arguments of another kind (other "
+                                 "shapes, dtypes, residual or settings); compile one for these.")
         return executable(jax.tree_util.tree_leaves(eqx.filter(same_kind_args, eqx.is_array)))
 
     run.origin = origin
@@ -129,8 +154,7 @@ def _compile(folder, key, function, static, treedef, leaves, compiler_options) -
 
     def flat(*leaves):
         out = function(*eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static))
-        skeleton.append(jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if eqx.is_array(x) else x, out))
+        skeleton.append(jax.tree_util.tree_map(lambda x: _ArraySlot() if eqx.is_array(x) else x, out))
         return jax.tree_util.tree_leaves(eqx.filter(out, eqx.is_array))
 
     # JAX's cache names its entries after the function: "jit_solve-…" for `_solve_impl`.
@@ -202,18 +226,29 @@ def _store(folder: Path, key: str, compiled, executable: _Executable) -> None:
 
     try:
         payload, in_tree, out_tree = serialize_executable.serialize(compiled)
-        blob = pickle.dumps(dict(key=key, payload=payload, in_tree=in_tree, out_tree=out_tree,
-                                 out_skeleton=executable.out_skeleton))
+        blob = pickle.dumps(dict(key=key, payload=payload, payload_sha256=hashlib.sha256(payload).hexdigest(),
+                                 in_tree=in_tree, out_tree=out_tree, out_skeleton=executable.out_skeleton))
     except Exception as error:  # noqa: BLE001 - what cannot be serialised is compiled again
         _warn_once(f"serialise:{type(error).__name__}", f"jaxba: this solver cannot be kept on disk "
                    f"({type(error).__name__}: {error}); it is compiled again in the next process.")
         return
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        # Written aside and renamed: another process reading the file sees all of it or none.
+        # Written aside, synced and renamed: another process reading the file sees all of it or
+        # none, also after a crash.
         with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{key}.", delete=False) as file:
-            file.write(blob)
-        os.replace(file.name, folder / f"{key}.pkl")
+            try:
+                file.write(blob)
+                file.flush()
+                os.fsync(file.fileno())
+            except OSError:
+                os.unlink(file.name)
+                raise
+        try:
+            os.replace(file.name, folder / f"{key}.pkl")
+        except OSError:
+            os.unlink(file.name)
+            raise
         _evict(folder, jax.config.jax_compilation_cache_max_size)
     except OSError as error:
         _warn_once(f"write:{folder}", f"jaxba: cannot write compiled solvers to {folder} ({error}); "
@@ -257,6 +292,9 @@ def _load(folder: Path, key: str) -> Optional[_Executable]:
         stored = pickle.loads(blob)
         if stored["key"] != key:
             raise ValueError("the file holds another key")
+        # A damaged payload would reach XLA's deserialiser, which trusts it.
+        if hashlib.sha256(stored["payload"]).hexdigest() != stored["payload_sha256"]:
+            raise ValueError("the executable's checksum does not match")
         _prepare_lapack()
         compiled = serialize_executable.deserialize_and_load(stored["payload"], stored["in_tree"], stored["out_tree"])
         executable = _Executable(compiled, stored["out_skeleton"])
@@ -278,11 +316,37 @@ def _warn_once(tag: str, message: str) -> None:
 
 
 def _key(function, args, compiler_options) -> str:
-    tokens = [_environment(), repr(sorted(jax.config.values.items())), _trace_context(),
-              os.environ.get("XLA_FLAGS", ""), repr(sorted(compiler_options.items()))]
+    environment = _environment()
+    if environment is None:
+        raise _Unkeyable
+    tokens = [environment, repr(sorted(jax.config.values.items())), _trace_context(),
+              repr(sorted(compiler_options.items())), _module_constants()]
     _describe(function, tokens)
     _describe(args, tokens)
     return hashlib.sha256("\x00".join(tokens).encode()).hexdigest()[:40]
+
+
+_engine_modules: tuple = ()
+
+
+def record_engine_modules() -> None:
+    """Note the jaxba modules loaded by now (called at the end of ``import jaxba``): whatever
+    else a process imports later (the command line, readers), this set is the same in every
+    process, and so are the keys built from their constants."""
+    global _engine_modules
+    _engine_modules = tuple(sorted(name for name in sys.modules if name == "jaxba" or name.startswith("jaxba.")))
+
+
+def _module_constants() -> str:
+    """The constants of jaxba's modules (chunk sizes, thresholds) as they are now: read while
+    tracing, and changed by tests and benchmarks that set them."""
+    values = []
+    for name in _engine_modules:
+        for attribute, value in sorted(vars(sys.modules[name]).items()):
+            # Not the private ones: `_solve._CLOCK_EPOCH` is this process's start on the clock.
+            if attribute.isupper() and not attribute.startswith("_") and type(value) in (bool, int, float, str):
+                values.append(f"{name}.{attribute}={value!r}")
+    return ";".join(values)
 
 
 def _trace_context() -> str:
@@ -297,37 +361,58 @@ def _trace_context() -> str:
     return repr([type(item).__name__ if " at 0x" in repr(item) else item for item in context])
 
 
-@functools.cache
-def _environment() -> str:
-    """What fixes the program besides its arguments: versions, jaxba's source, the machine."""
-    versions = []
-    for name in ("jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxtyping", "numpy"):
-        try:
-            versions.append(f"{name}={importlib.metadata.version(name)}")
-        except importlib.metadata.PackageNotFoundError:
-            versions.append(f"{name}=?")
-    source = hashlib.sha256()
+def _source_digest() -> Optional[str]:
+    """A hash of jaxba's source as imported: taken when this module is imported (with the rest
+    of jaxba), so that a file edited afterwards cannot file this process's programs under the
+    edited code's key. None where no source is found."""
+    digest = hashlib.sha256()
     package = Path(__file__).resolve().parent
-    for path in sorted(package.rglob("*.py")):
-        source.update(str(path.relative_to(package)).encode())
-        source.update(path.read_bytes())
+    paths = sorted(package.rglob("*.py"))
+    for path in paths:
+        digest.update(str(path.relative_to(package)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest() if paths else None
+
+
+_SOURCE = _source_digest()
+
+
+@functools.cache
+def _environment() -> Optional[str]:
+    """What fixes the program besides its arguments: versions, jaxba's source, XLA's flags (read
+    when its backend started, which it has by now), the machine. None where the source or the
+    CPU's features cannot be read."""
+    versions = []
+    for name in ("jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxtyping", "numpy", "ml_dtypes"):
+        module = sys.modules.get(name)
+        version = getattr(module, "__version__", None)
+        if version is None:
+            try:
+                version = importlib.metadata.version(name)
+            except importlib.metadata.PackageNotFoundError:
+                version = "?"
+        versions.append(f"{name}={version}")
     device = jax.devices()[0]
     backend = jax.extend.backend.get_backend()
-    return "\x00".join([*versions, source.hexdigest(), sys.version, platform.machine(), _cpu_flags(),
+    cpu = _cpu_flags()
+    if _SOURCE is None or cpu is None:
+        return None
+    return "\x00".join([*versions, _SOURCE, sys.version, platform.machine(), cpu, os.environ.get("XLA_FLAGS", ""),
                         device.platform, device.device_kind, backend.platform_version,
                         str(jax.device_count())])
 
 
-def _cpu_flags() -> str:
-    # An executable for the CPU is built for this CPU's instruction set: a cache directory shared
-    # between machines must not hand it to another.
+def _cpu_flags() -> Optional[str]:
+    """The CPU's instruction-set features (Linux's /proc/cpuinfo), or None. An executable for the
+    CPU is built for this CPU's instruction set: a cache directory shared between machines must
+    not hand it to another, and without the features nothing tells them apart."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith(("flags", "Features")):
                 return line
     except OSError:
         pass
-    return platform.processor()
+    return None
 
 
 def _trusted(module: Optional[str]) -> bool:
@@ -344,13 +429,16 @@ def _describe(x, tokens: list, static: bool = False) -> None:
     elif isinstance(x, jax.Array):
         if static or isinstance(x, jax.core.Tracer):
             raise _Unkeyable
-        devices = x.devices()
-        if len(devices) != 1 or next(iter(devices)) != jax.devices()[0]:
-            raise _Unkeyable  # compiled for the default device only
-        tokens.append(f"array:{x.shape}:{x.dtype}:{x.weak_type}")
+        # Compiled for the default device only, unsharded.
+        sharding = x.sharding
+        if not isinstance(sharding, jax.sharding.SingleDeviceSharding) or sharding.device_set != {jax.devices()[0]}:
+            raise _Unkeyable
+        tokens.append(f"array:{x.shape}:{x.dtype}:{x.weak_type}:{sharding.memory_kind}")
     elif isinstance(x, (np.ndarray, np.generic)):
+        if x.dtype == object:
+            raise _Unkeyable  # its bytes are pointers
         value = f":{hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()}" if static else ""
-        tokens.append(f"ndarray:{np.shape(x)}:{x.dtype}{value}")
+        tokens.append(f"ndarray:{type(x).__name__}:{np.shape(x)}:{x.dtype}:{getattr(x, 'weak_type', False)}{value}")
     elif type(x) in (tuple, list):
         tokens.append(f"{type(x).__name__}:{len(x)}")
         for item in x:
@@ -370,8 +458,8 @@ def _describe(x, tokens: list, static: bool = False) -> None:
     elif isinstance(x, enum.Enum):
         _require_trusted(type(x))
         tokens.append(f"enum:{type(x).__module__}.{type(x).__qualname__}.{x.name}")
-    elif isinstance(x, functools.partial):
-        tokens.append("partial")
+    elif type(x) in (functools.partial, jax.tree_util.Partial):
+        tokens.append(f"partial:{type(x).__name__}")
         _describe((x.func, x.args, dict(x.keywords)), tokens, static or jax.tree_util.all_leaves([x]))
     elif isinstance(x, types.MethodType):
         tokens.append(f"method:{x.__func__.__qualname__}")
@@ -380,10 +468,12 @@ def _describe(x, tokens: list, static: bool = False) -> None:
     elif isinstance(x, (types.FunctionType, types.BuiltinFunctionType)) or type(x).__name__ in (
             "PjitFunction", "ufunc", "custom_jvp", "custom_vjp"):
         module, name = getattr(x, "__module__", None), getattr(x, "__qualname__", None) or getattr(x, "__name__", None)
-        # A function made inside another (a closure) may hold anything; its name says nothing.
-        if not _trusted(module) or not name or "<" in name:
+        # Only a function that its module holds under its name is that name: a closure may hold
+        # anything, and a wrapper (functools.wraps: jax.vmap, jax.jit, decorators) copies the
+        # name of what it wraps.
+        if not _trusted(module) or not name or "<" in name or _named_object(module, name) is not x:
             raise _Unkeyable
-        tokens.append(f"function:{module}.{name}")
+        tokens.append(f"function:{type(x).__qualname__}:{module}.{name}")
     elif dataclasses.is_dataclass(x):
         _require_trusted(type(x))
         tokens.append(f"object:{type(x).__module__}.{type(x).__qualname__}")
@@ -399,6 +489,13 @@ def _describe(x, tokens: list, static: bool = False) -> None:
             _describe(item, tokens, static)
     else:
         raise _Unkeyable
+
+
+def _named_object(module: str, qualname: str):
+    target = sys.modules.get(module)
+    for part in qualname.split("."):
+        target = getattr(target, part, None)
+    return target
 
 
 def _require_trusted(cls: type) -> None:

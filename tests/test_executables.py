@@ -3,6 +3,7 @@ solve compiled afresh, never handed to a program they were not compiled for."""
 
 import contextlib
 import os
+import pickle
 import warnings
 
 import jax
@@ -63,6 +64,10 @@ def test_a_solve_is_stored_loaded_and_equal_to_one_compiled_afresh(scene, tmp_pa
         other_start = perturbed(start, seed=5)
         other = jaxba.solve(problem, other_start, SOLVER)
         assert _executables.counts["compiled"] == before["compiled"] + 1
+        # Called with arguments of another kind, a compiled solve refuses them.
+        run = _executables.cached(_solve_impl, (problem, start, SOLVER, None, False), {})
+        with pytest.raises(ValueError, match="another kind"):
+            run(problem, start, jaxba.LevenbergMarquardt(max_iterations=6), None, False)
     for solution in (first, loaded, again):
         _assert_same_solution(solution, plain)
     _assert_same_solution(other, jaxba.solve(problem, other_start, SOLVER))
@@ -79,6 +84,15 @@ def test_a_damaged_file_is_reported_and_replaced(scene, tmp_path):
         with pytest.warns(RuntimeWarning, match="could not be loaded"):
             repaired = jaxba.solve(problem, start, SOLVER)
         _assert_same_solution(repaired, reference)
+        # A payload damaged inside an intact file never reaches XLA's deserialiser.
+        stored = pickle.loads(path.read_bytes())
+        payload = bytearray(stored["payload"])
+        payload[len(payload) // 2] ^= 0xFF
+        path.write_bytes(pickle.dumps(stored | {"payload": bytes(payload)}))
+        _executables._memory.clear()
+        _executables._warned.clear()
+        with pytest.warns(RuntimeWarning, match="checksum"):
+            _assert_same_solution(jaxba.solve(problem, start, SOLVER), reference)
         _executables._memory.clear()
         disk = _executables.counts["disk"]
         with warnings.catch_warnings():
@@ -91,9 +105,12 @@ def _key(problem, params, solver=SOLVER):
     return _executables._key(_solve_impl, (problem, params, solver, None, False), {})
 
 
-def test_the_key_follows_the_program_not_the_values(scene):
+def test_the_key_follows_the_program_not_the_values(scene, monkeypatch):
     problem, start = scene
     key = _key(problem, start)
+    with monkeypatch.context() as patch:  # a constant read while tracing, as tests set them
+        patch.setattr("jaxba._blocks.CPU_CHUNK_BYTES", 1 << 16)
+        assert _key(problem, start) != key
     assert _key(problem, perturbed(start, seed=7)) == key
     assert _key(problem, start, jaxba.LevenbergMarquardt(max_iterations=6)) != key
     assert _key(problem, jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), start)) != key
@@ -127,7 +144,12 @@ def test_what_has_no_stable_description_is_not_keyed(scene, tmp_path):
     def local_residual(camera, point, observation):  # defined here: its name says nothing
         return observation
 
-    for value in (local_residual, lambda x: x, jax.tree_util.Partial(local_residual), object()):
+    # A wrapper (jax.vmap, jax.jit, a decorator) carries the name of what it wraps.
+    from jaxba._geometry import so3_to_matrix
+
+    _executables._describe(so3_to_matrix, [])
+    for value in (local_residual, lambda x: x, jax.tree_util.Partial(local_residual), object(),
+                  jax.vmap(so3_to_matrix), jax.jit(so3_to_matrix), np.array([object()])):
         with pytest.raises(_executables._Unkeyable):
             _executables._describe(value, [])
     with pytest.raises(_executables._Unkeyable):  # under a trace
@@ -136,6 +158,9 @@ def test_what_has_no_stable_description_is_not_keyed(scene, tmp_path):
     with cache_in(tmp_path):
         unkeyable = (problem, start, jaxba.LevenbergMarquardt(callback=lambda *a: None), None, False)
         assert _executables.cached(_solve_impl, unkeyable, {}) is None
+        assert _executables.directory() is not None
+        with jax.debug_nans(True):  # debugging runs the solve as asked, not a stored program
+            assert _executables.directory() is None
 
 
 def test_only_self_contained_programs_are_stored():
