@@ -114,8 +114,6 @@ def cached(function: Callable, args: tuple, compiler_options: dict) -> Optional[
     folder = directory()
     if folder is None:
         return None
-    dynamic, static = eqx.partition(args, eqx.is_array)
-    leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     try:
         key = _key(function, args, compiler_options)
     except _Unkeyable:
@@ -127,7 +125,7 @@ def cached(function: Callable, args: tuple, compiler_options: dict) -> Optional[
     if executable is None:
         executable, origin = _load(folder, key), "disk"
         if executable is None:
-            executable, origin = _compile(folder, key, function, static, treedef, leaves, compiler_options), "compiled"
+            executable, origin = _compile(folder, key, function, args, compiler_options), "compiled"
     with _memory_lock:
         _memory[key] = executable
         while len(_memory) > MEMORY_SLOTS:
@@ -149,7 +147,9 @@ def cached(function: Callable, args: tuple, compiler_options: dict) -> Optional[
     return run
 
 
-def _compile(folder, key, function, static, treedef, leaves, compiler_options) -> _Executable:
+def _compile(folder, key, function, args, compiler_options) -> _Executable:
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     skeleton = []
 
     def flat(*leaves):

@@ -856,16 +856,10 @@ def compiler_options() -> dict:
     return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
 
 
-def _top_level_solve():
-    """`_solve`, or on CPU and outside any trace its copy compiled with `CPU_COMPILER_OPTIONS`.
-    Concrete arrays closed over by an outer jax.jit reach `solve` as concrete arrays, but the
-    solve is staged into that trace: a new array is a tracer there."""
-    if _inside_a_trace():
-        return _solve
-    return _solve_on_cpu if compiler_options() else _solve
-
-
 def _inside_a_trace() -> bool:
+    """Whether this call is being traced. Concrete arrays closed over by an outer jax.jit reach
+    `solve` as concrete arrays, but the solve is staged into that trace: a new array is a tracer
+    there."""
     return isinstance(jnp.zeros(()), jax.core.Tracer)
 
 
@@ -879,7 +873,7 @@ def compiled_solve(problem: Problem, params: BAParams, solver: Optional[Levenber
     again by a later process without tracing the solve (`_executables`); otherwise, and for
     arguments it cannot describe, this is ``jax.jit(...).lower(...).compile(...)``."""
     args = (problem, params, solver, adjoint, False)
-    run = None if _inside_a_trace() else cached_executable(_solve_impl, args, compiler_options())
+    run = cached_executable(_solve_impl, args, compiler_options())
     origin = getattr(run, "origin", "compiled")
     if run is None:
         run = _solve.lower(*args).compile(compiler_options())
@@ -892,11 +886,16 @@ def compiled_solve(problem: Problem, params: BAParams, solver: Optional[Levenber
 
 
 def _solve_top_level(problem, params, solver, adjoint) -> Solution:
-    """`_solve_impl` without `throw`, from the executables kept on disk where that applies, else
-    through `_top_level_solve`."""
+    """`_solve_impl` without `throw`: under a trace, staged into it; else the executable kept on
+    disk (`_executables`) where that applies, or the copy compiled with `CPU_COMPILER_OPTIONS`
+    on CPU."""
     args = (problem, params, solver, adjoint, False)
-    run = None if _inside_a_trace() else cached_executable(_solve_impl, args, compiler_options())
-    return (run or _top_level_solve())(*args)
+    if _inside_a_trace():
+        return _solve(*args)
+    run = cached_executable(_solve_impl, args, compiler_options())
+    if run is None:
+        run = _solve_on_cpu if compiler_options() else _solve
+    return run(*args)
 
 
 def _error_if_out_of_range(problem: Problem) -> Problem:
