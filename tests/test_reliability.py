@@ -53,6 +53,16 @@ def test_wrong_widths_and_a_non_callable_residual_are_refused_at_build():
         jaxba.Problem.build(lambda c, p, o: c[:2] @ jnp.ones((3, 2)), camera_index, point_index,
                             observations, camera_dim=9)
 
+    # The check remembers what passed (a residual and its widths), never what failed: a residual
+    # that passed with one camera width is checked again with another, and a failure again.
+    def first_nine(camera, point, observation):
+        return camera[:9].reshape(3, 3) @ point - jnp.concatenate([observation, jnp.ones(1)])
+
+    for _ in range(2):
+        jaxba.Problem.build(first_nine, camera_index, point_index, observations, camera_dim=9)
+        with pytest.raises(ValueError, match="residual fails on one observation with a camera row of width 6"):
+            jaxba.Problem.build(first_nine, camera_index, point_index, observations, camera_dim=6)
+
 
 def test_a_bal_file_is_read_from_a_pipe(tmp_path):
     text = (tmp_path / "small.txt")
