@@ -31,7 +31,6 @@ import pickle
 import platform
 import re
 import sys
-import tempfile
 import threading
 import types
 import warnings
@@ -44,6 +43,8 @@ import jax
 import jax.extend
 import jax.monitoring
 import numpy as np
+
+from ._files import write_atomically
 
 FOLDER = "jaxba-executables"
 # Packages whose functions and classes are described by their name: their code is fixed by the
@@ -234,21 +235,9 @@ def _store(folder: Path, key: str, compiled, executable: _Executable) -> None:
         return
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        # Written aside, synced and renamed: another process reading the file sees all of it or
-        # none, also after a crash.
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=f".{key}.", delete=False) as file:
-            try:
-                file.write(blob)
-                file.flush()
-                os.fsync(file.fileno())
-            except OSError:
-                os.unlink(file.name)
-                raise
-        try:
-            os.replace(file.name, folder / f"{key}.pkl")
-        except OSError:
-            os.unlink(file.name)
-            raise
+        # All or nothing (another process reading the file sees all of it or none, also after a
+        # crash), and never through a symbolic link.
+        write_atomically(folder / f"{key}.pkl", blob, overwrite=True)
         _evict(folder, jax.config.jax_compilation_cache_max_size)
     except OSError as error:
         _warn_once(f"write:{folder}", f"jaxba: cannot write compiled solvers to {folder} ({error}); "

@@ -874,7 +874,6 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
             )
 
 
-
 def _check_groups(problem: Problem, params: BAParams):
     have, want = set(params.groups), set(problem.group_names)
     if have != want:
