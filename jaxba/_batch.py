@@ -14,6 +14,7 @@ of compiling a new one for every size. With concrete arrays the padding is done 
 eager ``jnp`` calls would compile a small XLA kernel for every new shape.
 """
 
+import dataclasses
 import math
 from typing import Optional, Sequence
 
@@ -95,7 +96,24 @@ def _pad_pairs(pairs: CameraPairs, num_pairs: int, num_blocks: int, dummy_observ
         block_col=_concatenate([pairs.block_col, zeros]),
         num_blocks=num_blocks,
         sorted_by_block=pairs.sorted_by_block,
+        padding_start=_padding_start(pairs.padding_start, pairs.observation_a.shape[0]),
     )
+
+
+def _padding_start(earlier, count: int):
+    """The index of the first padded item: that of an earlier padding, else `count` (set even
+    where nothing is added, so that every problem of a size class has the same pytree)."""
+    return device_array(np.asarray(count, np.int32)) if earlier is None else earlier
+
+
+def without_padding_start(problem: Problem) -> Problem:
+    """`problem` with its `padding_start`s dropped, for the padded problems of a batch or of the
+    shards of one problem: their starts differ, and under `vmap` the skip of padded chunks
+    would compute both branches of its `cond` and select between whole accumulators."""
+    pairs = problem.camera_pairs
+    if pairs is not None:
+        pairs = dataclasses.replace(pairs, padding_start=None)
+    return dataclasses.replace(problem, camera_pairs=pairs, padding_start=None)
 
 
 def pad(problem: Problem, params: BAParams, *, num_observations: int, num_cameras: Optional[int] = None,
@@ -107,7 +125,10 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     Returns ``(problem, params)``. Padding adds weights (ones) to a problem without them; the
     padded observations have weight zero, so they need a loss that is zero at weight zero (all
     of jaxba's are). The first ``num_cameras``/``num_points`` rows of the solution are those of
-    the unpadded problem (see `unpad`). `term_rows` (``{term name: rows}``) pads camera-only
+    the unpadded problem (see `unpad`). The padded problem records where its padding starts
+    (`Problem.padding_start`, and the pair lists' own), so that the solver's chunked loops over
+    observations and pairs skip the chunks of padding alone at run time; the problems of a
+    `stack` do not (under `vmap` the skip would compute both ways). `term_rows` (``{term name: rows}``) pads camera-only
     terms the same way: copies of their last row, of weight zero.
     """
     n_obs = problem.num_observations
@@ -169,6 +190,7 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         stored_dims=problem.stored_dims,
         terms=tuple(_pad_term(term, (term_rows or {}).get(term.name, term.num_rows), dtype)
                     for term in problem.terms),
+        padding_start=_padding_start(problem.padding_start, n_obs),
     )
     padded_params = BAParams(
         cameras=_pad_rows(params.cameras, num_cameras),
@@ -354,6 +376,7 @@ def stack(problems: Sequence[Problem], params: Sequence[BAParams]):
         # A padded pair must point at a padded observation, so pad every problem by one.
         sizes["num_observations"] += 1
     padded = [pad(p, x, **sizes) for p, x in zip(problems, params)]
+    padded = [(without_padding_start(p), x) for p, x in padded]
     arrays = [eqx.partition(item, eqx.is_array) for item in padded]
     statics = {_static_key(s) for _, s in arrays}
     if len(statics) != 1:

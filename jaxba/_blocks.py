@@ -46,6 +46,9 @@ CHUNK_SIZE = 1 << 16
 CPU_CHUNK_BYTES = 1 << 20
 # The fewest items per chunk on any backend (`default_chunk_size`).
 MIN_CHUNK_SIZE = 256
+# Observations per chunk where a padded problem's residuals and Jacobian are evaluated in
+# chunks, so that those of padding alone are skipped (`Problem.padding_start`).
+PADDED_CHUNK = 4096
 
 
 def default_chunk_size(item_shape, dtype) -> int:
@@ -59,9 +62,12 @@ def default_chunk_size(item_shape, dtype) -> int:
 
 
 def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=False,
-                        chunk_size=None):
+                        chunk_size=None, padding_start=None):
     """``Σ_k block_of(k)`` into ``out[segment_ids[k]]`` for ``k < len(segment_ids)``, computing
     `block_of` on `chunk_size` indices at a time (inside a loop of static length).
+
+    `padding_start` (a traced scalar, or ``None``): the items from there on are padding whose
+    blocks are zero (`jaxba.pad`), and chunks that hold padding alone are skipped at run time.
 
     A sum over millions of per-item ``9×9`` blocks (the camera-pair products of the reduced camera
     matrix, ``W V⁻¹ Wᵀ`` per observation) would otherwise materialise every block at once:
@@ -93,20 +99,34 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
     if item is None:
         item = jax.eval_shape(block_of, jax.ShapeDtypeStruct((0,), jnp.int32))
 
-    def body(chunk, total):
-        start = chunk * chunk_size
+    def add_chunk(start, total):
         items = jnp.minimum(start + jnp.arange(chunk_size, dtype=jnp.int32), n - 1)
         ids = jax.lax.dynamic_slice_in_dim(padded_ids, start, chunk_size)
         return total.at[ids].add(block_of(items), indices_are_sorted=indices_are_sorted)
+
+    def body(chunk, total):
+        start = chunk * chunk_size
+        if padding_start is None:
+            return add_chunk(start, total)
+        return _unless_padding(start, padding_start, add_chunk, total)
 
     total = jnp.zeros((num_segments + 1, *item.shape[1:]), item.dtype)
     return jax.lax.fori_loop(0, n_chunks, body, total)[:num_segments]
 
 
-def chunked_map(f, n: int, chunk_size: int):
+def _unless_padding(start, padding_start, add_chunk, carry):
+    """``add_chunk(start, carry)``, or `carry` unchanged where the chunk at `start` holds padding
+    alone. A `cond` rather than a loop of traced length, so that reverse mode (an unrolled
+    adjoint, ``jax.grad`` of a padded cost) still differentiates through it; under `vmap` with
+    a batch of padding starts it computes both branches, as the loop did before."""
+    return jax.lax.cond(start < padding_start, lambda c: add_chunk(start, c), lambda c: c, carry)
+
+
+def chunked_map(f, n: int, chunk_size: int, padding_start=None):
     """``f(jnp.arange(n))`` computed `chunk_size` items at a time (inside a loop of static
     length), for an `f` that maps an ``(m,)`` array of item indices to a pytree of ``(m, ...)``
-    arrays, each item's rows depending on that item alone.
+    arrays, each item's rows depending on that item alone. With `padding_start` (see
+    `chunked_segment_sum`), chunks of padding alone are skipped and their rows left zero.
 
     Only the outputs are held whole; `f`'s temporaries (those of a residual's Jacobian: about
     500 bytes per BAL observation) are one chunk's. The last chunk ends at item ``n - 1`` and
@@ -118,10 +138,15 @@ def chunked_map(f, n: int, chunk_size: int):
     shapes = jax.eval_shape(f, jax.ShapeDtypeStruct((chunk_size,), jnp.int32))
     out = jax.tree_util.tree_map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), shapes)
 
-    def body(chunk, out):
-        start = jnp.minimum(chunk * chunk_size, n - chunk_size)
+    def write_chunk(start, out):
         part = f(start + jnp.arange(chunk_size, dtype=jnp.int32))
         return jax.tree_util.tree_map(
             lambda whole, rows: jax.lax.dynamic_update_slice_in_dim(whole, rows, start, 0), out, part)
+
+    def body(chunk, out):
+        start = jnp.minimum(chunk * chunk_size, n - chunk_size)
+        if padding_start is None:
+            return write_chunk(start, out)
+        return _unless_padding(start, padding_start, write_chunk, out)
 
     return jax.lax.fori_loop(0, -(-n // chunk_size), body, out)

@@ -56,11 +56,15 @@ class Incidence(eqx.Module):
     # In a sharded solve, the mesh axis of the shards: sums into the reduced rows (cameras and
     # groups, whole on every shard) are completed across it; sums into points stay local.
     axis_name: Optional[str] = eqx.field(static=True, default=None)
+    # The first padded observation of a padded problem (`Problem.padding_start`): the chunked
+    # sums over observations skip chunks of padding alone.
+    padding_start: Optional[Array] = None
 
     @staticmethod
     def of(problem: Problem, structure: Structure) -> "Incidence":
         return Incidence(block_indices(problem, structure), problem.point_index,
-                         tuple(b.rows for b in structure.blocks), structure.num_points, problem.axis_name)
+                         tuple(b.rows for b in structure.blocks), structure.num_points, problem.axis_name,
+                         problem.padding_start)
 
     def across_shards(self, x):
         """`x` (a sum over this shard's observations) summed over the shards."""
@@ -103,11 +107,12 @@ class Incidence(eqx.Module):
         """``Σ_k block_of(k)`` into block `b`'s rows, a chunk of observations at a time: the
         per-observation ``9×9`` products of a 1M-observation problem alone would be 650 MB
         (see `_blocks.chunked_segment_sum`)."""
-        return self.across_shards(blocks.chunked_segment_sum(block_of, self.reduced_index[b], self.rows[b]))
+        return self.across_shards(blocks.chunked_segment_sum(block_of, self.reduced_index[b], self.rows[b],
+                                                             padding_start=self.padding_start))
 
     def sum_point_products(self, block_of):
         return blocks.chunked_segment_sum(block_of, self.point_index, self.num_points,
-                                          indices_are_sorted=True)
+                                          indices_are_sorted=True, padding_start=self.padding_start)
 
 
 class BlockJacobian(eqx.Module):
@@ -386,10 +391,13 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
         J_reduced = tuple(_mask_columns(J, fixed, i) for J, fixed, i in zip(J_reduced, masks.reduced, index))
         return r, J_reduced, _mask_columns(J_pt, masks.points, point_index)
 
-    if chunk_size is None:
+    if chunk_size is None and problem.padding_start is not None:
+        chunk_size = blocks.PADDED_CHUNK
+    if chunk_size is None or problem.num_observations <= chunk_size:
         r, J_reduced, J_pt = evaluate(None)
     else:
-        r, J_reduced, J_pt = blocks.chunked_map(evaluate, problem.num_observations, chunk_size)
+        r, J_reduced, J_pt = blocks.chunked_map(evaluate, problem.num_observations, chunk_size,
+                                                problem.padding_start)
     return r, BlockJacobian(J_reduced, J_pt, incidence)
 
 

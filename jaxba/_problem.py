@@ -173,6 +173,10 @@ class CameraPairs(eqx.Module):
     block_col: Int[Array, " n_blocks"]
     num_blocks: int = eqx.field(static=True)
     sorted_by_block: bool = eqx.field(static=True, default=True)
+    # In padded pair lists (`jaxba.pad`), the index of the first padded pair, a traced int32
+    # scalar (so that problems of one size class share a solver): the padded pairs lie at the
+    # end, their products are zero, and the loop over chunks of pairs skips those chunks.
+    padding_start: Optional[Int[Array, ""]] = None
 
 
 class Problem(eqx.Module):
@@ -211,6 +215,11 @@ class Problem(eqx.Module):
     axis_name: Optional[str] = eqx.field(static=True, default=None)
     # Further residual terms over cameras alone (priors, relative poses): `CameraTerm`s.
     terms: tuple = ()
+    # In a padded problem (`jaxba.pad`), the index of its first padded observation, a traced
+    # int32 scalar: the observations from there on have weight zero, and the loops over chunks
+    # of observations (the Jacobian, the cost, the blocks of JᵀJ) skip those chunks, so that
+    # padding to a size class costs little per iteration.
+    padding_start: Optional[Int[Array, ""]] = None
 
     @property
     def num_observations(self) -> int:
@@ -807,11 +816,17 @@ def residuals(problem: Problem, params: BAParams) -> Float[Array, "n_obs r"]:
     return _residuals(problem, params)
 
 
-def _residuals(problem: Problem, params: BAParams, chunk_size: Optional[int] = None):
+def _residuals(problem: Problem, params: BAParams, chunk_size: Optional[int] = None,
+               skip_padding: bool = False):
     """`residuals`, evaluated `chunk_size` observations at a time if given (which bounds the
-    temporaries of the evaluation to one chunk's; see `_blocks.chunked_map`)."""
+    temporaries of the evaluation to one chunk's; see `_blocks.chunked_map`). With
+    `skip_padding`, a padded problem's chunks of padding alone are skipped and their rows left
+    zero (for sums that weigh them by zero)."""
     evaluate = jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))
-    if chunk_size is None:
+    padding_start = problem.padding_start if skip_padding else None
+    if padding_start is not None:
+        chunk_size = chunk_size or blocks.PADDED_CHUNK
+    if chunk_size is None or problem.num_observations <= chunk_size:
         cameras, points, rows = gathered(problem, params)
         return evaluate(cameras, points, problem.observations, rows)
 
@@ -819,7 +834,7 @@ def _residuals(problem: Problem, params: BAParams, chunk_size: Optional[int] = N
         cameras, points, rows = gathered(problem, params, k)
         return evaluate(cameras, points, jax.tree_util.tree_map(lambda o: o[k], problem.observations), rows)
 
-    return blocks.chunked_map(of, problem.num_observations, chunk_size)
+    return blocks.chunked_map(of, problem.num_observations, chunk_size, padding_start)
 
 
 def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> None:
@@ -856,6 +871,7 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
         if k is not None:
             raise ValueError(f"the weight of observation {int(problem.observation_order[k])} (of the "
                              f"input) must be finite and >= 0, got {weights[k]}.")
+    _check_padding(problem)
     named = [("cameras", params.cameras), ("points", params.points)]
     named += [(f"groups[{name!r}]", x) for name, x in sorted(params.groups.items())]
     for name, x in named:
@@ -872,6 +888,32 @@ def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> No
                 f"camera {int(camera_index[k])}, point {int(point_index[k])}) is not finite at the "
                 f"initial parameters: {r[k]}."
             )
+
+
+def _check_padding(problem: Problem) -> None:
+    """The solver skips what lies past a `padding_start` unseen, so a start must mark padding
+    (`jaxba.pad`): observations of weight zero, and pairs of such observations alone."""
+    n = problem.num_observations
+    if problem.padding_start is not None:
+        start = int(problem.padding_start)
+        if not 0 <= start <= n:
+            raise ValueError(f"problem.padding_start is {start}, outside 0..{n} (the observations).")
+        weights = None if problem.weights is None else np.asarray(problem.weights)
+        if start < n and (weights is None or np.any(weights[start:] != 0)):
+            k = start if weights is None else start + int(np.flatnonzero(weights[start:] != 0)[0])
+            raise ValueError(f"observation {k} lies past problem.padding_start ({start}) but has weight "
+                             f"{1.0 if weights is None else weights[k]}; padding has weight zero (jaxba.pad).")
+    pairs = problem.camera_pairs
+    if pairs is not None and pairs.padding_start is not None:
+        start, num_pairs = int(pairs.padding_start), pairs.observation_a.shape[0]
+        if not 0 <= start <= num_pairs:
+            raise ValueError(f"problem.camera_pairs.padding_start is {start}, outside 0..{num_pairs}.")
+        first_padded = n if problem.padding_start is None else int(problem.padding_start)
+        past = np.flatnonzero(np.asarray(pairs.observation_a)[start:] < first_padded)
+        if past.size:
+            k = start + int(past[0])
+            raise ValueError(f"camera pair {k} lies past problem.camera_pairs.padding_start ({start}) but "
+                             f"joins observation {int(np.asarray(pairs.observation_a)[k])}, which is not padding.")
 
 
 def _check_groups(problem: Problem, params: BAParams):
@@ -912,7 +954,7 @@ def cost(problem: Problem, params: BAParams) -> Float[Array, ""]:
 
 def _cost(problem: Problem, params: BAParams, chunk_size: Optional[int] = None) -> Float[Array, ""]:
     """`cost`, its residuals evaluated `chunk_size` observations at a time if given."""
-    r = _residuals(problem, params, chunk_size)
+    r = _residuals(problem, params, chunk_size, skip_padding=True)
     r = r.reshape(r.shape[0], int(np.prod(r.shape[1:])))  # not -1: a problem may have no observations
     if is_plain_least_squares(problem):
         total = 0.5 * jnp.sum(r * r)

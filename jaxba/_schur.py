@@ -258,6 +258,7 @@ def _camera_pair_blocks(system: ReducedSystem):
     return system.normal.incidence.across_shards(blocks.chunked_segment_sum(
         lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
         pairs.block_index, pairs.num_blocks, indices_are_sorted=pairs.sorted_by_block,
+        padding_start=pairs.padding_start,
     ))
 
 
@@ -289,7 +290,7 @@ def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
 
     summed = normal.incidence.across_shards(
         blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks,
-                                   indices_are_sorted=pairs.sorted_by_block))
+                                   indices_are_sorted=pairs.sorted_by_block, padding_start=pairs.padding_start))
     return summed, _member_slots(system.blocks, members)[1]
 
 

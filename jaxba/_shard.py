@@ -24,7 +24,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._host import device_array
-from ._batch import is_concrete, pad
+from ._batch import is_concrete, pad, without_padding_start
 from ._problem import BAParams, CameraPairs, Fix, Problem
 
 AXIS_NAME = "points"
@@ -255,7 +255,8 @@ def _assemble(shards: dict, mesh: Mesh, starts, counts, observation_counts, num_
     first = next(iter(shards.values()))
     if first.camera_pairs is not None:
         sizes |= dict(num_pairs=num_pairs + 1, num_pair_blocks=first.camera_pairs.num_blocks)
-    padded = {k: dataclasses.replace(pad(s, _placeholder_params(s), **sizes)[0], axis_name=AXIS_NAME)
+    padded = {k: dataclasses.replace(without_padding_start(pad(s, _placeholder_params(s), **sizes)[0]),
+                                     axis_name=AXIS_NAME)
               for k, s in shards.items()}
     flat = {k: jax.tree_util.tree_flatten(p) for k, p in padded.items()}
     treedef = flat[next(iter(flat))][1]

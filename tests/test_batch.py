@@ -40,6 +40,103 @@ def test_padded_solve_equals_unpadded():
     np.testing.assert_array_equal(grown.params.points[24:], padded_init.points[24:])
 
 
+@pytest.fixture
+def small_chunks(monkeypatch):
+    """Chunks of 8 observations, pairs or blocks, so that a small problem's padding fills
+    several whole chunks, which the chunked loops then skip (`Problem.padding_start`)."""
+    from jaxba import _blocks
+
+    monkeypatch.setattr(_blocks, "PADDED_CHUNK", 8)
+    monkeypatch.setattr(_blocks, "MIN_CHUNK_SIZE", 8)
+    monkeypatch.setattr(_blocks, "CPU_CHUNK_BYTES", 1)
+
+
+def test_chunks_of_padding_alone_are_skipped():
+    from jaxba import _blocks
+
+    rng = np.random.default_rng(0)
+    n, start = 40, 16  # chunks of 8: items 16..39 are three whole chunks of padding
+    values = rng.standard_normal((n, 2, 2))
+    ids = rng.integers(0, 5, n)
+
+    def block_of(k):
+        # Padding that is evaluated shows up as NaN in the sums.
+        return jnp.where((k < start)[:, None, None], jnp.asarray(values)[k], jnp.nan)
+
+    @jax.jit
+    def sums(padding_start):
+        summed = _blocks.chunked_segment_sum(block_of, jnp.asarray(ids), 5, chunk_size=8, padding_start=padding_start)
+        mapped = _blocks.chunked_map(block_of, n, 8, padding_start)
+        return summed, mapped
+
+    summed, mapped = sums(jnp.asarray(start, jnp.int32))
+    want = np.zeros((5, 2, 2))
+    np.add.at(want, ids[:start], values[:start])
+    np.testing.assert_allclose(summed, want, rtol=1e-14)
+    np.testing.assert_array_equal(mapped[:start], values[:start])
+    np.testing.assert_array_equal(mapped[start:], 0.0)  # skipped rows stay zero
+    # The start is traced: a later one computes more chunks with the same program.
+    assert np.isnan(np.asarray(sums(jnp.asarray(start + 8, jnp.int32))[0])).any()
+    # Reverse mode goes through the skip (a cond, not a loop of traced length).
+    grad = jax.grad(lambda v: _blocks.chunked_segment_sum(
+        lambda k: v[k], jnp.asarray(ids), 5, chunk_size=8, padding_start=jnp.asarray(start)).sum())(jnp.asarray(values))
+    np.testing.assert_array_equal(grad, (np.arange(n) < start)[:, None, None] * np.ones((n, 2, 2)))
+
+
+@pytest.mark.parametrize("linear_solver", [jaxba.DenseSchur(), jaxba.SchurPCG()], ids=["dense", "pcg"])
+def test_padded_solve_skipping_padding_equals_unpadded(small_chunks, linear_solver):
+    problem, init = _growing_scene(30)
+    n_pairs = problem.camera_pairs.observation_a.shape[0]
+    padded, padded_init = jaxba.pad(problem, init, num_observations=problem.num_observations + 37,
+                                    num_cameras=7, num_points=45, num_pairs=n_pairs + 29,
+                                    num_pair_blocks=problem.camera_pairs.num_blocks + 3)
+    assert int(padded.padding_start) == problem.num_observations
+    assert int(padded.camera_pairs.padding_start) == n_pairs
+    # Padding an already padded problem keeps the first start.
+    again, _ = jaxba.pad(padded, padded_init, num_observations=padded.num_observations + 9)
+    assert int(again.padding_start) == problem.num_observations
+    solver = jaxba.LevenbergMarquardt(max_iterations=30, linear_solver=linear_solver)
+    solve = eqx.filter_jit(lambda p, x: jaxba.solve(p, x, solver))
+    plain, grown = solve(problem, init), solve(padded, padded_init)
+    np.testing.assert_allclose(grown.final_cost, plain.final_cost, rtol=1e-10)
+    np.testing.assert_allclose(grown.initial_cost, plain.initial_cost, rtol=1e-12)
+    mine = jaxba.unpad(grown.params, init)
+    # PCG's inexact steps take rounding differences further than Cholesky's.
+    rtol = 1e-8 if isinstance(linear_solver, jaxba.DenseSchur) else 1e-6
+    for got, want in zip(jax.tree_util.tree_leaves(mine), jax.tree_util.tree_leaves(plain.params)):
+        np.testing.assert_allclose(got, want, rtol=rtol, atol=1e-9)
+    cost = eqx.filter_jit(jax.value_and_grad(jaxba.cost, argnums=1))
+    (c_padded, g_padded), (c_plain, g_plain) = cost(padded, padded_init), cost(problem, init)
+    np.testing.assert_allclose(c_padded, c_plain, rtol=1e-12)
+    np.testing.assert_allclose(g_padded.points[:30], g_plain.points, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(g_padded.points[30:], 0.0)
+
+
+def test_a_padding_start_must_mark_padding():
+    import dataclasses
+
+    problem, init = small_problem(0, 3, 8)
+    padded, padded_init = jaxba.pad(problem, init, num_observations=problem.num_observations + 4,
+                                    num_pairs=problem.camera_pairs.observation_a.shape[0] + 2)
+    jaxba.check(padded, padded_init)
+    early = jnp.asarray(problem.num_observations - 1, jnp.int32)
+    with pytest.raises(ValueError, match=rf"observation {problem.num_observations - 1} lies past problem.padding_start"):
+        jaxba.check(dataclasses.replace(padded, padding_start=early), padded_init)
+    with pytest.raises(ValueError, match="outside 0.."):
+        jaxba.check(dataclasses.replace(padded, padding_start=jnp.asarray(10_000, jnp.int32)), padded_init)
+    pairs = dataclasses.replace(padded.camera_pairs, padding_start=jnp.asarray(0, jnp.int32))
+    with pytest.raises(ValueError, match="camera pair 0 lies past problem.camera_pairs.padding_start"):
+        jaxba.check(dataclasses.replace(padded, camera_pairs=pairs), padded_init)
+
+
+def test_a_batch_of_padded_problems_skips_nothing():
+    """Under vmap a batch of padding starts would turn the skip's cond into a select over the
+    whole accumulators; the problems of a batch (and the shards of one) carry none."""
+    problems, inits = zip(*(small_problem(seed, 3, n) for seed, n in ((0, 8), (1, 11))))
+    stacked, _ = jaxba.stack(problems, inits)
+    assert stacked.padding_start is None and stacked.camera_pairs.padding_start is None
+
+
 def test_padding_orders_the_camera_pairs_by_the_padded_block_count(monkeypatch):
     """The pair lists' order (by block, or by observation on CPU for few blocks) is static, so
     `pad` takes it from the padded block count: problems on either side of the threshold stack
