@@ -271,11 +271,12 @@ def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
     return _map_counts(_counts(problem), lambda key, n: _unless_no_observations(key, n, size_class(n, growth)))
 
 
-# Counts whose padding costs next to nothing per iteration (a padded point is one 3x3 identity
-# block, a padded pair block one zero block of the reduced matrix, never touched by a product),
-# so `GrowingCapacity` gives them the square of its headroom. Padding observations, camera pairs
-# or cameras by 1.5x made a 29k-observation solve 16-28 % slower each (docs/performance.md).
-_CHEAP_COUNTS = ("num_points", "num_pair_blocks")
+# Counts whose padding costs little per iteration, so `GrowingCapacity` gives them the square of
+# its headroom: a padded point is one 3x3 identity block, a padded pair block one zero block of
+# the reduced matrix, and the chunks of padded observations and pairs are skipped
+# (`Problem.padding_start`). Padded cameras and group rows are not: they widen the dense reduced
+# matrix, whose Cholesky factorisation grows with its cube (docs/performance.md).
+_CHEAP_COUNTS = ("num_observations", "num_pairs", "num_points", "num_pair_blocks")
 
 
 class GrowingCapacity:
@@ -286,10 +287,12 @@ class GrowingCapacity:
     ``jaxba.solve(..., capacity=capacity)``: while the problem fits the current sizes, it is
     padded to them and the compiled solver is reused; once any count outgrows them, *every*
     count moves up at once to its size class (`size_class` with ratio `growth`) of
-    ``headroom`` times its present value (``headroom²`` for points and pair blocks, whose
-    padding costs almost nothing). Rounding each count on its own, as ``capacity="size_class"``
+    ``headroom`` times its present value for the cameras and group rows, ``headroom²`` for the
+    observations, points, camera pairs and their blocks, whose padding costs little (chunks of
+    padding alone are skipped). Rounding each count on its own, as ``capacity="size_class"``
     does, changes class whenever any one of the five counts crosses a step: on the 45 solves of
-    `bench/incremental.py` that meant 22 compilations against 8.
+    `bench/incremental.py` that meant 22 compilations against 5 (8 before padded chunks were
+    skipped, with a headroom of 1.25 and the observations and pairs at ``headroom``).
 
     The sizes only grow, and they lie on a ladder, so another process that grows a problem the
     same way finds the same solvers in the persistent compilation cache. A problem with other
@@ -299,7 +302,7 @@ class GrowingCapacity:
     solving.
     """
 
-    def __init__(self, growth: float = 1.25, headroom: float = 1.25):
+    def __init__(self, growth: float = 1.25, headroom: float = 1.5):
         if not growth > 1:
             raise ValueError(f"growth must be > 1, got {growth}.")
         if not headroom >= 1:

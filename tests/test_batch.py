@@ -271,7 +271,7 @@ def test_size_class_solve_equals_the_unpadded_solve_and_compiles_once_per_class(
 
 
 def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count():
-    capacity = jaxba.GrowingCapacity()
+    capacity = jaxba.GrowingCapacity(headroom=1.25)  # the default outgrows this small scene never
     first = capacity.fit(_growing_scene(16)[0])
     assert capacity.changes == 1 and capacity.sizes == first
     problem = _growing_scene(17)[0]
@@ -284,8 +284,12 @@ def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count
     second = capacity.fit(bigger)
     assert capacity.changes == 2
     # Every count that grew moved up in the same change, none came down, and each lies on the ladder.
-    assert second["num_observations"] >= 1.25 * (bigger.num_observations + 1) > first["num_observations"]
-    assert second["num_points"] >= 1.25 ** 2 * bigger.num_points
+    room = capacity.headroom
+    assert second["num_observations"] >= room ** 2 * (bigger.num_observations + 1) > first["num_observations"]
+    assert second["num_points"] >= room ** 2 * bigger.num_points
+    # Cameras widen the dense reduced matrix: they get the headroom alone.
+    assert second["num_cameras"] == jaxba.size_class(int(np.ceil(room * bigger.num_cameras)), 1.25) or \
+        second["num_cameras"] == first["num_cameras"]
     for key in ("num_observations", "num_cameras", "num_points", "num_pairs", "num_pair_blocks"):
         assert second[key] >= first[key] and jaxba.size_class(second[key], 1.25) == second[key]
     assert second["group_rows"]["intrinsics"] >= first["group_rows"]["intrinsics"]
