@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._host import device_array
-from ._problem import BAParams, CameraPairs, Fix, Problem, default_pair_order, order_pairs
+from ._problem import POINT_ORDER_MAX_BLOCKS, BAParams, CameraPairs, Fix, Problem, default_pair_order, order_pairs
 from ._structure import structure_of
 
 
@@ -322,7 +322,13 @@ class GrowingCapacity:
 
         def grown(key, n):
             room = self.headroom ** 2 if key in _CHEAP_COUNTS else self.headroom
-            return _unless_no_observations(key, n, size_class(math.ceil(n * room), self.growth))
+            size = size_class(math.ceil(n * room), self.growth)
+            if key == "num_pair_blocks" and not default_pair_order(n) and default_pair_order(size):
+                # Padding the blocks past POINT_ORDER_MAX_BLOCKS would sort the pairs by block,
+                # which is slower on CPU than the observation order the real count allows. The
+                # cap is off the ladder, but as reproducible for another process.
+                size = POINT_ORDER_MAX_BLOCKS
+            return _unless_no_observations(key, n, size)
 
         sizes = _map_counts(counts, grown)
         if previous is not None:

@@ -302,6 +302,22 @@ def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count
         jaxba.GrowingCapacity(headroom=0.5)
 
 
+def test_growing_capacity_keeps_the_pairs_in_observation_order_while_the_real_blocks_allow(monkeypatch):
+    from jaxba import _batch, _problem
+
+    problem, init = small_problem(0, 4, 24)
+    n = problem.camera_pairs.num_blocks
+    assert not problem.camera_pairs.sorted_by_block
+    for module in (_batch, _problem):
+        monkeypatch.setattr(module, "POINT_ORDER_MAX_BLOCKS", n + 1)
+    sizes = jaxba.GrowingCapacity().fit(problem)
+    assert sizes["num_pair_blocks"] == n + 1  # not 1.5² n: that would sort the pairs by block
+    assert not jaxba.pad(problem, init, **sizes)[0].camera_pairs.sorted_by_block
+    for module in (_batch, _problem):
+        monkeypatch.setattr(module, "POINT_ORDER_MAX_BLOCKS", n - 1)
+    assert jaxba.GrowingCapacity().fit(problem)["num_pair_blocks"] >= 1.5 ** 2 * n  # sorted by block anyway
+
+
 def test_growing_capacity_solve_equals_the_unpadded_solve_and_compiles_once_per_change():
     capacity = jaxba.GrowingCapacity()
     problem, init = _growing_scene(16)
