@@ -392,7 +392,7 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
         return r, J_reduced, _mask_columns(J_pt, masks.points, point_index)
 
     if chunk_size is None and problem.padding_start is not None:
-        chunk_size = blocks.PADDED_CHUNK
+        chunk_size = blocks.padded_chunk_size()
     if chunk_size is None or problem.num_observations <= chunk_size:
         r, J_reduced, J_pt = evaluate(None)
     else:

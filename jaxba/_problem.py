@@ -825,7 +825,7 @@ def _residuals(problem: Problem, params: BAParams, chunk_size: Optional[int] = N
     evaluate = jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))
     padding_start = problem.padding_start if skip_padding else None
     if padding_start is not None:
-        chunk_size = chunk_size or blocks.PADDED_CHUNK
+        chunk_size = chunk_size or blocks.padded_chunk_size()
     if chunk_size is None or problem.num_observations <= chunk_size:
         cameras, points, rows = gathered(problem, params)
         return evaluate(cameras, points, problem.observations, rows)
