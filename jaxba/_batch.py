@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._host import device_array
-from ._problem import POINT_ORDER_MAX_BLOCKS, BAParams, CameraPairs, Fix, Problem, default_pair_order, order_pairs
+from . import _problem
+from ._problem import BAParams, CameraPairs, Fix, Problem, default_pair_order, order_pairs
 from ._structure import structure_of
 
 
@@ -107,9 +108,11 @@ def _padding_start(earlier, count: int):
 
 
 def without_padding_start(problem: Problem) -> Problem:
-    """`problem` with its `padding_start`s dropped, for the padded problems of a batch or of the
-    shards of one problem: their starts differ, and under `vmap` the skip of padded chunks
-    would compute both branches of its `cond` and select between whole accumulators."""
+    """`problem` with its `padding_start`s dropped, for the padded problems of a batch and the
+    shards of one problem. Under `vmap` a batch of starts would turn the skip of padded chunks
+    into a select between whole accumulators, once per chunk; a sharded problem copies its
+    scalar leaves whole to every shard, whose starts differ. Their padded rows keep weight
+    zero, so the solve is the same."""
     pairs = problem.camera_pairs
     if pairs is not None:
         pairs = dataclasses.replace(pairs, padding_start=None)
@@ -128,7 +131,9 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
     the unpadded problem (see `unpad`). The padded problem records where its padding starts
     (`Problem.padding_start`, and the pair lists' own), so that the solver's chunked loops over
     observations and pairs skip the chunks of padding alone at run time; the problems of a
-    `stack` do not (under `vmap` the skip would compute both ways). `term_rows` (``{term name: rows}``) pads camera-only
+    `stack` do not (under `vmap` the skip would compute both ways): stack padded problems with
+    `stack`, or drop their starts. The loss must have finite derivatives at zero, as jaxba's
+    do: skipped rows have zero residuals. `term_rows` (``{term name: rows}``) pads camera-only
     terms the same way: copies of their last row, of weight zero.
     """
     n_obs = problem.num_observations
@@ -273,10 +278,16 @@ def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
 
 # Counts whose padding costs little per iteration, so `GrowingCapacity` gives them the square of
 # its headroom: a padded point is one 3x3 identity block, a padded pair block one zero block of
-# the reduced matrix, and the chunks of padded observations and pairs are skipped
-# (`Problem.padding_start`). Padded cameras and group rows are not: they widen the dense reduced
-# matrix, whose Cholesky factorisation grows with its cube (docs/performance.md).
-_CHEAP_COUNTS = ("num_observations", "num_pairs", "num_points", "num_pair_blocks")
+# the reduced matrix, and on CPU the chunks of padded observations and pairs are skipped
+# (`Problem.padding_start`; on GPU and TPU the chunks are 65,536 long, so little is skipped
+# there). Padded cameras and group rows are not cheap: they widen the dense reduced matrix, and
+# its factorisation with it (docs/performance.md).
+_CHEAP_COUNTS = ("num_points", "num_pair_blocks")
+_CHEAP_COUNTS_CPU = _CHEAP_COUNTS + ("num_observations", "num_pairs")
+
+
+def _cheap_counts() -> tuple:
+    return _CHEAP_COUNTS_CPU if jax.default_backend() == "cpu" else _CHEAP_COUNTS
 
 
 class GrowingCapacity:
@@ -288,8 +299,8 @@ class GrowingCapacity:
     padded to them and the compiled solver is reused; once any count outgrows them, *every*
     count moves up at once to its size class (`size_class` with ratio `growth`) of
     ``headroom`` times its present value for the cameras and group rows, ``headroom²`` for the
-    observations, points, camera pairs and their blocks, whose padding costs little (chunks of
-    padding alone are skipped). Rounding each count on its own, as ``capacity="size_class"``
+    points and pair blocks and, on CPU, for the observations and camera pairs, whose padding
+    costs little there (chunks of padding alone are skipped). Rounding each count on its own, as ``capacity="size_class"``
     does, changes class whenever any one of the five counts crosses a step: on the 45 solves of
     `bench/incremental.py` that meant 22 compilations against 5 (8 before padded chunks were
     skipped, with a headroom of 1.25 and the observations and pairs at ``headroom``).
@@ -320,14 +331,17 @@ class GrowingCapacity:
             return self.sizes
         previous = self.sizes if self.sizes is not None and _same_keys(counts, self.sizes) else None
 
+        cheap = _cheap_counts()
+
         def grown(key, n):
-            room = self.headroom ** 2 if key in _CHEAP_COUNTS else self.headroom
+            room = self.headroom ** 2 if key in cheap else self.headroom
             size = size_class(math.ceil(n * room), self.growth)
             if key == "num_pair_blocks" and not default_pair_order(n) and default_pair_order(size):
                 # Padding the blocks past POINT_ORDER_MAX_BLOCKS would sort the pairs by block,
-                # which is slower on CPU than the observation order the real count allows. The
-                # cap is off the ladder, but as reproducible for another process.
-                size = POINT_ORDER_MAX_BLOCKS
+                # which is slower on CPU than the observation order the real count allows (on
+                # CPU only: elsewhere they are always sorted by block). The cap is off the
+                # ladder, but as reproducible for another process.
+                size = _problem.POINT_ORDER_MAX_BLOCKS
             return _unless_no_observations(key, n, size)
 
         sizes = _map_counts(counts, grown)

@@ -49,13 +49,15 @@ MIN_CHUNK_SIZE = 256
 # Observations per chunk where a padded problem's residuals and Jacobian are evaluated in
 # chunks on CPU, so that those of padding alone are skipped (`Problem.padding_start`). On
 # problem-49 chunks of 2048 made the Jacobian 70 % slower than one evaluation of all of them,
-# 4096 25 % and 8192 as fast; a sequence of padded solves took as long with 4096 as with 8192.
-PADDED_CHUNK = 4096
+# 4096 25 % and 8192 as fast; the padded solves of bench/incremental.py took as long with 4096
+# as with 8192, so the larger, which costs a problem with little padding nothing, is taken.
+PADDED_CHUNK = 8192
 
 
-def padded_chunk_size() -> int:
-    """`PADDED_CHUNK` on CPU; `CHUNK_SIZE` on GPU and TPU, whose kernels want few large chunks."""
-    return PADDED_CHUNK if jax.default_backend() == "cpu" else CHUNK_SIZE
+def padded_chunk_size():
+    """`PADDED_CHUNK` on CPU; ``None`` (one evaluation of all observations) on GPU and TPU, whose
+    kernels want few large chunks: there a padded problem's Jacobian is computed whole."""
+    return PADDED_CHUNK if jax.default_backend() == "cpu" else None
 
 
 def default_chunk_size(item_shape, dtype) -> int:

@@ -12,6 +12,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from ._batch import without_padding_start
 from ._host import device_array
 from ._problem import BAParams, Problem
 from ._shard import one_axis_mesh
@@ -38,7 +39,10 @@ def solve_batch(problems: Problem, params: BAParams, solver: Optional[LevenbergM
     if batch is None:
         raise ValueError("solve_batch takes a batch: problems stacked along a leading axis (jaxba.stack), got one "
                          f"problem (camera_index of shape {problems.camera_index.shape}).")
-    return _solve_batch(problems, params, solver, mesh, batch)
+    # A batch of padding starts (problems padded, then stacked leaf by leaf) would turn the
+    # solver's skip of padded chunks into a select over whole accumulators; the padded rows have
+    # weight zero either way.
+    return _solve_batch(without_padding_start(problems), params, solver, mesh, batch)
 
 
 @eqx.filter_jit

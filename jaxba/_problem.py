@@ -901,8 +901,9 @@ def _check_padding(problem: Problem) -> None:
         weights = None if problem.weights is None else np.asarray(problem.weights)
         if start < n and (weights is None or np.any(weights[start:] != 0)):
             k = start if weights is None else start + int(np.flatnonzero(weights[start:] != 0)[0])
-            raise ValueError(f"observation {k} lies past problem.padding_start ({start}) but has weight "
-                             f"{1.0 if weights is None else weights[k]}; padding has weight zero (jaxba.pad).")
+            raise ValueError(f"observation {k} (in the problem's order) lies past problem.padding_start "
+                             f"({start}) but has weight {1.0 if weights is None else weights[k]}; padding has "
+                             f"weight zero (jaxba.pad).")
     pairs = problem.camera_pairs
     if pairs is not None and pairs.padding_start is not None:
         start, num_pairs = int(pairs.padding_start), pairs.observation_a.shape[0]

@@ -49,6 +49,8 @@ def small_chunks(monkeypatch):
     monkeypatch.setattr(_blocks, "PADDED_CHUNK", 8)
     monkeypatch.setattr(_blocks, "MIN_CHUNK_SIZE", 8)
     monkeypatch.setattr(_blocks, "CPU_CHUNK_BYTES", 1)
+    monkeypatch.setattr(_blocks, "CHUNK_SIZE", 8)
+    monkeypatch.setattr(_blocks, "padded_chunk_size", lambda: 8)
 
 
 def test_chunks_of_padding_alone_are_skipped():
@@ -120,7 +122,7 @@ def test_a_padding_start_must_mark_padding():
                                     num_pairs=problem.camera_pairs.observation_a.shape[0] + 2)
     jaxba.check(padded, padded_init)
     early = jnp.asarray(problem.num_observations - 1, jnp.int32)
-    with pytest.raises(ValueError, match=rf"observation {problem.num_observations - 1} lies past problem.padding_start"):
+    with pytest.raises(ValueError, match=rf"observation {problem.num_observations - 1} \(in the problem's order\) lies past"):
         jaxba.check(dataclasses.replace(padded, padding_start=early), padded_init)
     with pytest.raises(ValueError, match="outside 0.."):
         jaxba.check(dataclasses.replace(padded, padding_start=jnp.asarray(10_000, jnp.int32)), padded_init)
@@ -271,7 +273,7 @@ def test_size_class_solve_equals_the_unpadded_solve_and_compiles_once_per_class(
 
 
 def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count():
-    capacity = jaxba.GrowingCapacity(headroom=1.25)  # the default outgrows this small scene never
+    capacity = jaxba.GrowingCapacity(headroom=1.25)  # this small scene never outgrows the default
     first = capacity.fit(_growing_scene(16)[0])
     assert capacity.changes == 1 and capacity.sizes == first
     problem = _growing_scene(17)[0]
@@ -288,8 +290,8 @@ def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count
     assert second["num_observations"] >= room ** 2 * (bigger.num_observations + 1) > first["num_observations"]
     assert second["num_points"] >= room ** 2 * bigger.num_points
     # Cameras widen the dense reduced matrix: they get the headroom alone.
-    assert second["num_cameras"] == jaxba.size_class(int(np.ceil(room * bigger.num_cameras)), 1.25) or \
-        second["num_cameras"] == first["num_cameras"]
+    assert second["num_cameras"] == max(first["num_cameras"],
+                                        jaxba.size_class(int(np.ceil(room * bigger.num_cameras)), 1.25))
     for key in ("num_observations", "num_cameras", "num_points", "num_pairs", "num_pair_blocks"):
         assert second[key] >= first[key] and jaxba.size_class(second[key], 1.25) == second[key]
     assert second["group_rows"]["intrinsics"] >= first["group_rows"]["intrinsics"]
@@ -302,19 +304,18 @@ def test_growing_capacity_keeps_its_sizes_until_outgrown_then_raises_every_count
         jaxba.GrowingCapacity(headroom=0.5)
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the pairs lie in observation order on CPU alone")
 def test_growing_capacity_keeps_the_pairs_in_observation_order_while_the_real_blocks_allow(monkeypatch):
-    from jaxba import _batch, _problem
+    from jaxba import _problem
 
     problem, init = small_problem(0, 4, 24)
     n = problem.camera_pairs.num_blocks
     assert not problem.camera_pairs.sorted_by_block
-    for module in (_batch, _problem):
-        monkeypatch.setattr(module, "POINT_ORDER_MAX_BLOCKS", n + 1)
+    monkeypatch.setattr(_problem, "POINT_ORDER_MAX_BLOCKS", n + 1)
     sizes = jaxba.GrowingCapacity().fit(problem)
     assert sizes["num_pair_blocks"] == n + 1  # not 1.5² n: that would sort the pairs by block
     assert not jaxba.pad(problem, init, **sizes)[0].camera_pairs.sorted_by_block
-    for module in (_batch, _problem):
-        monkeypatch.setattr(module, "POINT_ORDER_MAX_BLOCKS", n - 1)
+    monkeypatch.setattr(_problem, "POINT_ORDER_MAX_BLOCKS", n - 1)
     assert jaxba.GrowingCapacity().fit(problem)["num_pair_blocks"] >= 1.5 ** 2 * n  # sorted by block anyway
 
 
@@ -337,8 +338,10 @@ def test_growing_capacity_solve_equals_the_unpadded_solve_and_compiles_once_per_
         assert compilations == 0 and capacity.changes == 1 and grown.value.points.shape == (n, 3)
 
 
-def test_size_class_solve_has_the_unpadded_implicit_gradient():
+def test_size_class_solve_has_the_unpadded_implicit_gradient(small_chunks):
     problem, init = _growing_scene(18)
+    # 77 observations padded to 93: with chunks of 8, the last whole chunks are skipped.
+    assert jaxba.capacity_of(problem)["num_observations"] >= 8 * (problem.num_observations // 8 + 2)
 
     def loss(observations, capacity):
         moved = eqx.tree_at(lambda p: p.observations, problem, observations)
