@@ -7,6 +7,7 @@ fuse and vectorise instead. Measured on jaxlib 0.10 (bench/micro.py): 2-3× fast
 """
 
 import math
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -126,9 +127,21 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
 def _unless_padding(start, padding_start, add_chunk, carry):
     """``add_chunk(start, carry)``, or `carry` unchanged where the chunk at `start` holds padding
     alone. A `cond` rather than a loop of traced length, so that reverse mode (an unrolled
-    adjoint, ``jax.grad`` of a padded cost) still differentiates through it; under `vmap` with
-    a batch of padding starts it computes both branches, as the loop did before."""
+    adjoint, ``jax.grad`` of a padded cost) still differentiates through it. Under `vmap` with a
+    batch of padding starts it computes both branches and selects between whole carries, which
+    is why batches drop their starts (`_batch.without_padding_start`)."""
     return jax.lax.cond(start < padding_start, lambda c: add_chunk(start, c), lambda c: c, carry)
+
+
+def map_observations(f, n: int, chunk_size: Optional[int] = None, padding_start=None):
+    """``f(None)`` (all `n` items at once), or `chunked_map` of `f` where `chunk_size` asks for
+    chunks or a `padding_start` does (`padded_chunk_size`: chunks whose padding is skipped). `f`
+    maps item indices, or ``None`` for all of them, to per-item rows."""
+    if chunk_size is None and padding_start is not None:
+        chunk_size = padded_chunk_size()
+    if chunk_size is None or n <= chunk_size:
+        return f(None)
+    return chunked_map(f, n, chunk_size, padding_start)
 
 
 def chunked_map(f, n: int, chunk_size: int, padding_start=None):

@@ -391,13 +391,8 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
         J_reduced = tuple(_mask_columns(J, fixed, i) for J, fixed, i in zip(J_reduced, masks.reduced, index))
         return r, J_reduced, _mask_columns(J_pt, masks.points, point_index)
 
-    if chunk_size is None and problem.padding_start is not None:
-        chunk_size = blocks.padded_chunk_size()
-    if chunk_size is None or problem.num_observations <= chunk_size:
-        r, J_reduced, J_pt = evaluate(None)
-    else:
-        r, J_reduced, J_pt = blocks.chunked_map(evaluate, problem.num_observations, chunk_size,
-                                                problem.padding_start)
+    r, J_reduced, J_pt = blocks.map_observations(evaluate, problem.num_observations, chunk_size,
+                                                 problem.padding_start)
     return r, BlockJacobian(J_reduced, J_pt, incidence)
 
 

@@ -823,18 +823,15 @@ def _residuals(problem: Problem, params: BAParams, chunk_size: Optional[int] = N
     `skip_padding`, a padded problem's chunks of padding alone are skipped and their rows left
     zero (for sums that weigh them by zero)."""
     evaluate = jax.vmap(lambda c, p, o, g: problem.residual(c, p, o, **g))
-    padding_start = problem.padding_start if skip_padding else None
-    if padding_start is not None:
-        chunk_size = chunk_size or blocks.padded_chunk_size()
-    if chunk_size is None or problem.num_observations <= chunk_size:
-        cameras, points, rows = gathered(problem, params)
-        return evaluate(cameras, points, problem.observations, rows)
 
     def of(k):
         cameras, points, rows = gathered(problem, params, k)
-        return evaluate(cameras, points, jax.tree_util.tree_map(lambda o: o[k], problem.observations), rows)
+        observations = (problem.observations if k is None
+                        else jax.tree_util.tree_map(lambda o: o[k], problem.observations))
+        return evaluate(cameras, points, observations, rows)
 
-    return blocks.chunked_map(of, problem.num_observations, chunk_size, padding_start)
+    return blocks.map_observations(of, problem.num_observations, chunk_size,
+                                   problem.padding_start if skip_padding else None)
 
 
 def check(problem: Problem, params: BAParams, residuals_too: bool = False) -> None:
