@@ -273,7 +273,18 @@ def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
     """The sizes of `problem`'s size class, as keyword arguments of `pad`: every count
     (observations, cameras, points, group rows, camera pairs and their blocks) rounded up with
     `size_class`. Problems of one class share one compiled solver."""
-    return _map_counts(_counts(problem), lambda key, n: _unless_no_observations(key, n, size_class(n, growth)))
+    return _map_counts(_counts(problem), lambda key, n: _unless_no_observations(
+        key, n, _in_point_order(key, n, size_class(n, growth))))
+
+
+def _in_point_order(key: str, n: int, size: int) -> int:
+    """`size`, except that pair blocks stop at `POINT_ORDER_MAX_BLOCKS` while their real count `n`
+    fits in it: more would sort the pairs by block, which is slower on CPU than the observation
+    order the real count allows (on CPU only: elsewhere they are always sorted by block). The
+    cap is off the ladder, but as reproducible for another process."""
+    if key == "num_pair_blocks" and not default_pair_order(n) and default_pair_order(size):
+        return _problem.POINT_ORDER_MAX_BLOCKS
+    return size
 
 
 # Counts whose padding costs little per iteration, so `GrowingCapacity` gives them the square of
@@ -336,13 +347,7 @@ class GrowingCapacity:
         def grown(key, n):
             room = self.headroom ** 2 if key in cheap else self.headroom
             size = size_class(math.ceil(n * room), self.growth)
-            if key == "num_pair_blocks" and not default_pair_order(n) and default_pair_order(size):
-                # Padding the blocks past POINT_ORDER_MAX_BLOCKS would sort the pairs by block,
-                # which is slower on CPU than the observation order the real count allows (on
-                # CPU only: elsewhere they are always sorted by block). The cap is off the
-                # ladder, but as reproducible for another process.
-                size = _problem.POINT_ORDER_MAX_BLOCKS
-            return _unless_no_observations(key, n, size)
+            return _unless_no_observations(key, n, _in_point_order(key, n, size))
 
         sizes = _map_counts(counts, grown)
         if previous is not None:

@@ -315,6 +315,7 @@ def test_growing_capacity_keeps_the_pairs_in_observation_order_while_the_real_bl
     sizes = jaxba.GrowingCapacity().fit(problem)
     assert sizes["num_pair_blocks"] == n + 1  # not 1.5² n: that would sort the pairs by block
     assert not jaxba.pad(problem, init, **sizes)[0].camera_pairs.sorted_by_block
+    assert jaxba.capacity_of(problem)["num_pair_blocks"] == n + 1  # a size class alike
     monkeypatch.setattr(_problem, "POINT_ORDER_MAX_BLOCKS", n - 1)
     assert jaxba.GrowingCapacity().fit(problem)["num_pair_blocks"] >= 1.5 ** 2 * n  # sorted by block anyway
 
