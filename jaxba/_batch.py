@@ -311,8 +311,9 @@ class GrowingCapacity:
     count moves up at once to its size class (`size_class` with ratio `growth`) of
     ``headroom`` times its present value for the cameras and group rows, ``headroom²`` for the
     points and pair blocks and, on CPU, for the observations and camera pairs, whose padding
-    costs little there (chunks of padding alone are skipped). Rounding each count on its own, as ``capacity="size_class"``
-    does, changes class whenever any one of the five counts crosses a step: on the 45 solves of
+    costs little there (chunks of padding alone are skipped). Rounding each count on its own,
+    as ``capacity="size_class"`` does, changes class whenever any one of the five counts
+    crosses a step: on the 45 solves of
     `bench/incremental.py` that meant 22 compilations against 5 (8 before padded chunks were
     skipped, with a headroom of 1.25 and the observations and pairs at ``headroom``).
 

@@ -115,10 +115,7 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
         return total.at[ids].add(block_of(items), indices_are_sorted=indices_are_sorted)
 
     def body(chunk, total):
-        start = chunk * chunk_size
-        if padding_start is None:
-            return add_chunk(start, total)
-        return _unless_padding(start, padding_start, add_chunk, total)
+        return _unless_padding(chunk * chunk_size, padding_start, add_chunk, total)
 
     total = jnp.zeros((num_segments + 1, *item.shape[1:]), item.dtype)
     return jax.lax.fori_loop(0, n_chunks, body, total)[:num_segments]
@@ -126,10 +123,12 @@ def chunked_segment_sum(block_of, segment_ids, num_segments, indices_are_sorted=
 
 def _unless_padding(start, padding_start, add_chunk, carry):
     """``add_chunk(start, carry)``, or `carry` unchanged where the chunk at `start` holds padding
-    alone. A `cond` rather than a loop of traced length, so that reverse mode (an unrolled
+    alone (never without a `padding_start`). A `cond` rather than a loop of traced length, so that reverse mode (an unrolled
     adjoint, ``jax.grad`` of a padded cost) still differentiates through it. Under `vmap` with a
     batch of padding starts it computes both branches and selects between whole carries, which
     is why batches drop their starts (`_batch.without_padding_start`)."""
+    if padding_start is None:
+        return add_chunk(start, carry)
     return jax.lax.cond(start < padding_start, lambda c: add_chunk(start, c), lambda c: c, carry)
 
 
@@ -167,8 +166,6 @@ def chunked_map(f, n: int, chunk_size: int, padding_start=None):
 
     def body(chunk, out):
         start = jnp.minimum(chunk * chunk_size, n - chunk_size)
-        if padding_start is None:
-            return write_chunk(start, out)
         return _unless_padding(start, padding_start, write_chunk, out)
 
     return jax.lax.fori_loop(0, -(-n // chunk_size), body, out)

@@ -907,11 +907,12 @@ def _check_padding(problem: Problem) -> None:
         if not 0 <= start <= num_pairs:
             raise ValueError(f"problem.camera_pairs.padding_start is {start}, outside 0..{num_pairs}.")
         first_padded = n if problem.padding_start is None else int(problem.padding_start)
-        past = np.flatnonzero(np.asarray(pairs.observation_a)[start:] < first_padded)
+        observation_a = np.asarray(pairs.observation_a)
+        past = np.flatnonzero(observation_a[start:] < first_padded)
         if past.size:
             k = start + int(past[0])
             raise ValueError(f"camera pair {k} lies past problem.camera_pairs.padding_start ({start}) but "
-                             f"joins observation {int(np.asarray(pairs.observation_a)[k])}, which is not padding.")
+                             f"joins observation {int(observation_a[k])}, which is not padding.")
 
 
 def _check_groups(problem: Problem, params: BAParams):
