@@ -14,7 +14,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._colmap_cameras import colmap_distort_to_pixels, colmap_model_params
-from ._geometry import angle_axis_rotate, angle_axis_rotate_with_jacobians, se3_act, se3_compose
+from ._geometry import (angle_axis_coefficients, angle_axis_rotate, angle_axis_rotate_with_jacobians, se3_act,
+                        se3_compose, small_matmul)
 from ._manifold import AbstractManifold, Euclidean, SE3Prefix
 
 
@@ -44,13 +45,21 @@ def snavely_project(camera: Float[Array, "9"], p_world: Float[Array, "3"]) -> Fl
     return snavely_distort_project(p_cam, camera[6], camera[7], camera[8])
 
 
-def snavely_value_and_jacobians(camera: Float[Array, "9"], p_world: Float[Array, "3"],
-                                observation: Float[Array, "2"]):
-    """``(r, (J_camera, J_point))``: the BAL residual ``snavely_project(camera, p_world) -
-    observation`` (to the bit) and its ``2×9`` and ``2×3`` Jacobians, in closed form."""
-    rotated, d_rotated, R = angle_axis_rotate_with_jacobians(camera[:3], p_world)
-    p_cam = rotated + camera[3:6]
-    f, k1, k2 = camera[6], camera[7], camera[8]
+def snavely_camera_constants(camera: Float[Array, "9"]) -> Float[Array, "14"]:
+    """What `snavely_value_and_jacobians_from_constants` needs of a BAL camera, the same for
+    all of its observations: ``(angle_axis, angle_axis_coefficients(angle_axis), t, f, k1,
+    k2)``. Computed once per camera, its cosine and sine are not evaluated per observation."""
+    return jnp.concatenate([camera[:3], angle_axis_coefficients(camera[:3]), camera[3:]])
+
+
+def snavely_value_and_jacobians_from_constants(constants: Float[Array, "14"], p_world: Float[Array, "3"],
+                                               observation: Float[Array, "2"]):
+    """`snavely_value_and_jacobians` of the camera whose `snavely_camera_constants` are
+    `constants`."""
+    angle_axis, coefficients, t = constants[:3], constants[3:8], constants[8:11]
+    f, k1, k2 = constants[11], constants[12], constants[13]
+    rotated, d_rotated, R = angle_axis_rotate_with_jacobians(angle_axis, p_world, coefficients)
+    p_cam = rotated + t
     p, r2, distortion = _snavely_distortion(p_cam, k1, k2)
     residual = f * distortion * p - observation
     inv_z = 1.0 / p_cam[2]
@@ -58,10 +67,17 @@ def snavely_value_and_jacobians(camera: Float[Array, "9"], p_world: Float[Array,
     # pixel = f·distortion(|p|²)·p, with ∂distortion/∂p = 2 (k1 + 2 k2 |p|²) p.
     d_pixel_d_p = f * (distortion * eye + jnp.outer(p, 2.0 * (k1 + 2.0 * k2 * r2) * p))
     # p = -P[:2]/P[2]: ∂p/∂P[:2] = -I/P[2], ∂p/∂P[2] = P[:2]/P[2]² = -p/P[2].
-    d_pixel_d_P = d_pixel_d_p @ jnp.concatenate([-inv_z * eye, (-inv_z * p)[:, None]], axis=1)
-    J_camera = jnp.concatenate([d_pixel_d_P @ d_rotated, d_pixel_d_P, (distortion * p)[:, None],
+    d_pixel_d_P = small_matmul(d_pixel_d_p, jnp.concatenate([-inv_z * eye, (-inv_z * p)[:, None]], axis=1))
+    J_camera = jnp.concatenate([small_matmul(d_pixel_d_P, d_rotated), d_pixel_d_P, (distortion * p)[:, None],
                                 (f * r2 * p)[:, None], (f * r2 * r2 * p)[:, None]], axis=1)
-    return residual, (J_camera, d_pixel_d_P @ R)
+    return residual, (J_camera, small_matmul(d_pixel_d_P, R))
+
+
+def snavely_value_and_jacobians(camera: Float[Array, "9"], p_world: Float[Array, "3"],
+                                observation: Float[Array, "2"]):
+    """``(r, (J_camera, J_point))``: the BAL residual ``snavely_project(camera, p_world) -
+    observation`` (to rounding) and its ``2×9`` and ``2×3`` Jacobians, in closed form."""
+    return snavely_value_and_jacobians_from_constants(snavely_camera_constants(camera), p_world, observation)
 
 
 class SnavelyReprojection(eqx.Module):
@@ -83,6 +99,15 @@ class SnavelyReprojection(eqx.Module):
         Jacobian on BAL problems. A subclass that overrides `__call__` is linearized by
         ``jax.jacrev`` unless it defines this method too."""
         return snavely_value_and_jacobians(camera, point, observation)
+
+    def camera_constants(self, camera):
+        """What `value_and_jacobians_from_constants` needs of a camera (see
+        `snavely_camera_constants`): jaxba computes it once per camera, not per observation."""
+        return snavely_camera_constants(camera)
+
+    def value_and_jacobians_from_constants(self, constants, point, observation):
+        """`value_and_jacobians` of the camera whose `camera_constants` are `constants`."""
+        return snavely_value_and_jacobians_from_constants(constants, point, observation)
 
 
 class SnavelySE3Reprojection(eqx.Module):

@@ -348,14 +348,36 @@ def _mask_columns(J, fixed, index):
 
 
 def closed_form_jacobians(residual):
-    """The residual's ``value_and_jacobians`` (``(r, (J_camera, J_point))`` in closed form), or
-    ``None``: also where a subclass overrides ``__call__`` but not it, whose inherited closed
-    form would be the Jacobian of another residual."""
+    """``(camera_constants, value_and_jacobians)`` of a residual whose Jacobians are in closed
+    form, or ``None``. ``value_and_jacobians(row, point, observation)`` gives ``(r, (J_camera,
+    J_point))``, where `row` is ``camera_constants(camera)`` if the residual's class defines
+    ``camera_constants`` and ``value_and_jacobians_from_constants`` beside ``value_and_jacobians``
+    (`camera_constants` is then that method, else ``None`` and `row` the camera row itself).
+    ``None`` also where a subclass overrides ``__call__`` but not ``value_and_jacobians``, whose
+    inherited closed form would be the Jacobian of another residual."""
     method = getattr(residual, "value_and_jacobians", None)
     if method is None:
         return None
-    defines = lambda name: next(c for c in type(residual).__mro__ if name in vars(c))
-    return method if defines("__call__") is defines("value_and_jacobians") else None
+    defines = lambda name: next((c for c in type(residual).__mro__ if name in vars(c)), None)
+    owner = defines("value_and_jacobians")
+    if defines("__call__") is not owner:
+        return None
+    if defines("camera_constants") is owner and defines("value_and_jacobians_from_constants") is owner:
+        return residual.camera_constants, residual.value_and_jacobians_from_constants
+    return None, method
+
+
+def _per_camera(constants_of, cameras):
+    """``constants_of`` of every camera row, ``(n_cam, c)``. On CPU they are then multiplied by
+    the identity, which changes no finite value: XLA:CPU counts cosines and sines as cheap and
+    fused their computation into the gather that hands every observation its camera's constants,
+    so that they were computed again for each observation and entry (11.6 of the 48 ms that a
+    linearization of problem-16 took under the profiler). A dot is never fused into a gather."""
+    constants = jax.vmap(constants_of)(cameras)
+    if jax.default_backend() != "cpu":
+        return constants
+    return jnp.matmul(constants, jnp.eye(constants.shape[-1], dtype=constants.dtype),
+                      precision=jax.lax.Precision.HIGHEST)
 
 
 def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, masks: FixedMasks,
@@ -364,10 +386,15 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     evaluated that many observations at a time (`blocks.chunked_map`), which bounds the
     temporaries of the evaluation to one chunk's; the values are the same."""
     closed_form = closed_form_jacobians(problem.residual)
+    values = block_values(params, structure)
     if closed_form is not None and not structure.group_blocks and type(problem.camera_manifold) is Euclidean:
+        camera_constants, value_and_jacobians = closed_form
+        if camera_constants is not None:
+            values = (_per_camera(camera_constants, values[0]),)
+
         # Euclidean rows: the Jacobian in the tangent at zero is the one in the stored coordinates.
         def f(deltas, delta_point, row_values, point, observation):
-            r, (J_camera, J_point) = closed_form(row_values[0], point, observation)
+            r, (J_camera, J_point) = value_and_jacobians(row_values[0], point, observation)
             return ((J_camera,), J_point), r
 
         jac = jax.vmap(f, in_axes=(None, None, 0, 0, 0))
@@ -377,7 +404,6 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     dtype = params.points.dtype
     zeros = (tuple(jnp.zeros((b.dim,), dtype) for b in structure.blocks), jnp.zeros((3,), dtype))
     incidence = Incidence.of(problem, structure)
-    values = block_values(params, structure)
 
     def evaluate(k):
         """Of the observations `k` (``None``: all, indexed by the whole index arrays, so that

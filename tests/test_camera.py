@@ -76,7 +76,9 @@ def test_snavely_closed_form_jacobians_equal_autodiff_and_finite_differences():
     cameras, points, observations = _snavely_cameras()
     (r, (J_camera, J_point)), value, (A_camera, A_point), second, second_autodiff = _closed_form_and_autodiff(
         cameras, points, observations)
-    np.testing.assert_array_equal(r, value)  # the residual is __call__'s, to the bit
+    # The residual is __call__'s to rounding (the rotation's coefficients come through
+    # snavely_camera_constants, which XLA may fuse and contract differently).
+    np.testing.assert_allclose(r, value, rtol=1e-14, atol=1e-12)
     np.testing.assert_allclose(J_camera, A_camera, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(J_point, A_point, rtol=1e-10, atol=1e-9)
     for got, want in zip(jax.tree_util.tree_leaves(second), jax.tree_util.tree_leaves(second_autodiff)):
