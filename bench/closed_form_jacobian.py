@@ -59,7 +59,9 @@ def measure(path: Path, repeats: int) -> dict:
         # that only the normal equations use.
         linearizations[name] = lambda lin=lin, p=p: lin(p, params)
         solves[name] = lambda solve=solve, p=p: solve(p, params).value
-    np.testing.assert_array_equal(lins["closed"].residuals, lins["reverse"].residuals)
+    # Equal to rounding: the closed form takes its rotation's coefficients per camera.
+    np.testing.assert_allclose(lins["closed"].residuals, lins["reverse"].residuals, rtol=1e-13,
+                               atol=1e-12 * float(np.max(np.abs(lins["reverse"].residuals))))
     for a, b in zip(jax.tree_util.tree_leaves(lins["closed"].jacobian), jax.tree_util.tree_leaves(lins["reverse"].jacobian)):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(np.max(np.abs(b))))
     return dict(problem=path.name, observations=problem.num_observations, compile=compile_s,

@@ -93,11 +93,12 @@ class SnavelyReprojection(eqx.Module):
 
     def value_and_jacobians(self, camera, point, observation):
         """The residual and its Jacobians in the camera's stored coordinates and the point's,
-        in closed form (`snavely_value_and_jacobians`). jaxba linearizes with it, instead of
+        in closed form (`snavely_value_and_jacobians`). jaxba linearizes with this closed form,
+        through `camera_constants` and `value_and_jacobians_from_constants`, instead of
         ``jax.jacrev`` of `__call__`, where the camera rows are `Euclidean` and the problem has
-        no parameter groups (`closed_form_jacobians`): half the time of the reverse-mode
-        Jacobian on BAL problems. A subclass that overrides `__call__` is linearized by
-        ``jax.jacrev`` unless it defines this method too."""
+        no parameter groups (`closed_form_jacobians`). A subclass that overrides `__call__` is
+        linearized by ``jax.jacrev`` unless it defines this method too, and one that overrides
+        this method by it alone unless it also defines the other two."""
         return snavely_value_and_jacobians(camera, point, observation)
 
     def camera_constants(self, camera):

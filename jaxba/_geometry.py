@@ -72,8 +72,8 @@ def angle_axis_coefficients(angle_axis: Float[Array, "3"]) -> Float[Array, "5"]:
 def small_matmul(A: Float[Array, "m k"], B: Float[Array, "k n"]) -> Float[Array, "m n"]:
     """``A @ B`` for matrices of a few rows, as a sum of ``k`` outer products. Under ``vmap``,
     ``@`` of 3×3 matrices becomes a batched dot, which XLA:CPU runs as a loop of tiny dot
-    products; the sum fuses with its neighbours instead (the closed-form BAL Jacobian: a
-    linearization of problem-16 in 47 instead of 57 ms)."""
+    products; the sum fuses with its neighbours instead (the closed-form BAL Jacobian: about 10
+    of the 55-60 ms of a linearization of problem-16)."""
     return sum(A[:, k, None] * B[None, k, :] for k in range(A.shape[1]))
 
 

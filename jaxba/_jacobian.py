@@ -362,17 +362,22 @@ def closed_form_jacobians(residual):
     owner = defines("value_and_jacobians")
     if defines("__call__") is not owner:
         return None
-    if defines("camera_constants") is owner and defines("value_and_jacobians_from_constants") is owner:
-        return residual.camera_constants, residual.value_and_jacobians_from_constants
+    constants = getattr(residual, "camera_constants", None)
+    from_constants = getattr(residual, "value_and_jacobians_from_constants", None)
+    if (constants is not None and from_constants is not None and defines("camera_constants") is owner
+            and defines("value_and_jacobians_from_constants") is owner):
+        return constants, from_constants
     return None, method
 
 
 def _per_camera(constants_of, cameras):
     """``constants_of`` of every camera row, ``(n_cam, c)``. On CPU they are then multiplied by
-    the identity, which changes no finite value: XLA:CPU counts cosines and sines as cheap and
-    fused their computation into the gather that hands every observation its camera's constants,
-    so that they were computed again for each observation and entry (11.6 of the 48 ms that a
-    linearization of problem-16 took under the profiler). A dot is never fused into a gather."""
+    the identity: XLA:CPU counts cosines and sines as cheap and fused their computation into the
+    gather that hands every observation its camera's constants, so that they were computed again
+    for each observation and entry (11.6 of the 48 ms that a linearization of problem-16 took
+    under the profiler). A dot is never fused into a gather. The product keeps every normal
+    finite value (subnormals become zero); a non-finite entry makes its camera's whole row NaN
+    (``inf·0``), and so that camera's linearization, which the solver takes as a failed step."""
     constants = jax.vmap(constants_of)(cameras)
     if jax.default_backend() != "cpu":
         return constants

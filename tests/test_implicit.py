@@ -94,7 +94,10 @@ def test_jvp_equals_vjp_and_unrolled_solve(robust_setup, robust_gradient):
     v = _directions(theta, seed=7)
     grad = robust_gradient
     _, tangent = jax.jit(lambda t, v: jax.jvp(outer, (t,), (v,)))(theta, v)
-    np.testing.assert_allclose(float(tangent), float(_along(grad, v)), rtol=1e-10)
+    # Each program compiles its own solve, which stops where the cost no longer changes; XLA
+    # may round two programs apart enough to stop at another iterate, which moves the
+    # derivative by up to about 1e-8 relative (5.6e-9 measured with the suite's XLA flags).
+    np.testing.assert_allclose(float(tangent), float(_along(grad, v)), rtol=1e-7)
     unrolled = jax.jit(jax.grad(lambda t: outer(t, jaxba.UnrolledAdjoint(), TIGHT)))(theta)
     flat = lambda g: jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(g)])
     error = float(jnp.linalg.norm(flat(unrolled) - flat(grad)) / jnp.linalg.norm(flat(grad)))

@@ -87,6 +87,35 @@ class _DoubledReverse(_Doubled):
     value_and_jacobians = None
 
 
+class _OwnClosedForm(jaxba.SnavelyReprojection):
+    """Overrides __call__ and value_and_jacobians: linearized by its own closed form, not by the
+    per-camera constants it inherits (which are the undoubled residual's)."""
+
+    def __call__(self, camera, point, observation):
+        return 2.0 * super().__call__(camera, point, observation)
+
+    def value_and_jacobians(self, camera, point, observation):
+        r, (J_camera, J_point) = super().value_and_jacobians(camera, point, observation)
+        return 2.0 * r, (2.0 * J_camera, 2.0 * J_point)
+
+
+class _NoConstants(jaxba.SnavelyReprojection):
+    camera_constants = None
+
+
+def test_closed_form_jacobians_takes_the_constants_only_from_the_class_of_the_closed_form():
+    from jaxba._jacobian import closed_form_jacobians
+
+    snavely = jaxba.SnavelyReprojection()
+    constants, value_and_jacobians = closed_form_jacobians(snavely)
+    assert constants == snavely.camera_constants
+    assert value_and_jacobians == snavely.value_and_jacobians_from_constants
+    for residual in (_OwnClosedForm(), _NoConstants()):
+        assert closed_form_jacobians(residual) == (None, residual.value_and_jacobians)
+    assert closed_form_jacobians(_ReverseMode()) is None
+    assert closed_form_jacobians(_Doubled()) is None
+
+
 @jax.jit
 def _linearizations(closed, reverse, doubled, doubled_reverse, params):
     from jaxba._jacobian import linearize as linearize_blocks
