@@ -45,6 +45,7 @@ from ._structure import (
 )
 
 
+
 class Incidence(eqx.Module):
     """Which rows each observation touches: one ``(n_obs,)`` index per reduced block and the
     point index (sorted, as `Problem.build` leaves it), with the row counts for sums per row."""
@@ -156,12 +157,13 @@ def gauss_newton_coupling(J_left, J_right, J_pt, V_inv, a, d):
 class NormalBlocks(eqx.Module):
     """A symmetric matrix with the structure of ``JᵀJ`` (see the module docstring).
 
-    `U[b]` are the summed diagonal blocks of reduced block b, ``(rows_b, d_b, d_b)``; `V` those
-    of the points. The off-diagonal blocks come from `jacobian` (Gauss-Newton: ``W_b = J_bᵀ
-    J_pt``, cross blocks ``J_bᵀ J_c``, never stored) or are stored per observation (`W[b]`,
+    `U[b]` are the summed diagonal blocks of reduced block b, ``(rows_b, d_b, d_b)``, or ``None``
+    for Gauss-Newton (summed from `jacobian` where they are needed, `reduced_diagonal_blocks`);
+    `V` those of the points. The off-diagonal blocks come from `jacobian` (Gauss-Newton: ``W_b =
+    J_bᵀ J_pt``, cross blocks ``J_bᵀ J_c``, never stored) or are stored per observation (`W[b]`,
     ``(n_obs, d_b, 3)``, and `cross[(b, c)]` for ``b < c``, ``(n_obs, d_b, d_c)``)."""
 
-    U: tuple
+    U: Optional[tuple]
     V: Float[Array, "n_pt 3 3"]
     incidence: Incidence
     jacobian: Optional[BlockJacobian] = None
@@ -173,16 +175,16 @@ class NormalBlocks(eqx.Module):
 
     @staticmethod
     def gauss_newton(jacobian: BlockJacobian, terms: tuple = ()) -> "NormalBlocks":
-        """``JᵀJ``: the diagonal blocks summed, the rest applied through `jacobian`; `terms`
-        are the camera-only terms' `TermBlocks`."""
-        incidence = jacobian.incidence
-        U = tuple(
-            incidence.sum_block_products(b, lambda k, J=J: blocks.matmul_at(J[k], J[k]))
-            for b, J in enumerate(jacobian.reduced)
-        )
+        """``JᵀJ``: the points' diagonal blocks summed, the rest applied through `jacobian`;
+        `terms` are the camera-only terms' `TermBlocks`. The reduced blocks' diagonal blocks are
+        not summed here: the damped step sums ``U* - W V*⁻¹ Wᵀ`` per row in one pass over the
+        observations (`_schur.ReducedSystem.diagonal_blocks`), and Marquardt's diagonal needs
+        only ``diag(U)`` (`diagonal`). That saved the pass over the observations that summed
+        ``U`` in every linearization: 10 iterations of problem-16 in 453 instead of 490 ms
+        (minima of 21, one process, alternating)."""
         J_pt = jacobian.points
-        V = incidence.sum_point_products(lambda k: blocks.matmul_at(J_pt[k], J_pt[k]))
-        return NormalBlocks(U, V, incidence, jacobian=jacobian, terms=tuple(terms))
+        V = jacobian.incidence.sum_point_products(lambda k: blocks.matmul_at(J_pt[k], J_pt[k]))
+        return NormalBlocks(None, V, jacobian.incidence, jacobian=jacobian, terms=tuple(terms))
 
     @staticmethod
     def exact(H: Float[Array, "n_obs n n"], incidence: Incidence, dims: tuple,
@@ -198,12 +200,22 @@ class NormalBlocks(eqx.Module):
         return NormalBlocks(U, incidence.sum_points(H[:, p, p]), incidence,
                             W=tuple(H[:, s, p] for s in part), cross=cross, terms=tuple(terms))
 
+    def own_diagonal_blocks(self, b: int):
+        """`U[b]`, the reprojections' summed diagonal blocks of reduced block `b`, ``(rows_b, d_b,
+        d_b)``: stored, or summed from `jacobian` (Gauss-Newton)."""
+        if self.U is not None:
+            return self.U[b]
+        return self.incidence.sum_block_products(b, lambda k, J=self.jacobian.reduced[b]: blocks.matmul_at(J[k], J[k]))
+
     def reduced_diagonal_blocks(self, b: int):
         """The summed diagonal blocks of reduced block `b`, ``(rows_b, d_b, d_b)``: `U[b]`, plus
         the camera-only terms' for the cameras."""
+        return self._plus_term_blocks(b, self.own_diagonal_blocks(b))
+
+    def _plus_term_blocks(self, b: int, blocks_b):
         if b != 0 or not self.terms:
-            return self.U[b]
-        return self.U[0] + sum(term.diagonal_blocks() for term in self.terms)
+            return blocks_b
+        return blocks_b + sum(term.diagonal_blocks() for term in self.terms)
 
     def _with_terms(self, reduced: tuple, x_cameras) -> tuple:
         if not self.terms:
@@ -283,11 +295,17 @@ class NormalBlocks(eqx.Module):
     def diagonal(self) -> Tangent:
         """The diagonal of ``H``, in the shapes of a tangent vector."""
         diag = lambda A: jnp.diagonal(A, axis1=1, axis2=2)
-        return Tangent(tuple(diag(self.reduced_diagonal_blocks(b)) for b in range(len(self.U))), diag(self.V))
+        if self.U is not None:
+            return Tangent(tuple(diag(self.reduced_diagonal_blocks(b)) for b in range(len(self.U))), diag(self.V))
+        J = self.jacobian.reduced
+        squares = self.incidence.sum_reduced(tuple(jnp.sum(J_b * J_b, axis=1) for J_b in J))
+        reduced = tuple(s if b or not self.terms else s + sum(diag(t.diagonal_blocks()) for t in self.terms)
+                        for b, s in enumerate(squares))
+        return Tangent(reduced, diag(self.V))
 
 
 class Linearization(eqx.Module):
-    """Residuals, Jacobian blocks, the diagonal blocks of the Gauss-Newton ``JᵀJ`` and the
+    """Residuals, Jacobian blocks, the points' diagonal blocks of the Gauss-Newton ``JᵀJ`` and the
     gradient ``Jᵀr`` at one parameter value; `normal` is ``JᵀJ`` as `NormalBlocks`.
 
     With a robust loss or weights, `residuals` and the Jacobian blocks are the corrected ones
@@ -297,14 +315,13 @@ class Linearization(eqx.Module):
     cost: Float[Array, ""]
     residuals: Float[Array, "n_obs r"]
     jacobian: BlockJacobian
-    U: tuple  # NormalBlocks.U
     V: Float[Array, "n_pt 3 3"]
     gradient: Tangent
     terms: tuple = ()  # one `_terms.TermLinearization` per camera-only term of the problem
 
     @property
     def normal(self) -> NormalBlocks:
-        return NormalBlocks(self.U, self.V, self.jacobian.incidence, jacobian=self.jacobian,
+        return NormalBlocks(None, self.V, self.jacobian.incidence, jacobian=self.jacobian,
                             terms=tuple(term.gauss_newton() for term in self.terms))
 
     def model_decrease(self, delta: Tangent) -> Float[Array, ""]:
@@ -429,9 +446,10 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
 
 def zero_linearization(problem: Problem, structure: Structure, dtype) -> Linearization:
     """A `Linearization` in the shapes `linearize` returns, for the solver's loop state before
-    its first pass: zero Jacobian, residuals and gradient, identity diagonal blocks, so that a
-    step computed from it is zero and finite (under `vmap` the first pass computes one and
-    selects it away; zero blocks made it NaN). Only the residual of one observation is traced
+    its first pass: zero Jacobian, residuals and gradient, identity point blocks ``V``. A step
+    computed from it (under `vmap` the first pass computes one and selects it away) is zero
+    and finite, with the loop's first diagonal of ones (`LevenbergMarquardt.init`); zero blocks
+    made it NaN. Only the residual of one observation is traced
     for its size: `jax.eval_shape` of `linearize` traced the whole Jacobian a second time."""
     f = observation_function(problem, structure, lambda r: r)
     one = lambda shape, d=dtype: jax.ShapeDtypeStruct(shape, d)
@@ -448,7 +466,6 @@ def zero_linearization(problem: Problem, structure: Structure, dtype) -> Lineari
     cameras = structure.blocks[0]
     return Linearization(
         cost=zeros(), residuals=zeros(n_obs, r_dim), jacobian=jacobian,
-        U=tuple(identity(b.rows, b.dim) for b in structure.blocks),
         V=identity(structure.num_points, 3), gradient=Tangent.zeros(structure, dtype),
         terms=tuple(zero_term_linearization(term, cameras.dim, cameras.stored_dim, cameras.rows, dtype)
                     for term in problem.terms),
@@ -489,7 +506,7 @@ def linearize(problem: Problem, params: BAParams, structure: Optional[Structure]
             camera_gradient = camera_gradient + term_lin.rmv(term_lin.residuals)
             term_linearizations.append(term_lin)
         gradient = Tangent((camera_gradient,) + tuple(gradient.reduced[1:]), gradient.points)
-    return Linearization(cost=total, residuals=r, jacobian=J, U=normal.U, V=normal.V, gradient=gradient,
+    return Linearization(cost=total, residuals=r, jacobian=J, V=normal.V, gradient=gradient,
                          terms=tuple(term_linearizations))
 
 
@@ -554,7 +571,7 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
     """``JᵀJ`` from its blocks (columns as `jacobian_bcoo`'s); duplicates are summed."""
     normal = lin.normal
     incidence = normal.incidence
-    dims = tuple(U_b.shape[-1] for U_b in normal.U)
+    dims = tuple(x.shape[-1] for x in (normal.jacobian.reduced if normal.U is None else normal.U))
     offsets, point_offset, n = _column_offsets(incidence, dims)
     points = np.arange(incidence.num_points)
     point_of_obs = np.asarray(incidence.point_index)
@@ -563,7 +580,7 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
     for b, (rows, d, off) in enumerate(zip(incidence.rows, dims, offsets)):
         own = np.asarray(incidence.reduced_index[b])
         index.append(_block_coordinates(np.arange(rows), np.arange(rows), d, d, off, off))
-        data.append(normal.U[b].reshape(-1))
+        data.append(normal.own_diagonal_blocks(b).reshape(-1))
         W = normal.camera_point_blocks(b)
         index += [_block_coordinates(own, point_of_obs, d, 3, off, point_offset),
                   _block_coordinates(point_of_obs, own, 3, d, point_offset, off)]

@@ -129,6 +129,20 @@ class ReducedSystem(eqx.Module):
         observations of one point they leave out those observations' pair terms, and stay
         positive definite (``J_pt,k V*⁻¹ J_pt,kᵀ ≤ I``)."""
         normal = self.normal
+        if normal.U is None:
+            J = normal.jacobian
+            point = normal.incidence.point_index
+            eye = jnp.eye(J.points.shape[1], dtype=J.points.dtype)
+
+            def own(k, J_b):
+                # J_bᵀ (I - J_pt V*⁻¹ J_ptᵀ) J_b: U* less W V*⁻¹ Wᵀ in one pass over observations.
+                middle = eye - blocks.matmul_bt(blocks.matmul(J.points[k], self.V_inv[point[k]]), J.points[k])
+                return blocks.matmul_at(J_b[k], blocks.matmul(middle, J_b[k]))
+
+            return tuple(
+                _add_to_diagonal(normal._plus_term_blocks(b, normal.incidence.sum_block_products(
+                    b, lambda k, J_b=J_b: own(k, J_b))), self.damping[b])
+                for b, J_b in enumerate(J.reduced))
         return tuple(
             _add_to_diagonal(normal.reduced_diagonal_blocks(b), self.damping[b]) - normal.incidence.sum_block_products(
                 b, lambda k, b=b: _pair_products(self, b, b, k, k))

@@ -206,7 +206,10 @@ class LevenbergMarquardt(eqx.Module):
         history = jax.tree_util.tree_map(
             lambda x: jnp.zeros((self.max_iterations + 1,) + jnp.shape(x), jnp.asarray(x).dtype), first)
         return _State(
-            params=params, lin=lin, cost=zero, diagonal=Tangent.zeros(ctx.structure, dtype),
+            # Ones, so that a step from the zero linearization (computed under vmap, then
+            # selected away) solves a positive definite system: zero, not NaN.
+            params=params, lin=lin, cost=zero,
+            diagonal=jax.tree_util.tree_map(jnp.ones_like, Tangent.zeros(ctx.structure, dtype)),
             gradient_max_norm=zero, radius=first.radius, decrease_factor=jnp.asarray(2.0, dtype),
             iteration=first.iteration, result=RESULTS.running, history=history,
             linearized=jnp.asarray(False),

@@ -139,7 +139,8 @@ def test_schur_step_in_small_chunks_equals_dense_solve(setup, monkeypatch):
     params = perturbed(synthetic_problem(seed=1, num_cameras=5, num_points=30, obs_fraction=0.6)[1])
     # A new function for jit, so that no trace made with the default chunk size is reused.
     lin_chunked = jax.jit(lambda problem, params: linearize(problem, params))(problem, params)
-    np.testing.assert_allclose(lin_chunked.normal.U[0], lin.normal.U[0], rtol=1e-12)
+    np.testing.assert_allclose(lin_chunked.normal.reduced_diagonal_blocks(0), lin.normal.reduced_diagonal_blocks(0),
+                               rtol=1e-12)
     np.testing.assert_allclose(lin_chunked.normal.V, lin.normal.V, rtol=1e-12)
     assert problem.camera_pairs.observation_a.shape[0] > 7 and problem.num_observations > 7
     step = jax.jit(lambda lin: damped_step(problem, lin, diagonal, lam, jaxba.DenseSchur()))(lin_chunked)
