@@ -45,7 +45,6 @@ from ._structure import (
 )
 
 
-
 class Incidence(eqx.Module):
     """Which rows each observation touches: one ``(n_obs,)`` index per reduced block and the
     point index (sorted, as `Problem.build` leaves it), with the row counts for sums per row."""
@@ -158,7 +157,7 @@ class NormalBlocks(eqx.Module):
     """A symmetric matrix with the structure of ``JᵀJ`` (see the module docstring).
 
     `U[b]` are the summed diagonal blocks of reduced block b, ``(rows_b, d_b, d_b)``, or ``None``
-    for Gauss-Newton (summed from `jacobian` where they are needed, `reduced_diagonal_blocks`);
+    for Gauss-Newton (summed from `jacobian` where they are needed, `own_diagonal_blocks`);
     `V` those of the points. The off-diagonal blocks come from `jacobian` (Gauss-Newton: ``W_b =
     J_bᵀ J_pt``, cross blocks ``J_bᵀ J_c``, never stored) or are stored per observation (`W[b]`,
     ``(n_obs, d_b, 3)``, and `cross[(b, c)]` for ``b < c``, ``(n_obs, d_b, d_c)``)."""
@@ -571,7 +570,7 @@ def normal_matrix_bcoo(problem: Problem, lin: Linearization) -> sparse.BCOO:
     """``JᵀJ`` from its blocks (columns as `jacobian_bcoo`'s); duplicates are summed."""
     normal = lin.normal
     incidence = normal.incidence
-    dims = tuple(x.shape[-1] for x in (normal.jacobian.reduced if normal.U is None else normal.U))
+    dims = tuple(J_b.shape[-1] for J_b in normal.jacobian.reduced)
     offsets, point_offset, n = _column_offsets(incidence, dims)
     points = np.arange(incidence.num_points)
     point_of_obs = np.asarray(incidence.point_index)

@@ -187,6 +187,10 @@ class LevenbergMarquardt(eqx.Module):
                 f"need 0 < initial_radius <= max_radius, got {self.initial_radius} and "
                 f"{self.max_radius}."
             )
+        if not np.isfinite(self.initial_radius):
+            # Its inverse damps the first pass's step from the zero linearization (computed
+            # under vmap, then selected away); with no damping that system is singular.
+            raise ValueError(f"initial_radius must be finite, got {self.initial_radius}.")
 
     def init(self, ctx: "_Context", params: BAParams) -> "_State":
         """The state before the first pass of the loop: `params` not yet linearised. The first

@@ -134,13 +134,21 @@ def test_schur_step_in_small_chunks_equals_dense_solve(setup, monkeypatch):
     as the dense solve."""
     problem, lin, diagonal, H, g, D = setup
     monkeypatch.setattr(blocks, "default_chunk_size", lambda item_shape, dtype: 7)
+    # The problem's ~90 observations are below the size from which sums are chunked at all.
+    monkeypatch.setattr(blocks, "MIN_CHUNK_SIZE", 4)
     lam = 1e-2
     expected = np.linalg.solve(H + lam * np.diag(D), -g)
     params = perturbed(synthetic_problem(seed=1, num_cameras=5, num_points=30, obs_fraction=0.6)[1])
+
     # A new function for jit, so that no trace made with the default chunk size is reused.
-    lin_chunked = jax.jit(lambda problem, params: linearize(problem, params))(problem, params)
-    np.testing.assert_allclose(lin_chunked.normal.reduced_diagonal_blocks(0), lin.normal.reduced_diagonal_blocks(0),
-                               rtol=1e-12)
+    def chunked(problem, params):
+        lin = linearize(problem, params)
+        return lin, lin.normal.reduced_diagonal_blocks(0)
+
+    lin_chunked, camera_blocks = jax.jit(chunked)(problem, params)
+    dc = camera_blocks.shape[-1]
+    oracle = np.stack([H[i * dc:(i + 1) * dc, i * dc:(i + 1) * dc] for i in range(camera_blocks.shape[0])])
+    np.testing.assert_allclose(camera_blocks, oracle, rtol=1e-12, atol=1e-12 * np.abs(oracle).max())
     np.testing.assert_allclose(lin_chunked.normal.V, lin.normal.V, rtol=1e-12)
     assert problem.camera_pairs.observation_a.shape[0] > 7 and problem.num_observations > 7
     step = jax.jit(lambda lin: damped_step(problem, lin, diagonal, lam, jaxba.DenseSchur()))(lin_chunked)

@@ -257,6 +257,8 @@ def test_bad_arguments_raise_clear_errors(scene):
         jaxba.solve(no_pairs, start, DENSE)
     with pytest.raises(ValueError, match="max_iterations must be >= 0"):
         jaxba.LevenbergMarquardt(max_iterations=-1)
+    with pytest.raises(ValueError, match="initial_radius must be finite"):
+        jaxba.LevenbergMarquardt(initial_radius=float("inf"), max_radius=float("inf"))
 
 
 @pytest.mark.slow
