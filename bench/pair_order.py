@@ -4,9 +4,11 @@
     python bench/pair_order.py PROBLEM ... [--repeats 15]
 
 `DenseSchur` forms the reduced camera matrix from one product per pair of observations of a point
-(`jaxba/_schur.py`), each gathering its two observations' Jacobian rows and adding into its
-camera block. `build_camera_pairs` leaves the pairs in observation order on CPU for at most
-`POINT_ORDER_MAX_BLOCKS` blocks, and sorts them by block otherwise. For each problem this compiles
+(`jaxba/_schur.py`), each gathering its two observations' Jacobian rows (or, from
+`FACTOR_MIN_PAIRS_PER_OBSERVATION` pairs per observation on, their per-observation factors) and
+adding into its camera block. `build_camera_pairs` leaves the pairs in observation order on CPU
+for at most `POINT_ORDER_MAX_BLOCKS` blocks or from that many pairs per observation on, and sorts
+them by block otherwise. For each problem this compiles
 both orders and alternates them: the reduced matrix alone (median of 3 × repeats), and a solve of
 10 forced iterations (median of repeats); both orders give the same matrix to the bit, so the
 solves take the same steps. A ratio below 1 means observation order is faster.
@@ -26,7 +28,7 @@ import numpy as np  # noqa: E402
 import jaxba  # noqa: E402
 from _timing import alternate, load_problem, problems_and_repeats  # noqa: E402
 from jaxba._jacobian import linearize  # noqa: E402
-from jaxba._problem import POINT_ORDER_MAX_BLOCKS, build_camera_pairs  # noqa: E402
+from jaxba._problem import FACTOR_MIN_PAIRS_PER_OBSERVATION, POINT_ORDER_MAX_BLOCKS, build_camera_pairs  # noqa: E402
 from jaxba._schur import ReducedSystem  # noqa: E402
 from jaxba._structure import fixed_masks, structure_of  # noqa: E402
 
@@ -68,8 +70,9 @@ def measure(path: Path, repeats: int) -> dict:
 
 def main():
     paths, repeats = problems_and_repeats(__doc__, DEFAULTS, "pair_order.py")
-    print(f"{jax.default_backend()}, {os.cpu_count()} cores; observation order by default up to "
-          f"{POINT_ORDER_MAX_BLOCKS} blocks on CPU\n")
+    print(f"{jax.default_backend()}, {os.cpu_count()} cores; observation order by default on CPU up to "
+          f"{POINT_ORDER_MAX_BLOCKS} blocks, and from {FACTOR_MIN_PAIRS_PER_OBSERVATION} pairs per "
+          "observation on (long tracks, pair products from per-observation factors)\n")
     print("| problem | pairs | blocks | default order | matrix ms, block | observation | ratio | "
           "10-iteration solve s, block | observation | ratio |")
     print("|---|---:|---:|---|---:|---:|---:|---:|---:|---:|")

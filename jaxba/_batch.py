@@ -158,7 +158,7 @@ def pad(problem: Problem, params: BAParams, *, num_observations: int, num_camera
         # The order the padded block count calls for: problems padded alike (a batch, one size
         # class) then agree in it, which is static.
         pairs = order_pairs(_pad_pairs(pairs, num_pairs, num_pair_blocks, num_observations - 1),
-                            default_pair_order(num_pair_blocks))
+                            default_pair_order(num_pair_blocks, num_pairs, num_observations))
     dtype = params.points.dtype
     unknown = sorted(set(term_rows or {}) - {term.name for term in problem.terms})
     if unknown:

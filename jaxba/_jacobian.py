@@ -278,6 +278,20 @@ class NormalBlocks(eqx.Module):
             return gauss_newton_coupling(J[b], J[c], self.jacobian.points, V_inv, a, d)
         return blocks.matmul_bt(blocks.matmul(self.W[b][a], V_inv), self.W[c][d])
 
+    def coupling_factors(self, members: tuple, V_inv):
+        """Per observation, the factors of the pair products of the stacked rows of the reduced
+        blocks `members` (``W = [W_m]``, ``D×3``): ``W V*⁻¹`` (``(n_obs, D, 3)``) and ``Wᵀ``
+        (``(n_obs, 3, D)``, so that a product reads its rows whole), with `V_inv` the ``3×3``
+        of each observation's point. ``W_a V*⁻¹ W_bᵀ`` is then the product of the first of
+        observation a and the second of b."""
+        if self.jacobian is not None:
+            J = self.jacobian
+            J_stacked = jnp.concatenate([J.reduced[m] for m in members], axis=2)
+            W = blocks.matmul_at(J_stacked, J.points)
+            return blocks.matmul(W, V_inv), blocks.matmul_at(J.points, J_stacked)
+        W = jnp.concatenate([self.W[m] for m in members], axis=1)
+        return blocks.matmul(W, V_inv), jnp.swapaxes(W, 1, 2)
+
     def camera_point_blocks(self, b: int = 0):
         """The per-observation blocks ``W_b`` (``d_b×3``), formed if not stored (for export)."""
         if self.jacobian is not None:

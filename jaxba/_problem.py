@@ -754,7 +754,7 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
     block = camera_index[obs_a].astype(np.int64) * num_cameras + camera_index[obs_b]
     unique_blocks, block_index = np.unique(block, return_inverse=True)
     if sorted_by_block is None:
-        sorted_by_block = default_pair_order(int(unique_blocks.shape[0]))
+        sorted_by_block = default_pair_order(int(unique_blocks.shape[0]), n_pairs, int(point_index.shape[0]))
     if sorted_by_block:  # they were made in observation order
         order = _pair_permutation(obs_a, obs_b, block_index, True)
         obs_a, obs_b, block_index = obs_a[order], obs_b[order], block_index[order]
@@ -769,10 +769,37 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
     )
 
 
-def default_pair_order(num_blocks: int) -> bool:
-    """`CameraPairs.sorted_by_block` for pair lists of `num_blocks` blocks (`build_camera_pairs`;
-    `jaxba.pad` applies it to the padded count, so that problems padded alike agree)."""
-    return jax.default_backend() != "cpu" or num_blocks > POINT_ORDER_MAX_BLOCKS
+def default_pair_order(num_blocks: int, num_pairs: int = 0, num_observations: int = 0) -> bool:
+    """`CameraPairs.sorted_by_block` for pair lists of `num_blocks` blocks, `num_pairs` pairs
+    of `num_observations` observations (`build_camera_pairs`; `jaxba.pad` applies it to the
+    padded counts, so that problems padded alike agree). Where the pair products come from
+    per-observation factors (`pair_factors`), observation order is faster on CPU whatever the
+    block count: 10 iterations on coke-scene2mesh (8,874 blocks) 0.92-0.94× the time of block
+    order, mouse-myhan1023 (2,119) 0.95-0.96× (`bench/pair_order.py`, 2026-12-21)."""
+    if jax.default_backend() != "cpu":
+        return True
+    return num_blocks > POINT_ORDER_MAX_BLOCKS and not pair_factors(num_pairs, num_observations)
+
+
+# Where points are seen by many cameras (long tracks), a camera-pair product ``W_a V*⁻¹ W_bᵀ``
+# is cheaper from factors formed once per observation, ``W_a V*⁻¹`` and ``W_bᵀ``
+# (`NormalBlocks.coupling_factors`): it gathers two rows instead of seven (both observations'
+# Jacobian blocks, the point's index and its ``V*⁻¹``). Forming the factors costs about what a
+# pair costs, per observation, so they pay from a few pairs per observation on. The camera
+# pairs alone (2 cores, 2026-12-21, minima of 25, alternating in one process): coke-scene2mesh
+# (14 pairs per observation) 21.0 -> 17.2 ms, mouse-myhan1023 (4.1) 8.8 -> 7.4 ms, problem-49
+# (2.9) 10.4 against 11.0 ms, problem-16 (2.0, 9×9 blocks) 12 against 28 ms.
+FACTOR_MIN_PAIRS_PER_OBSERVATION = 3.5
+# The factors hold 6·D floats per observation (432 MB for a million BAL observations), which
+# the low-memory solves of large problems cannot spare.
+FACTOR_MAX_OBSERVATIONS = 1 << 20
+
+
+def pair_factors(num_pairs: int, num_observations: int) -> bool:
+    """Whether the camera-pair products of `num_pairs` pairs of `num_observations` observations
+    are formed from per-observation factors (see above)."""
+    return (0 < num_observations <= FACTOR_MAX_OBSERVATIONS
+            and num_pairs >= FACTOR_MIN_PAIRS_PER_OBSERVATION * num_observations)
 
 
 def order_pairs(pairs: CameraPairs, sorted_by_block: bool) -> CameraPairs:

@@ -30,6 +30,7 @@ from jaxtyping import Array
 from . import _blocks as blocks
 from ._jacobian import NormalBlocks, gauss_newton_coupling
 from ._linear_solvers import AbstractReducedSolver
+from ._problem import pair_factors
 from ._structure import FixedMasks, Structure, Tangent, no_fixed
 
 
@@ -268,12 +269,32 @@ def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks, summed=None):
 def _camera_pair_blocks(system: ReducedSystem):
     """``Σ W_a V*⁻¹ W_bᵀ`` per camera block ``(block_row, block_col)`` of the pair lists: one
     dc×dc product per pair a < b of observations of the same point, ``(num_blocks, dc, dc)``."""
-    pairs = system.camera_pairs
-    return system.normal.incidence.across_shards(blocks.chunked_segment_sum(
-        lambda k: _pair_products(system, 0, 0, pairs.observation_a[k], pairs.observation_b[k]),
-        pairs.block_index, pairs.num_blocks, indices_are_sorted=pairs.sorted_by_block,
-        padding_start=pairs.padding_start,
-    ))
+    return _pair_blocks(system, (0,))
+
+
+def _by_factors(system: ReducedSystem) -> bool:
+    """Whether the pair products are formed from per-observation factors (`pair_factors`)."""
+    return pair_factors(system.camera_pairs.observation_a.shape[0], system.normal.incidence.point_index.shape[0])
+
+
+def _pair_blocks(system: ReducedSystem, members: tuple):
+    """``Σ W_a V*⁻¹ W_bᵀ`` per camera block of the pair lists for the stacked rows ``W = [W_m]``
+    of the blocks `members` (the cameras first): ``(num_blocks, D, D)`` with ``D = Σ d_m``."""
+    normal, pairs = system.normal, system.camera_pairs
+    point = normal.incidence.point_index
+    a, b = pairs.observation_a, pairs.observation_b
+    if _by_factors(system):
+        left, right = normal.coupling_factors(members, system.V_inv[point])
+        block_of = lambda k: blocks.matmul(left[a[k]], right[b[k]])
+    elif members == (0,):
+        block_of = lambda k: _pair_products(system, 0, 0, a[k], b[k])
+    else:
+        J = normal.jacobian
+        J_stacked = jnp.concatenate([J.reduced[m] for m in members], axis=2)
+        block_of = lambda k: gauss_newton_coupling(J_stacked, J_stacked, J.points, system.V_inv[point[a[k]]], a[k], b[k])
+    return normal.incidence.across_shards(blocks.chunked_segment_sum(
+        block_of, pairs.block_index, pairs.num_blocks, indices_are_sorted=pairs.sorted_by_block,
+        padding_start=pairs.padding_start))
 
 
 def _with_cameras(system: ReducedSystem) -> tuple:
@@ -290,22 +311,8 @@ def _with_cameras(system: ReducedSystem) -> tuple:
 
 
 def _stacked_pair_blocks(system: ReducedSystem, members: tuple):
-    """``Σ W_a V*⁻¹ W_bᵀ`` per camera block of the pair lists for the stacked rows ``W = [W_m]``
-    of the blocks `members` (the cameras first): ``(num_blocks, D, D)`` with ``D = Σ d_m``, and
-    the slice of each member in it."""
-    normal, pairs = system.normal, system.camera_pairs
-    J = normal.jacobian
-    J_stacked = jnp.concatenate([J.reduced[m] for m in members], axis=2)
-    point = normal.incidence.point_index
-
-    def block_of(k):
-        a, d = pairs.observation_a[k], pairs.observation_b[k]
-        return gauss_newton_coupling(J_stacked, J_stacked, J.points, system.V_inv[point[a]], a, d)
-
-    summed = normal.incidence.across_shards(
-        blocks.chunked_segment_sum(block_of, pairs.block_index, pairs.num_blocks,
-                                   indices_are_sorted=pairs.sorted_by_block, padding_start=pairs.padding_start))
-    return summed, _member_slots(system.blocks, members)[1]
+    """`_pair_blocks` of the blocks `members` and the slice of each member in them."""
+    return _pair_blocks(system, members), _member_slots(system.blocks, members)[1]
 
 
 def _member_slots(reduced_blocks, members: tuple):

@@ -187,14 +187,18 @@ def test_missing_group_in_params_is_reported(scene):
         jaxba.solve(problem, jaxba.BAParams(exact.cameras, exact.points))
 
 
-def test_per_camera_group_pairs_formed_with_the_cameras_equal_the_generic_path():
+@pytest.mark.parametrize("factors", [False, True], ids=["pair-gathers", "factors"])
+def test_per_camera_group_pairs_formed_with_the_cameras_equal_the_generic_path(factors, monkeypatch):
     """A group with a row per camera (one intrinsics row per image, as in most COLMAP models)
-    has its pair products formed in one pass with the cameras' (`_schur._with_cameras`); the
+    has its pair products formed in one pass with the cameras' (`_schur._with_cameras`),
+    gathered from the Jacobian or from per-observation factors (long tracks; forced here); the
     reduced matrix equals the one formed group block by group block. (The scene of the dense
     oracle tests above, two rows for five cameras, takes the same path.)"""
     import dataclasses
 
+    from jaxba import _problem, _schur
     from jaxba._schur import ReducedSystem, _with_cameras, reduced_matrix
+    monkeypatch.setattr(_problem, "FACTOR_MIN_PAIRS_PER_OBSERVATION", 0.0 if factors else np.inf)
 
     scene = synthetic_pinhole(seed=4, num_cameras=5, num_points=24, num_intrinsics=5, radial=True)
     problem, exact = pinhole_problem(scene, fixed={"cameras": [0], "intrinsics": jaxba.Fix(rows=[2], coordinates=(1,))})
@@ -208,6 +212,7 @@ def test_per_camera_group_pairs_formed_with_the_cameras_equal_the_generic_path()
         lin = linearize(problem, params)
         diagonal = _marquardt_diagonal(lin, jaxba.LevenbergMarquardt())
         system = ReducedSystem.build(structure, problem.camera_pairs, lin.normal, lin.gradient, diagonal, 1e-2, masks)
+        assert _schur._by_factors(system) == factors
         return len(_with_cameras(system)), reduced_matrix(system)
 
     (stacked, S), (none, S_generic) = jax.jit(lambda p, q: (matrix(p), matrix(q)))(problem, generic)

@@ -47,10 +47,14 @@ def test_schur_step_equals_dense_solve(setup, lam, which):
     assert np.linalg.norm(got - expected) <= tolerance * np.linalg.norm(expected)
 
 
-def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
+@pytest.mark.parametrize("factors", [False, True], ids=["pair-gathers", "factors"])
+def test_reduced_camera_matrix_equals_dense_schur_complement(setup, factors, monkeypatch):
     """Whichever order the pair lists are in (by block, or by observation as on CPU), and the
-    two orders give the same matrix to the bit."""
+    two orders give the same matrix to the bit; with the pair products gathered from the
+    Jacobian or formed from per-observation factors (long tracks; forced here)."""
+    from jaxba import _problem, _schur
     problem, lin, diagonal, H, g, D = setup
+    monkeypatch.setattr(_problem, "FACTOR_MIN_PAIRS_PER_OBSERVATION", 0.0 if factors else np.inf)
     lam = 1e-2
     Hd = H + lam * np.diag(D)
     n = problem.num_cameras * 9
@@ -60,6 +64,7 @@ def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
     def explicit(pairs, lin):
         system = ReducedSystem.build(problem.structure, pairs, lin.normal, lin.gradient,
                                      diagonal, lam, no_fixed(problem.structure))
+        assert _schur._by_factors(system) == factors
         return reduced_camera_matrix(system, system.diagonal_blocks()[0])
 
     matrices = []
@@ -73,6 +78,32 @@ def test_reduced_camera_matrix_equals_dense_schur_complement(setup):
         matrices.append(explicit(pairs, lin))
         np.testing.assert_allclose(matrices[-1], S_expected, rtol=1e-7, atol=1e-9 * np.abs(S_expected).max())
     np.testing.assert_array_equal(matrices[0], matrices[1])
+
+
+def test_pair_factors_of_stored_blocks_equal_the_pair_gathers(setup, monkeypatch):
+    """A normal matrix whose camera-point blocks W are stored (the exact Hessian of the implicit
+    adjoint) forms the same reduced camera matrix from per-observation factors as from
+    per-pair gathers."""
+    from jaxba import _problem, _schur
+    from jaxba._jacobian import NormalBlocks
+    problem, lin, diagonal, H, g, D = setup
+    normal = lin.normal
+    stored = NormalBlocks((normal.own_diagonal_blocks(0),), normal.V, normal.incidence,
+                          W=(normal.camera_point_blocks(0),), cross={})
+
+    def explicit(normal):
+        system = ReducedSystem.build(problem.structure, problem.camera_pairs, normal, lin.gradient,
+                                     diagonal, 1e-2, no_fixed(problem.structure))
+        return _schur._by_factors(system), reduced_camera_matrix(system, system.diagonal_blocks()[0])
+
+    matrices = []
+    for threshold in (np.inf, 0.0):
+        monkeypatch.setattr(_problem, "FACTOR_MIN_PAIRS_PER_OBSERVATION", threshold)
+        # A new function for jit per threshold, so that no trace of the other is reused.
+        by_factors, S = jax.jit(lambda normal: explicit(normal))(stored)
+        assert bool(by_factors) == (threshold == 0.0)
+        matrices.append(S)
+    np.testing.assert_allclose(matrices[1], matrices[0], rtol=1e-12, atol=1e-12 * np.abs(matrices[0]).max())
 
 
 def test_truncated_pcg_approaches_cholesky_as_eta_shrinks(setup):
