@@ -253,17 +253,21 @@ def reduced_camera_matrix(system: ReducedSystem, diagonal_blocks, summed=None):
     pairs = system.camera_pairs
     n_cam, dc = system.blocks[0].rows, system.blocks[0].dim
     # The blocks of the pairs b > a are the transposes of those of a < b, so S = D - (X + Xᵀ).
+    # Each block is added where it goes in the matrix, ``(camera, dc, camera, dc)``, so that
+    # the matrix is a reshape of the sum: formed as ``(camera, camera, dc, dc)``, ``X + Xᵀ``
+    # and the final transpose cost two passes over the whole matrix (coke-scene2mesh: 666²).
     if summed is None:
         summed = _camera_pair_blocks(system)
-    X = jnp.zeros((n_cam, n_cam, dc, dc), diagonal_blocks.dtype)
-    X = X.at[pairs.block_row, pairs.block_col].add(summed)
-    S = -(X + jnp.transpose(X, (1, 0, 3, 2)))
-    S = S.at[jnp.arange(n_cam), jnp.arange(n_cam)].add(diagonal_blocks)
+    cameras = jnp.arange(n_cam)
+    S = jnp.zeros((n_cam, dc, n_cam, dc), diagonal_blocks.dtype)
+    S = S.at[pairs.block_row, :, pairs.block_col, :].add(-summed)
+    S = S.at[pairs.block_col, :, pairs.block_row, :].add(-jnp.swapaxes(summed, 1, 2))
+    S = S.at[cameras, :, cameras, :].add(diagonal_blocks)
     # Camera-only terms (relative poses) couple their cameras directly, not through a point.
     for term in system.normal.terms:
         for block, row, col in term.off_diagonal():
-            S = S.at[row, col].add(block)
-    return jnp.transpose(S, (0, 2, 1, 3)).reshape(n_cam * dc, n_cam * dc)
+            S = S.at[row, :, col, :].add(block)
+    return S.reshape(n_cam * dc, n_cam * dc)
 
 
 def _camera_pair_blocks(system: ReducedSystem):
