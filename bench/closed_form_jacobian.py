@@ -1,14 +1,16 @@
-"""The BAL Jacobian in closed form against ``jax.jacrev`` of the residual, in one process.
+"""The closed-form Jacobians against ``jax.jacrev`` of the residual, in one process.
 
-    python bench/closed_form_jacobian.py                 # shared BAL problems and the shipped one
+    python bench/closed_form_jacobian.py                 # shared BAL and COLMAP problems, shipped one
     python bench/closed_form_jacobian.py PROBLEM ... [--repeats 15]
 
-`SnavelyReprojection.value_and_jacobians` gives the residual and its two Jacobian blocks in
-closed form, and `jacobian_blocks` uses it instead of ``vmap(jacrev(residual))`` (for Euclidean
-camera rows and no parameter groups). For each BAL problem this compiles a solve of 10
-iterations both ways (the reverse-mode one through a subclass of the residual without the
-method) and alternates them: the linearization alone (median of 3 × repeats) and the solve
-(median of repeats). A ratio below 1 means the closed form is faster.
+`SnavelyReprojection.value_and_jacobians` gives the BAL residual and its two Jacobian blocks in
+closed form, `ColmapReprojection.value_and_jacobians` the COLMAP residual's with respect to the
+SE(3) tangent, the point and the intrinsics (the pose part in closed form, the projection by
+reverse mode), and `jacobian_blocks` uses them instead of ``vmap(jacrev(residual))`` at the
+retracted rows. For each problem (a BAL file or a COLMAP model directory with one camera model)
+this compiles a solve of 10 iterations both ways (the reverse-mode one through a subclass of the
+residual without the method) and alternates them: the linearization alone (median of 3 ×
+repeats) and the solve (median of repeats). A ratio below 1 means the closed form is faster.
 """
 
 import os
@@ -25,13 +27,16 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 import jaxba  # noqa: E402
+import jaxba.colmap  # noqa: E402
 from _timing import alternate, compiled_solve, load_problem, problems_and_repeats  # noqa: E402
 from jaxba._jacobian import linearize  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data" / "bal"
+COLMAP = HERE.parent.parent / "shared" / "data" / "colmap"
 DEFAULTS = [SHARED / "problem-16-22106-pre.txt.bz2", SHARED / "problem-21-11315-pre.txt.bz2",
-            HERE.parent / "data" / "problem-49-7776-pre.txt.bz2"]
+            HERE.parent / "data" / "problem-49-7776-pre.txt.bz2", COLMAP / "coke-scene2mesh",
+            COLMAP / "mouse-myhan1023"]
 
 
 class ReverseMode(jaxba.SnavelyReprojection):
@@ -40,14 +45,25 @@ class ReverseMode(jaxba.SnavelyReprojection):
     value_and_jacobians = None
 
 
+class ColmapReverseMode(jaxba.colmap.ColmapReprojection):
+    """The COLMAP residual without its closed-form Jacobians: linearized by ``jax.jacrev``."""
+
+    value_and_jacobians = None
+
+
 def measure(path: Path, repeats: int) -> dict:
     problem, params = load_problem(path)
-    if type(problem.residual) is not jaxba.SnavelyReprojection:
-        raise SystemExit(f"closed_form_jacobian.py: {path.name} is not a BAL problem")
+    if type(problem.residual) is jaxba.SnavelyReprojection:
+        reverse = ReverseMode()
+    elif type(problem.residual) is jaxba.colmap.ColmapReprojection:
+        reverse = ColmapReverseMode(problem.residual.model)
+    else:
+        raise SystemExit(f"closed_form_jacobian.py: {path.name} is neither a BAL problem nor a COLMAP model "
+                         "with one camera model")
     solver = jaxba.LevenbergMarquardt(max_iterations=10, function_tolerance=0.0, gradient_tolerance=0.0,
                                       parameter_tolerance=0.0)
     options = jaxba.compiler_options()
-    variants = {"reverse": dataclasses.replace(problem, residual=ReverseMode()), "closed": problem}
+    variants = {"reverse": dataclasses.replace(problem, residual=reverse), "closed": problem}
     linearizations, solves, compile_s, lins = {}, {}, {}, {}
     for name, p in variants.items():
         lin = jax.jit(linearize).lower(p, params).compile(options)

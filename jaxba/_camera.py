@@ -10,12 +10,13 @@ jaxba gathers and vmaps it. Each residual class names the update rule of its cam
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._colmap_cameras import colmap_distort_to_pixels, colmap_model_params
-from ._geometry import (angle_axis_coefficients, angle_axis_rotate, angle_axis_rotate_with_jacobians, se3_act,
-                        se3_compose, small_matmul)
+from ._geometry import (angle_axis_coefficients, angle_axis_rotate, angle_axis_rotate_with_jacobians, hat, se3_act,
+                        se3_compose, small_matmul, so3_to_matrix)
 from ._manifold import AbstractManifold, Euclidean, SE3Prefix
 
 
@@ -178,6 +179,14 @@ class PinholeIntrinsicsReprojection(eqx.Module):
 # ---------------------------------------------------------------------------------------
 
 
+def colmap_pixels(model: str, p_cam: Float[Array, "3"], intrinsics) -> Float[Array, "2"]:
+    """The pixel of the camera-frame point `p_cam` under the COLMAP camera `model` with
+    `intrinsics` in COLMAP order: ``(x, y) = P[:2]/P[2]``, distorted and scaled as COLMAP
+    does."""
+    u, v = colmap_distort_to_pixels(model, p_cam[0] / p_cam[2], p_cam[1] / p_cam[2], intrinsics)
+    return jnp.stack([u, v])
+
+
 class ColmapReprojection(eqx.Module):
     """The reprojection error of one observation under a COLMAP camera model.
 
@@ -196,11 +205,31 @@ class ColmapReprojection(eqx.Module):
         colmap_model_params(self.model)
 
     def __call__(self, camera, point, observation, intrinsics):
-        p_cam = se3_act(camera[:7], point)
-        x = p_cam[0] / p_cam[2]
-        y = p_cam[1] / p_cam[2]
-        u, v = colmap_distort_to_pixels(self.model, x, y, intrinsics)
-        return jnp.stack([u, v]) - observation
+        return colmap_pixels(self.model, se3_act(camera[:7], point), intrinsics) - observation
+
+    def value_and_jacobians(self, camera, point, observation, intrinsics):
+        """``(r, (J_camera, J_point, {"intrinsics": J_intrinsics}))``: the residual and its
+        Jacobians with respect to the camera's tangent (`SE3Prefix`: ``T ∘ exp(δ)``, ``δ = (ρ,
+        φ)``), the point and the intrinsics row. jaxba linearizes with these instead of
+        ``jax.jacrev`` of `__call__` where the problem's camera manifold is this class's and its
+        only group is the Euclidean ``"intrinsics"`` (`closed_form_jacobians`). The pose part is
+        in closed form: ``P = R X + t`` moves by ``R ρ - R hat(X) φ`` and by ``R`` per unit of
+        ``X``. The projection and distortion, a function of ``P`` and the intrinsics alone, are
+        differentiated by ``jax.jacrev`` (two passes, one per pixel coordinate; forward mode
+        over the 11 inputs of an OPENCV camera took 40 % longer). The derivatives are those of
+        `SE3Prefix`'s retraction as it is computed, also for a quaternion that is not of unit
+        norm: the pose is taken with its quaternion normalised, as ``T ∘ exp(0)`` leaves it, and
+        ``ρ`` moves ``t`` by ``so3_act(q, ρ)`` of the stored ``q``."""
+        q = camera[:4] / jnp.linalg.norm(camera[:4])
+        p_cam = se3_act(jnp.concatenate([q, camera[4:7]]), point)
+        pixels = lambda p, k: colmap_pixels(self.model, p, k)
+        uv = pixels(p_cam, intrinsics)
+        d_uv_d_P, d_uv_d_k = jax.jacrev(pixels, argnums=(0, 1))(p_cam, intrinsics)
+        d_uv_d_X = small_matmul(d_uv_d_P, so3_to_matrix(q))
+        J_camera = jnp.concatenate([small_matmul(d_uv_d_P, so3_to_matrix(camera[:4])),
+                                    -small_matmul(d_uv_d_X, hat(point)),
+                                    jnp.zeros((2, camera.shape[0] - 7), uv.dtype)], axis=1)
+        return uv - observation, (J_camera, d_uv_d_X, {"intrinsics": d_uv_d_k})
 
 
 class MixedColmapReprojection(eqx.Module):

@@ -379,8 +379,11 @@ def _mask_columns(J, fixed, index):
 
 def closed_form_jacobians(residual):
     """``(camera_constants, value_and_jacobians)`` of a residual whose Jacobians are in closed
-    form, or ``None``. ``value_and_jacobians(row, point, observation)`` gives ``(r, (J_camera,
-    J_point))``, where `row` is ``camera_constants(camera)`` if the residual's class defines
+    form, or ``None``. ``value_and_jacobians(row, point, observation, **groups)`` gives ``(r,
+    (J_camera, J_point))``, and ``(r, (J_camera, J_point, {name: J_group}))`` for a residual
+    that takes parameter groups, the camera's with respect to the tangent of the residual's own
+    ``camera_manifold`` (`_closed_form_applies`); `row` is ``camera_constants(camera)`` if the
+    residual's class defines
     ``camera_constants`` and ``value_and_jacobians_from_constants`` beside ``value_and_jacobians``
     (`camera_constants` is then that method, else ``None`` and `row` the camera row itself).
     ``None`` also where a subclass overrides ``__call__`` but not ``value_and_jacobians``, whose
@@ -398,6 +401,18 @@ def closed_form_jacobians(residual):
             and defines("value_and_jacobians_from_constants") is owner):
         return constants, from_constants
     return None, method
+
+
+def _closed_form_applies(problem: Problem, structure: Structure) -> bool:
+    """Whether the residual's `closed_form_jacobians` are the Jacobians in the problem's
+    tangents: a closed form is with respect to the tangent of the residual's own
+    ``camera_manifold`` (the stored coordinates where it is `Euclidean`) and the stored
+    coordinates of its groups, so the problem must update cameras by that manifold and every
+    group by addition."""
+    own = getattr(problem.residual, "camera_manifold", Euclidean())
+    groups = tuple(problem.group_manifolds.get(b.name, Euclidean()) for b in structure.group_blocks)
+    return (type(problem.camera_manifold) is type(own)
+            and all(type(m) is Euclidean for m in groups))
 
 
 def _per_camera(constants_of, cameras):
@@ -422,15 +437,16 @@ def jacobian_blocks(problem: Problem, structure: Structure, params: BAParams, ma
     temporaries of the evaluation to one chunk's; the values are the same."""
     closed_form = closed_form_jacobians(problem.residual)
     values = block_values(params, structure)
-    if closed_form is not None and not structure.group_blocks and type(problem.camera_manifold) is Euclidean:
+    if closed_form is not None and _closed_form_applies(problem, structure):
         camera_constants, value_and_jacobians = closed_form
         if camera_constants is not None:
-            values = (_per_camera(camera_constants, values[0]),)
+            values = (_per_camera(camera_constants, values[0]), *values[1:])
+        names = tuple(b.name for b in structure.group_blocks)
 
-        # Euclidean rows: the Jacobian in the tangent at zero is the one in the stored coordinates.
         def f(deltas, delta_point, row_values, point, observation):
-            r, (J_camera, J_point) = value_and_jacobians(row_values[0], point, observation)
-            return ((J_camera,), J_point), r
+            r, jacobians = value_and_jacobians(row_values[0], point, observation, **dict(zip(names, row_values[1:])))
+            J_groups = jacobians[2] if names else {}
+            return ((jacobians[0], *(J_groups[name] for name in names)), jacobians[1]), r
 
         jac = jax.vmap(f, in_axes=(None, None, 0, 0, 0))
     else:

@@ -17,6 +17,7 @@ import pytest
 import jaxba
 from jaxba import bal, colmap, ply
 from jaxba._colmap_cameras import colmap_distort_to_pixels
+from jaxba._geometry import so3_to_matrix
 from jaxba._files import write_all_atomically, write_atomically
 from conftest import ROOT
 from helpers import cost_gradient, fully_optimized, synthetic_bal
@@ -414,6 +415,73 @@ def test_projection_derivatives_are_finite_and_match_differences(model):
                         fd = (np.asarray(f(*args_up)) - np.asarray(f(*args_down))) / (2 * step)
                         np.testing.assert_allclose(d[:, i], fd, rtol=1e-5, atol=1e-4 * (1 + np.abs(fd).max()),
                                                    err_msg=f"{model} params {params} point {point} arg {arg}[{i}]")
+
+
+class _ReverseMode(colmap.ColmapReprojection):
+    """Linearized by ``jax.jacrev`` of the residual at the retracted rows, not the closed form."""
+    value_and_jacobians = None
+
+
+@functools.lru_cache(maxsize=None)
+def _closed_form_and_jacrev(model):
+    """`ColmapReprojection.value_and_jacobians` and ``jax.jacrev`` of the residual at ``T ∘
+    exp(δ)``, ``X``, intrinsics (at ``δ = 0``), per observation, jitted once per model."""
+    residual = colmap.ColmapReprojection(model)
+
+    def both(camera, point, observation, intrinsics):
+        r, (J_camera, J_point, J_groups) = residual.value_and_jacobians(camera, point, observation, intrinsics)
+        moved = lambda d, X, k: residual(residual.camera_manifold.retract(camera, d), X, observation, intrinsics=k)
+        expected = jax.jacrev(moved, argnums=(0, 1, 2))(jnp.zeros(camera.shape[0] - 1, camera.dtype), point, intrinsics)
+        return (r, J_camera, J_point, J_groups["intrinsics"]), (moved(jnp.zeros(camera.shape[0] - 1), point, intrinsics),
+                                                                *expected)
+    return jax.jit(jax.vmap(both, in_axes=(0, 0, 0, None)))
+
+
+@pytest.mark.parametrize("model", list(colmap.CAMERA_MODELS))
+def test_closed_form_jacobians_equal_jacrev_for_every_model(model):
+    """The pose part in closed form and the projection's by reverse mode equal ``jax.jacrev`` of
+    the residual at the retracted camera, for every model, with rows that carry a number past
+    the pose (whose column is zero) and a quaternion that is not of unit norm."""
+    rng = np.random.default_rng(3)
+    n = 6
+    with jax.enable_x64(True):
+        q = rng.standard_normal((n, 4))
+        q *= rng.uniform(0.9, 1.1, (n, 1)) / np.linalg.norm(q, axis=1, keepdims=True)
+        cameras = np.concatenate([q, rng.uniform(-0.2, 0.2, (n, 3)), rng.standard_normal((n, 1))], axis=1)
+        R = np.stack([np.asarray(so3_to_matrix(jnp.asarray(qi / np.linalg.norm(qi)))) for qi in q])
+        p_cam = np.c_[rng.uniform(-0.4, 0.4, (n, 2)), rng.uniform(1.5, 3.0, n)]
+        points = np.einsum("nji,nj->ni", R, p_cam - cameras[:, 4:7])     # in front of each camera
+        observations = rng.uniform(0.0, 600.0, (n, 2))
+        got, expected = _closed_form_and_jacrev(model)(*(jnp.asarray(a) for a in (cameras, points, observations)),
+                                                       jnp.asarray(BASE_PARAMS[model], jnp.float64))
+    for g, e, what in zip(got, expected, ("residual", "camera", "point", "intrinsics")):
+        np.testing.assert_allclose(g, e, rtol=1e-11, atol=1e-11 * np.abs(np.asarray(e)).max(), err_msg=f"{model} {what}")
+    assert np.all(np.asarray(got[1])[:, :, 6] == 0)
+
+
+@eqx.filter_jit
+def _colmap_linearizations(problem, reverse, params):
+    from jaxba._jacobian import linearize
+    return linearize(problem, params), linearize(reverse, params)
+
+
+def test_closed_form_linearization_equals_jacrev_with_fixed_intrinsics_and_a_loss():
+    """A COLMAP problem is linearized by the closed form (intrinsics as a group, some of them
+    held, a robust loss) as by ``jax.jacrev``; a problem whose cameras move by another manifold
+    is not given the closed form."""
+    import dataclasses
+
+    from jaxba._jacobian import _closed_form_applies
+    rec = synthetic("OPENCV", num_cameras=2)
+    problem, params, _ = colmap.to_problem(rec, refine_principal_point=False, loss=jaxba.CauchyLoss(1.0))
+    reverse = dataclasses.replace(problem, residual=_ReverseMode("OPENCV"))
+    lin, lin_reverse = _colmap_linearizations(problem, reverse, params)
+    for got, want in zip(jax.tree_util.tree_leaves(lin), jax.tree_util.tree_leaves(lin_reverse)):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(np.asarray(want)).max()))
+    J_intrinsics = np.asarray(lin.jacobian.reduced[1])
+    assert np.all(J_intrinsics[:, :, 2:4] == 0) and np.abs(J_intrinsics[:, :, :2]).max() > 0   # cx, cy held
+    assert _closed_form_applies(problem, problem.structure)
+    assert not _closed_form_applies(dataclasses.replace(problem, camera_manifold=jaxba.Euclidean()), problem.structure)
 
 
 def test_colmap_reprojection_is_a_module_with_se3_cameras():
