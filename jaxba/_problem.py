@@ -790,9 +790,11 @@ def default_pair_order(num_blocks: int, num_pairs: int = 0, num_observations: in
 # (14 pairs per observation) 21.0 -> 17.2 ms, mouse-myhan1023 (4.1) 8.8 -> 7.4 ms, problem-49
 # (2.9) 10.4 against 11.0 ms, problem-16 (2.0, 9×9 blocks) 12 against 28 ms.
 FACTOR_MIN_PAIRS_PER_OBSERVATION = 3.5
-# The factors hold 6·D floats per observation (432 MB for a million BAL observations), which
-# the low-memory solves of large problems cannot spare.
-FACTOR_MAX_OBSERVATIONS = 1 << 20
+# The factors hold 6·D floats per observation: 226 MB for 2**19 BAL observations (9-dim
+# cameras), beside the ~400 MB of temporaries such a solve has; past that the pair gathers
+# hold nothing per observation, and the low-memory solves of large problems (from 2**21
+# observations per device on) could not spare the factors at all.
+FACTOR_MAX_OBSERVATIONS = 1 << 19
 
 
 def pair_factors(num_pairs: int, num_observations: int) -> bool:
