@@ -279,9 +279,11 @@ def capacity_of(problem: Problem, growth: float = SIZE_CLASS_GROWTH) -> dict:
 
 def _in_point_order(key: str, n: int, size: int) -> int:
     """`size`, except that pair blocks stop at `POINT_ORDER_MAX_BLOCKS` while their real count `n`
-    fits in it: more would sort the pairs by block, which is slower on CPU than the observation
-    order the real count allows (on CPU only: elsewhere they are always sorted by block). The
-    cap is off the ladder, but as reproducible for another process."""
+    fits in it: more would sort the pairs by block (unless their products come from
+    per-observation factors, `_problem.pair_factors`, which keep observation order at any block
+    count), which is slower on CPU than the observation order the real count allows (on CPU
+    only: elsewhere they are always sorted by block). The cap is off the ladder, but as
+    reproducible for another process."""
     if key == "num_pair_blocks" and not default_pair_order(n) and default_pair_order(size):
         return _problem.POINT_ORDER_MAX_BLOCKS
     return size

@@ -200,6 +200,8 @@ class ColmapReprojection(eqx.Module):
     camera_manifold: AbstractManifold = SE3Prefix()
     camera_dim: ClassVar[int] = 7
     observation_shape: ClassVar[tuple] = (2,)
+    # The groups whose Jacobians `value_and_jacobians` returns (`_jacobian._closed_form_applies`).
+    closed_form_groups: ClassVar[tuple] = ("intrinsics",)
 
     def __check_init__(self):
         colmap_model_params(self.model)
@@ -211,8 +213,9 @@ class ColmapReprojection(eqx.Module):
         """``(r, (J_camera, J_point, {"intrinsics": J_intrinsics}))``: the residual and its
         Jacobians with respect to the camera's tangent (`SE3Prefix`: ``T ∘ exp(δ)``, ``δ = (ρ,
         φ)``), the point and the intrinsics row. jaxba linearizes with these instead of
-        ``jax.jacrev`` of `__call__` where the problem's camera manifold is this class's and its
-        only group is the Euclidean ``"intrinsics"`` (`closed_form_jacobians`). The pose part is
+        ``jax.jacrev`` of `__call__` where the problem's camera manifold is this class's default
+        `SE3Prefix` and its only group is the Euclidean ``"intrinsics"``
+        (`closed_form_jacobians`). The pose part is
         in closed form: ``P = R X + t`` moves by ``R ρ - R hat(X) φ`` and by ``R`` per unit of
         ``X``. The projection and distortion, a function of ``P`` and the intrinsics alone, are
         differentiated by ``jax.jacrev`` (two passes, one per pixel coordinate; forward mode

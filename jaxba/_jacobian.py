@@ -381,9 +381,9 @@ def closed_form_jacobians(residual):
     """``(camera_constants, value_and_jacobians)`` of a residual whose Jacobians are in closed
     form, or ``None``. ``value_and_jacobians(row, point, observation, **groups)`` gives ``(r,
     (J_camera, J_point))``, and ``(r, (J_camera, J_point, {name: J_group}))`` for a residual
-    that takes parameter groups, the camera's with respect to the tangent of the residual's own
-    ``camera_manifold`` (`_closed_form_applies`); `row` is ``camera_constants(camera)`` if the
-    residual's class defines
+    that takes parameter groups (those its class names in ``closed_form_groups``), the camera's
+    with respect to the tangent of its class's ``camera_manifold`` (`_closed_form_applies`);
+    `row` is ``camera_constants(camera)`` if the residual's class defines
     ``camera_constants`` and ``value_and_jacobians_from_constants`` beside ``value_and_jacobians``
     (`camera_constants` is then that method, else ``None`` and `row` the camera row itself).
     ``None`` also where a subclass overrides ``__call__`` but not ``value_and_jacobians``, whose
@@ -405,14 +405,18 @@ def closed_form_jacobians(residual):
 
 def _closed_form_applies(problem: Problem, structure: Structure) -> bool:
     """Whether the residual's `closed_form_jacobians` are the Jacobians in the problem's
-    tangents: a closed form is with respect to the tangent of the residual's own
-    ``camera_manifold`` (the stored coordinates where it is `Euclidean`) and the stored
-    coordinates of its groups, so the problem must update cameras by that manifold and every
-    group by addition."""
-    own = getattr(problem.residual, "camera_manifold", Euclidean())
-    groups = tuple(problem.group_manifolds.get(b.name, Euclidean()) for b in structure.group_blocks)
+    tangents. A closed form is written for the class that defines ``value_and_jacobians``:
+    with respect to the tangent of that class's default ``camera_manifold`` (the stored
+    coordinates where it is `Euclidean`), not of whatever manifold an instance was given, and
+    to the stored coordinates of the groups that class names in ``closed_form_groups``. So the
+    problem must update its cameras by that manifold, and have no groups but those, each
+    updated by addition; otherwise it is linearized by ``jax.jacrev``."""
+    owner = next(c for c in type(problem.residual).__mro__ if "value_and_jacobians" in vars(c))
+    own = getattr(owner, "camera_manifold", Euclidean())
+    names = tuple(b.name for b in structure.group_blocks)
     return (type(problem.camera_manifold) is type(own)
-            and all(type(m) is Euclidean for m in groups))
+            and set(names) <= set(getattr(owner, "closed_form_groups", ()))
+            and all(type(problem.group_manifolds.get(name, Euclidean())) is Euclidean for name in names))
 
 
 def _per_camera(constants_of, cameras):

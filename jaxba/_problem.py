@@ -725,15 +725,17 @@ def build_camera_pairs(camera_index, point_index, num_cameras, num_points,
 
     ``camera_index``/``point_index`` must be sorted by point (as `Problem.build` leaves them).
     `sorted_by_block`: the pairs sorted by block, or left in observation order, point by
-    point; ``None`` chooses the latter on CPU for at most `POINT_ORDER_MAX_BLOCKS` blocks, the
-    former otherwise. A pair's product gathers the Jacobian rows of its two observations, which
-    in observation order lie next to those of the pairs before it, and adds into its block's
-    sum, which is then written in no order: cheap while every block's sum stays in the L2
-    cache. Measured on 2 cores, solves of 10 iterations (`bench/pair_order.py`): 0.85× the
-    time of block order on problem-16 (120 blocks), 0.98-0.99× on problem-21 and -49, but
-    1.07-1.11× on the COLMAP models (2,119 and 8,874 blocks), which keep block order. The matrix
-    is the same to the bit (each block sums its pairs in the same order). Accelerators keep
-    block order, whose sorted scatter-add was not measured against the other there.
+    point; ``None`` chooses the latter on CPU for at most `POINT_ORDER_MAX_BLOCKS` blocks or
+    where the pair products come from per-observation factors (`pair_factors`), the former
+    otherwise (`default_pair_order`). A pair's product gathers the rows of its two
+    observations, which in observation order lie next to those of the pairs before it, and adds
+    into its block's sum, which is then written in no order: cheap while every block's sum
+    stays in the L2 cache. Measured on 2 cores, solves of 10 iterations (`bench/pair_order.py`):
+    0.85× the time of block order on problem-16 (120 blocks), 0.98-0.99× on problem-21 and -49;
+    on the COLMAP models (2,119 and 8,874 blocks) 1.07-1.11× with the products gathered from
+    the Jacobian, 0.92-0.96× from the factors they now use. The matrix is the same to the bit
+    (each block sums its pairs in the same order). Accelerators keep block order, whose sorted
+    scatter-add was not measured against the other there.
     """
     camera_index = np.asarray(camera_index)
     point_index = np.asarray(point_index)
@@ -791,9 +793,10 @@ def default_pair_order(num_blocks: int, num_pairs: int = 0, num_observations: in
 # (2.9) 10.4 against 11.0 ms, problem-16 (2.0, 9×9 blocks) 12 against 28 ms.
 FACTOR_MIN_PAIRS_PER_OBSERVATION = 3.5
 # The factors hold 6·D floats per observation: 226 MB for 2**19 BAL observations (9-dim
-# cameras), beside the ~400 MB of temporaries such a solve has; past that the pair gathers
-# hold nothing per observation, and the low-memory solves of large problems (from 2**21
-# observations per device on) could not spare the factors at all.
+# cameras), 350 MB for COLMAP cameras stacked with their intrinsics (D = 14), beside the
+# ~400 MB of temporaries such a solve has (and under `vmap` each problem of a batch holds its
+# own); past that the pair gathers hold nothing per observation, and the low-memory solves of
+# large problems (from 2**21 observations per device on) could not spare the factors at all.
 FACTOR_MAX_OBSERVATIONS = 1 << 19
 
 

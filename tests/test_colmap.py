@@ -484,6 +484,32 @@ def test_closed_form_linearization_equals_jacrev_with_fixed_intrinsics_and_a_los
     assert not _closed_form_applies(dataclasses.replace(problem, camera_manifold=jaxba.Euclidean()), problem.structure)
 
 
+class _SnavelyOnSE3(jaxba.SnavelyReprojection):
+    """Changes only the default camera manifold: the closed form it inherits is in stored
+    coordinates, not in this manifold's tangent."""
+    camera_manifold: jaxba.AbstractManifold = jaxba.SE3Prefix()
+
+
+def test_closed_form_only_for_its_class_manifold_and_named_groups(monkeypatch):
+    """A closed form is used where the problem's cameras move by the manifold of the class that
+    wrote it (not one given to an instance, nor a subclass's new default), and where every
+    group of the problem is one it names."""
+    import dataclasses
+
+    from jaxba._jacobian import _closed_form_applies
+    cam, pt, obs, _, _ = synthetic_bal(seed=1, num_cameras=3, num_points=6)
+    plain = jaxba.Problem.build(jaxba.SnavelyReprojection(), cam, pt, obs)
+    assert _closed_form_applies(plain, plain.structure)
+    for residual in (jaxba.SnavelyReprojection(camera_manifold=jaxba.SE3Prefix()), _SnavelyOnSE3()):
+        problem = jaxba.Problem.build(residual, cam, pt, obs)
+        assert type(problem.camera_manifold) is jaxba.SE3Prefix
+        assert not _closed_form_applies(problem, problem.structure)
+    colmap_problem = colmap.to_problem(synthetic("PINHOLE"), camera_pairs=False)[0]
+    assert _closed_form_applies(colmap_problem, colmap_problem.structure)
+    monkeypatch.setattr(colmap.ColmapReprojection, "closed_form_groups", ())
+    assert not _closed_form_applies(colmap_problem, colmap_problem.structure)
+
+
 def test_colmap_reprojection_is_a_module_with_se3_cameras():
     with pytest.raises(ValueError, match="distinct COLMAP model names"):
         colmap.MixedColmapReprojection(("PINHOLE", "PINHOLE"))

@@ -80,6 +80,31 @@ def test_reduced_camera_matrix_equals_dense_schur_complement(setup, factors, mon
     np.testing.assert_array_equal(matrices[0], matrices[1])
 
 
+def test_padding_keeps_observation_order_for_pair_factors_and_the_matrix(setup, monkeypatch):
+    """`jaxba.pad` takes the pair order from the padded counts: observation order where the
+    products come from factors, whatever the block count; the padded problem's reduced camera
+    matrix, formed from factors, equals the unpadded one's."""
+    from jaxba import _problem, _schur
+    problem, lin, diagonal, H, g, D = setup
+    monkeypatch.setattr(_problem, "FACTOR_MIN_PAIRS_PER_OBSERVATION", 0.0)
+    monkeypatch.setattr(_problem, "POINT_ORDER_MAX_BLOCKS", 0)   # block order but for the factors
+    params = perturbed(synthetic_problem(seed=1, num_cameras=5, num_points=30, obs_fraction=0.6)[1])
+    pairs = problem.camera_pairs
+    padded, padded_params = jaxba.pad(problem, params, num_observations=problem.num_observations + 3,
+                                      num_pairs=pairs.observation_a.shape[0] + 5, num_pair_blocks=pairs.num_blocks + 2)
+    assert not padded.camera_pairs.sorted_by_block
+
+    def explicit(problem, params):
+        lin = jaxba.linearize(problem, params)
+        system = ReducedSystem.build(problem.structure, problem.camera_pairs, lin.normal, lin.gradient,
+                                     lin.normal.diagonal(), 1e-2, no_fixed(problem.structure))
+        assert _schur._by_factors(system)
+        return reduced_camera_matrix(system, system.diagonal_blocks()[0])
+
+    S, S_padded = (jax.jit(lambda p, x: explicit(p, x))(p, x) for p, x in ((problem, params), (padded, padded_params)))
+    np.testing.assert_allclose(S_padded, S, rtol=1e-12, atol=1e-12 * np.abs(S).max())
+
+
 def test_pair_factors_of_stored_blocks_equal_the_pair_gathers(setup, monkeypatch):
     """A normal matrix whose camera-point blocks W are stored (the exact Hessian of the implicit
     adjoint) forms the same reduced camera matrix from per-observation factors as from
