@@ -215,9 +215,8 @@ class ColmapReprojection(eqx.Module):
         φ)``), the point and the intrinsics row. jaxba linearizes with these instead of
         ``jax.jacrev`` of `__call__` where the problem's camera manifold is this class's default
         `SE3Prefix` and its only group is the Euclidean ``"intrinsics"``
-        (`closed_form_jacobians`). The pose part is
-        in closed form: ``P = R X + t`` moves by ``R ρ - R hat(X) φ`` and by ``R`` per unit of
-        ``X``. The projection and distortion, a function of ``P`` and the intrinsics alone, are
+        (`closed_form_jacobians`). The pose part is in closed form: ``P = R X + t`` moves by
+        ``R ρ - R hat(X) φ`` and by ``R`` per unit of ``X``. The projection and distortion, a function of ``P`` and the intrinsics alone, are
         differentiated by ``jax.jacrev`` (two passes, one per pixel coordinate; forward mode
         over the 11 inputs of an OPENCV camera took 40 % longer). The derivatives are those of
         `SE3Prefix`'s retraction as it is computed, also for a quaternion that is not of unit
