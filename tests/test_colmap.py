@@ -437,11 +437,15 @@ def _closed_form_and_jacrev(model):
     return jax.jit(jax.vmap(both, in_axes=(0, 0, 0, None)))
 
 
-@pytest.mark.parametrize("model", list(colmap.CAMERA_MODELS))
-def test_closed_form_jacobians_equal_jacrev_for_every_model(model):
+# The closed form's pose part is the same for every model and its projection part is
+# ``jax.jacrev`` of the model's own function (whose derivatives every model's test above checks
+# against differences), so a model of each kind: focal and centre only, radial-tangential,
+# fisheye, and FOV's own branches.
+@pytest.mark.parametrize("model", ["SIMPLE_PINHOLE", "OPENCV", "OPENCV_FISHEYE", "FOV"])
+def test_closed_form_jacobians_equal_jacrev(model):
     """The pose part in closed form and the projection's by reverse mode equal ``jax.jacrev`` of
-    the residual at the retracted camera, for every model, with rows that carry a number past
-    the pose (whose column is zero) and a quaternion that is not of unit norm."""
+    the residual at the retracted camera, with rows that carry a number past the pose (whose
+    column is zero) and a quaternion that is not of unit norm."""
     rng = np.random.default_rng(3)
     n = 6
     with jax.enable_x64(True):
