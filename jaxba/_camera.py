@@ -221,14 +221,17 @@ class ColmapReprojection(eqx.Module):
         over the 11 inputs of an OPENCV camera took 40 % longer). The derivatives are those of
         `SE3Prefix`'s retraction as it is computed, also for a quaternion that is not of unit
         norm: the pose is taken with its quaternion normalised, as ``T ∘ exp(0)`` leaves it, and
-        ``ρ`` moves ``t`` by ``so3_act(q, ρ)`` of the stored ``q``."""
-        q = camera[:4] / jnp.linalg.norm(camera[:4])
+        ``ρ`` moves ``t`` by ``so3_act(q, ρ)`` of the stored ``q``, which for ``|q|² = s`` is
+        ``((1 - s) I + s R) ρ``."""
+        s = jnp.dot(camera[:4], camera[:4])
+        q = camera[:4] / jnp.sqrt(s)
+        R = so3_to_matrix(q)
         p_cam = se3_act(jnp.concatenate([q, camera[4:7]]), point)
         pixels = lambda p, k: colmap_pixels(self.model, p, k)
         uv = pixels(p_cam, intrinsics)
         d_uv_d_P, d_uv_d_k = jax.jacrev(pixels, argnums=(0, 1))(p_cam, intrinsics)
-        d_uv_d_X = small_matmul(d_uv_d_P, so3_to_matrix(q))
-        J_camera = jnp.concatenate([small_matmul(d_uv_d_P, so3_to_matrix(camera[:4])),
+        d_uv_d_X = small_matmul(d_uv_d_P, R)
+        J_camera = jnp.concatenate([(1 - s) * d_uv_d_P + s * d_uv_d_X,
                                     -small_matmul(d_uv_d_X, hat(point)),
                                     jnp.zeros((2, camera.shape[0] - 7), uv.dtype)], axis=1)
         return uv - observation, (J_camera, d_uv_d_X, {"intrinsics": d_uv_d_k})
