@@ -538,6 +538,13 @@ def fmt_mib(x):
     return "n/a" if x is None else f"{x:.0f}"
 
 
+def fmt_s(t):
+    """Seconds to three decimals, or to three significant digits below 0.1 s: the Dubrovnik
+    fragments solve in 0.3-4 ms, where three decimals would print 0.000-0.004 and hide the
+    ratio that the JSON keeps at full precision."""
+    return f"{t:.3f}" if t >= 0.1 else f"{t:.3g}"
+
+
 def tail(text, n=600):
     text = text.strip()
     return text if len(text) <= n else "..." + text[-n:]
@@ -675,7 +682,7 @@ def print_time_to_target(results, target):
             continue
         ratio = f"{t / best_ceres:.2f}" if best_ceres else "n/a"
         r["time_to_target_ratio"] = t / best_ceres if best_ceres else None
-        print(f"| {r['solver']} | {r['iterations_to_target']} | {t:.3f} | {ratio} |")
+        print(f"| {r['solver']} | {r['iterations_to_target']} | {fmt_s(t)} | {ratio} |")
 
 
 def main():
@@ -782,7 +789,7 @@ def main():
                 r["bal_cost"] = bal_cost(cams, pts)
                 r["behind_at_end"] = behind(cams, pts, data.camera_index, data.point_index)
                 print(f"  {row}: BAL cost {r['bal_cost']:.8g}, {r['iterations']} iterations, "
-                      f"{r['solve_s']:.3f} s, peak RSS {fmt_mib(r['peak_rss_mib'])} MiB", file=sys.stderr, flush=True)
+                      f"{fmt_s(r['solve_s'])} s, peak RSS {fmt_mib(r['peak_rss_mib'])} MiB", file=sys.stderr, flush=True)
             results.append(r)
 
         def rerun_jaxba(row, k):
@@ -809,16 +816,16 @@ def main():
         ratio = f"{r['solve_s'] / base['solve_s']:.2f}" if base and base["solve_s"] > 0 else "n/a"
         r["time_ratio_to_jaxba"] = None if ratio == "n/a" else r["solve_s"] / base["solve_s"]
         print(f"| {r['solver']} | {r['settings']} | {r['initial_cost']:.8g} | {r['final_cost']:.8g} | "
-              f"{r['bal_cost']:.8g} | {r['behind_at_end']} | {r['iterations']} | {r['solve_s']:.3f} | "
+              f"{r['bal_cost']:.8g} | {r['behind_at_end']} | {r['iterations']} | {fmt_s(r['solve_s'])} | "
               f"{fmt_mib(r['peak_rss_mib'])} | {ratio} |")
     print()
     print_time_to_target(results, target)
     print()
     for r in results:
         if "compile_s" in r:
-            timed = ", ".join(f"{t:.3f}" for t in r["solve_times_s"])
+            timed = ", ".join(fmt_s(t) for t in r["solve_times_s"])
             note = (f"{r['solver']}: compile {r['compile_s']:.2f} s (from a warm persistent cache "
-                    f"{r['cached_compile_s']:.2f} s), first run {r['first_run_s']:.3f} s, "
+                    f"{r['cached_compile_s']:.2f} s), first run {fmt_s(r['first_run_s'])} s, "
                     f"timed run(s) {timed} s")
             if r["linear_solver"].startswith("SchurPCG"):
                 note += f"; {r['linear_iterations']} PCG iterations"
@@ -827,7 +834,7 @@ def main():
             notes.append(note)
         elif len(r.get("solve_times_s", [])) > 1:
             notes.append(f"{r['solver']}: solve s of the {len(r['solve_times_s'])} runs: "
-                         + ", ".join(f"{t:.3f}" for t in r["solve_times_s"]))
+                         + ", ".join(fmt_s(t) for t in r["solve_times_s"]))
         if "termination" in r:
             notes.append(f"{r['solver']} ({r['version']}): {r['termination']}")
         if "jacobian_evaluations" in r:
