@@ -16,6 +16,12 @@ With `--mixed`, each COLMAP model is also measured as a reconstruction of two ca
 (`MixedColmapReprojection`): every other image gets a SIMPLE_RADIAL camera with its camera's
 mean focal length, centre and first radial coefficient. Only the timing means something there;
 those images' observations no longer fit their cameras.
+
+With `--rigs`, each COLMAP model is also measured as a rig reconstruction
+(`RigColmapReprojection`, the poses ``sensor_from_rig ∘ rig_from_world``): images 2i and 2i+1
+are the two cameras of frame i, frame i starts at image 2i's pose, and the second sensor's pose
+is image 1's relative to image 0 (the first sensor's is held at the identity). Again only the
+timing means something.
 """
 
 import os
@@ -35,6 +41,7 @@ import jaxba  # noqa: E402
 import jaxba.colmap  # noqa: E402
 from _timing import alternate, compiled_solve, load_problem, problems_and_repeats  # noqa: E402
 from jaxba._colmap_cameras import colmap_model_params  # noqa: E402
+from jaxba._geometry import se3_compose, se3_inverse  # noqa: E402
 from jaxba._jacobian import linearize  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -63,6 +70,31 @@ class MixedReverseMode(jaxba.colmap.MixedColmapReprojection):
     value_and_jacobians = None
 
 
+class RigReverseMode(jaxba.colmap.RigColmapReprojection):
+    """The rig residual without its closed-form Jacobians."""
+
+    value_and_jacobians = None
+
+
+def rigs(path: Path):
+    """``(problem, params)`` of the COLMAP model at `path` as a rig reconstruction of frames of
+    two images (see the module docstring)."""
+    base, params = load_problem(path)
+    image = np.asarray(base.camera_index)
+    poses = np.asarray(params.cameras)
+    second = np.asarray(se3_compose(poses[1], se3_inverse(poses[0])))
+    groups = {"intrinsics": jaxba.ParameterGroup(base.group_index["intrinsics"]),
+              "sensor_from_rig": jaxba.ParameterGroup(image % 2, manifold=jaxba.SE3Prefix())}
+    rows = {"intrinsics": params.groups["intrinsics"],
+            "sensor_from_rig": np.stack([np.r_[1.0, 0, 0, 0, 0, 0, 0], second])}
+    rig_params = jaxba.BAParams(cameras=poses[0::2], points=params.points, groups=rows)
+    problem = jaxba.Problem.build(
+        jaxba.colmap.RigColmapReprojection(base.residual), image // 2, base.point_index, base.observations,
+        num_cameras=rig_params.cameras.shape[0], num_points=base.num_points, params=rig_params, groups=groups,
+        fixed={"sensor_from_rig": [0]})
+    return problem, rig_params
+
+
 def two_models(path: Path):
     """``(problem, params)`` of the COLMAP model at `path` with every other image's camera
     replaced by a SIMPLE_RADIAL one (see the module docstring)."""
@@ -85,9 +117,11 @@ def two_models(path: Path):
     return problem, params
 
 
-def measure(path: Path, repeats: int, mixed: bool = False) -> dict:
-    problem, params = two_models(path) if mixed else load_problem(path)
-    if type(problem.residual) is jaxba.SnavelyReprojection:
+def measure(path: Path, repeats: int, kind: str = "") -> dict:
+    problem, params = {"two models": two_models, "rigs": rigs}.get(kind, load_problem)(path)
+    if type(problem.residual) is jaxba.colmap.RigColmapReprojection:
+        reverse = RigReverseMode(problem.residual.image_residual)
+    elif type(problem.residual) is jaxba.SnavelyReprojection:
         reverse = ReverseMode()
     elif type(problem.residual) is jaxba.colmap.ColmapReprojection:
         reverse = ColmapReverseMode(problem.residual.model)
@@ -115,7 +149,7 @@ def measure(path: Path, repeats: int, mixed: bool = False) -> dict:
                                atol=1e-12 * float(np.max(np.abs(lins["reverse"].residuals))))
     for a, b in zip(jax.tree_util.tree_leaves(lins["closed"].jacobian), jax.tree_util.tree_leaves(lins["reverse"].jacobian)):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * float(np.max(np.abs(b))))
-    return dict(problem=path.name + (", two models" if mixed else ""), observations=problem.num_observations,
+    return dict(problem=path.name + (f", {kind}" if kind else ""), observations=problem.num_observations,
                 compile=compile_s,
                 linearize=alternate(linearizations, 3 * repeats), solve=alternate(solves, repeats))
 
@@ -123,14 +157,17 @@ def measure(path: Path, repeats: int, mixed: bool = False) -> dict:
 def main():
     paths, repeats, switches = problems_and_repeats(
         __doc__, DEFAULTS, "closed_form_jacobian.py",
-        switches={"--mixed": "also each COLMAP model as a reconstruction of two camera models"})
+        switches={"--mixed": "also each COLMAP model as a reconstruction of two camera models",
+                  "--rigs": "also each COLMAP model as a rig reconstruction (frames of two images)"})
     print(f"{jax.default_backend()}, {os.cpu_count()} cores\n")
     print("| problem | observations | linearize ms, jacrev | closed form | ratio | 10 iterations s, jacrev | "
           "closed form | ratio | compile s, jacrev | closed form |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    runs = [(path, False) for path in paths] + [(path, True) for path in paths if switches["--mixed"] and path.is_dir()]
-    for path, mixed in runs:
-        r = measure(path, repeats, mixed)
+    runs = [(path, "") for path in paths]
+    for switch, kind in (("--mixed", "two models"), ("--rigs", "rigs")):
+        runs += [(path, kind) for path in paths if switches[switch] and path.is_dir()]
+    for path, kind in runs:
+        r = measure(path, repeats, kind)
         lin, s, c = r["linearize"], r["solve"], r["compile"]
         print(f"| {r['problem']} | {r['observations']:,} | {lin['reverse'] * 1e3:.1f} | {lin['closed'] * 1e3:.1f} | "
               f"{lin['closed'] / lin['reverse']:.2f} | {s['reverse']:.3f} | {s['closed']:.3f} | "

@@ -207,7 +207,11 @@ class ColmapReprojection(eqx.Module):
         colmap_model_params(self.model)
 
     def __call__(self, camera, point, observation, intrinsics):
-        return colmap_pixels(self.model, se3_act(camera[:7], point), intrinsics) - observation
+        return self.camera_frame_residual(se3_act(camera[:7], point), intrinsics, observation)
+
+    def camera_frame_residual(self, p_cam, intrinsics, observation):
+        """The residual of the camera-frame point `p_cam`."""
+        return colmap_pixels(self.model, p_cam, intrinsics) - observation
 
     def value_and_jacobians(self, camera, point, observation, intrinsics):
         """``(r, (J_camera, J_point, {"intrinsics": J_intrinsics}))``: the residual and its
@@ -216,9 +220,9 @@ class ColmapReprojection(eqx.Module):
         ``jax.jacrev`` of `__call__` where the problem's camera manifold is this class's default
         `SE3Prefix` and its only group is the Euclidean ``"intrinsics"``
         (`closed_form_jacobians`); see `se3_pixel_jacobians` for the pose part."""
-        uv, J_camera, J_point, J_intrinsics = se3_pixel_jacobians(
-            camera, point, intrinsics, lambda p, k: colmap_pixels(self.model, p, k))
-        return uv - observation, (J_camera, J_point, {"intrinsics": J_intrinsics})
+        r, J_camera, J_point, J_intrinsics = se3_pixel_jacobians(
+            camera, point, intrinsics, lambda p, k: self.camera_frame_residual(p, k, observation))
+        return r, (J_camera, J_point, {"intrinsics": J_intrinsics})
 
 
 def se3_pixel_jacobians(camera, point, intrinsics, pixels):
@@ -229,20 +233,38 @@ def se3_pixel_jacobians(camera, point, intrinsics, pixels):
     ``X``. `pixels`, a function of ``P`` and the intrinsics alone, is differentiated by
     ``jax.jacrev`` (two passes, one per pixel coordinate; forward mode over the 11 inputs of an
     OPENCV camera took 40 % longer). The derivatives are those of `SE3Prefix`'s retraction as it
-    is computed, also for a quaternion that is not of unit norm: the pose is taken with its
-    quaternion normalised, as ``T ∘ exp(0)`` leaves it, and ``ρ`` moves ``t`` by ``so3_act(q,
-    ρ)`` of the stored ``q``, which for ``|q|² = s`` is ``((1 - s) I + s R) ρ``."""
-    s = jnp.dot(camera[:4], camera[:4])
-    q = camera[:4] / jnp.sqrt(s)
-    R = so3_to_matrix(q)
-    p_cam = se3_act(jnp.concatenate([q, camera[4:7]]), point)
+    is computed, also for a quaternion that is not of unit norm (see `_retracted_pose`)."""
+    pose = _retracted_pose(camera)
+    p_cam = se3_act(pose.T, point)
     uv = pixels(p_cam, intrinsics)
     d_uv_d_P, d_uv_d_k = jax.jacrev(pixels, argnums=(0, 1))(p_cam, intrinsics)
-    d_uv_d_X = small_matmul(d_uv_d_P, R)
-    J_camera = jnp.concatenate([(1 - s) * d_uv_d_P + s * d_uv_d_X,
-                                -small_matmul(d_uv_d_X, hat(point)),
-                                jnp.zeros((2, camera.shape[0] - 7), uv.dtype)], axis=1)
+    J_camera, d_uv_d_X = pose.jacobians(d_uv_d_P, point, camera.shape[0])
     return uv, J_camera, d_uv_d_X, d_uv_d_k
+
+
+class _RetractedPose(eqx.Module):
+    T: Array  # (7,), the quaternion normalised
+    R: Array  # (3, 3)
+    s: Array  # |q|² of the stored quaternion
+
+    def jacobians(self, d_uv_d_P, X, row_dim: int):
+        """``(d uv/d δ, d uv/d X)`` of ``uv(P)`` with ``P = T X`` and the pose retracted by
+        ``T ∘ exp(δ)``, from ``d uv/d P``; `row_dim` numbers in the row (those past the pose get
+        zero columns)."""
+        d_uv_d_X = small_matmul(d_uv_d_P, self.R)
+        J_pose = jnp.concatenate([(1 - self.s) * d_uv_d_P + self.s * d_uv_d_X,
+                                  -small_matmul(d_uv_d_X, hat(X)),
+                                  jnp.zeros((d_uv_d_P.shape[0], row_dim - 7), d_uv_d_P.dtype)], axis=1)
+        return J_pose, d_uv_d_X
+
+
+def _retracted_pose(row) -> _RetractedPose:
+    """The pose of a row ``(qw, qx, qy, qz, tx, ty, tz, …)`` as `SE3Prefix`'s ``T ∘ exp(0)``
+    leaves it: its quaternion normalised. ``ρ`` moves ``t`` by ``so3_act(q, ρ)`` of the stored
+    ``q``, which for ``|q|² = s`` is ``((1 - s) I + s R) ρ``; hence `s` beside ``R``."""
+    s = jnp.dot(row[:4], row[:4])
+    q = row[:4] / jnp.sqrt(s)
+    return _RetractedPose(jnp.concatenate([q, row[4:7]]), so3_to_matrix(q), s)
 
 
 class MixedColmapReprojection(eqx.Module):
@@ -281,15 +303,19 @@ class MixedColmapReprojection(eqx.Module):
         return pixel
 
     def __call__(self, camera, point, observation, intrinsics):
-        return self.pixels(se3_act(camera[:7], point), intrinsics, observation["model"]) - observation["pixel"]
+        return self.camera_frame_residual(se3_act(camera[:7], point), intrinsics, observation)
+
+    def camera_frame_residual(self, p_cam, intrinsics, observation):
+        """The residual of the camera-frame point `p_cam`."""
+        return self.pixels(p_cam, intrinsics, observation["model"]) - observation["pixel"]
 
     def value_and_jacobians(self, camera, point, observation, intrinsics):
         """As `ColmapReprojection.value_and_jacobians`: the pose part in closed form
         (`se3_pixel_jacobians`), the projection by every model, the observation's selected, by
         ``jax.jacrev``."""
-        uv, J_camera, J_point, J_intrinsics = se3_pixel_jacobians(
-            camera, point, intrinsics, lambda p, k: self.pixels(p, k, observation["model"]))
-        return uv - observation["pixel"], (J_camera, J_point, {"intrinsics": J_intrinsics})
+        r, J_camera, J_point, J_intrinsics = se3_pixel_jacobians(
+            camera, point, intrinsics, lambda p, k: self.camera_frame_residual(p, k, observation))
+        return r, (J_camera, J_point, {"intrinsics": J_intrinsics})
 
 
 class RigColmapReprojection(eqx.Module):
@@ -305,11 +331,39 @@ class RigColmapReprojection(eqx.Module):
     image_residual: eqx.Module
     camera_manifold: AbstractManifold = SE3Prefix()
     camera_dim: ClassVar[int] = 7
+    # The groups whose Jacobians `value_and_jacobians` returns, and the manifold of each that
+    # is not updated by addition (`_jacobian._closed_form_applies`).
+    closed_form_groups: ClassVar[tuple] = ("intrinsics", "sensor_from_rig")
+    closed_form_group_manifolds: ClassVar[dict] = {"sensor_from_rig": SE3Prefix}
 
     @property
     def observation_shape(self):
         return getattr(self.image_residual, "observation_shape", None)
 
+    @property
+    def closed_form_applies(self) -> bool:
+        """Whether `value_and_jacobians` is this residual's Jacobian: an image residual of
+        jaxba's own COLMAP classes (a subclass could compute another residual than its
+        `camera_frame_residual`)."""
+        return type(self.image_residual) in (ColmapReprojection, MixedColmapReprojection)
+
     def __call__(self, camera, point, observation, intrinsics, sensor_from_rig):
         T_cam_world = se3_compose(sensor_from_rig[:7], camera[:7])
         return self.image_residual(T_cam_world, point, observation, intrinsics)
+
+    def value_and_jacobians(self, camera, point, observation, intrinsics, sensor_from_rig):
+        """``(r, (J_camera, J_point, {"intrinsics": J_intrinsics, "sensor_from_rig": J_sensor}))``:
+        the pose parts in closed form, both poses retracted by `SE3Prefix`. With ``Y = T_rig X``
+        (the point in the rig's frame) and ``P = T_sensor Y``, ``P`` moves by ``R_s`` per unit of
+        ``Y``, so the rig's pose and the point take `se3_pixel_jacobians`' form with ``d uv/d Y =
+        d uv/d P · R_s``, and the sensor's pose the same form in ``Y``. The image residual's
+        projection is differentiated by ``jax.jacrev``, as for one pose."""
+        rig, sensor = _retracted_pose(camera), _retracted_pose(sensor_from_rig)
+        p_rig = se3_act(rig.T, point)
+        p_cam = se3_act(sensor.T, p_rig)
+        residual = lambda p, k: self.image_residual.camera_frame_residual(p, k, observation)
+        r = residual(p_cam, intrinsics)
+        d_r_d_P, J_intrinsics = jax.jacrev(residual, argnums=(0, 1))(p_cam, intrinsics)
+        J_sensor, d_r_d_Y = sensor.jacobians(d_r_d_P, p_rig, sensor_from_rig.shape[0])
+        J_camera, J_point = rig.jacobians(d_r_d_Y, point, camera.shape[0])
+        return r, (J_camera, J_point, {"intrinsics": J_intrinsics, "sensor_from_rig": J_sensor})

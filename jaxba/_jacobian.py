@@ -408,15 +408,21 @@ def _closed_form_applies(problem: Problem, structure: Structure) -> bool:
     tangents. A closed form is written for the class that defines ``value_and_jacobians``:
     with respect to the tangent of that class's default ``camera_manifold`` (the stored
     coordinates where it is `Euclidean`), not of whatever manifold an instance was given, and
-    to the stored coordinates of the groups that class names in ``closed_form_groups``. So the
-    problem must update its cameras by that manifold, and have no groups but those, each
-    updated by addition; otherwise it is linearized by ``jax.jacrev``."""
+    to the stored coordinates of the groups that class names in ``closed_form_groups`` (or, for
+    a group it names in ``closed_form_group_manifolds``, to the tangent of that manifold
+    class). So the problem must update its cameras by that manifold, and have no groups but
+    those, each updated by addition or by the manifold named for it; and an instance may say
+    that its closed form does not apply (``closed_form_applies``, a rig whose image residual
+    is not one of jaxba's). Otherwise it is linearized by ``jax.jacrev``."""
     owner = next(c for c in type(problem.residual).__mro__ if "value_and_jacobians" in vars(c))
     own = getattr(owner, "camera_manifold", Euclidean())
     names = tuple(b.name for b in structure.group_blocks)
+    group_manifolds = getattr(owner, "closed_form_group_manifolds", {})
     return (type(problem.camera_manifold) is type(own)
             and set(names) <= set(getattr(owner, "closed_form_groups", ()))
-            and all(type(problem.group_manifolds.get(name, Euclidean())) is Euclidean for name in names))
+            and all(type(problem.group_manifolds.get(name, Euclidean())) is group_manifolds.get(name, Euclidean)
+                    for name in names)
+            and getattr(problem.residual, "closed_form_applies", True))
 
 
 def _per_camera(constants_of, cameras):

@@ -17,6 +17,7 @@ import pytest
 import jaxba
 from jaxba import colmap
 from jaxba._cli import main
+from jaxba._jacobian import linearize
 from jaxba.colmap._model import compose_poses
 
 DATA = Path(__file__).parent / "data" / "colmap_rigs"
@@ -322,3 +323,46 @@ def test_header_counts_and_truncated_frames_are_refused(tmp_path):
     (binary / "frames.bin").write_bytes(data + b"\0")
     with pytest.raises(ValueError, match=r"frames\.bin at byte 608: 1 trailing bytes after the last frame"):
         colmap.read(binary)
+
+
+class _RigReverseMode(colmap.RigColmapReprojection):
+    """Linearized by ``jax.jacrev`` of the residual, not the closed form."""
+    value_and_jacobians = None
+
+
+class _OtherImageResidual(colmap.ColmapReprojection):
+    """An image residual that is not jaxba's own class: the rig's closed form must not apply."""
+
+
+_linearize = jax.jit(linearize)
+
+
+@pytest.mark.parametrize("models", ["one", "two"])
+def test_rig_closed_form_linearization_equals_jacrev(rigs, models):
+    """The rig's closed form (both poses retracted on SE(3), the sensors' quaternions off unit
+    norm, the reference sensors held, a robust loss; one COLMAP model or two) gives the
+    linearization of ``jax.jacrev``, and is the one chosen; not for an image residual of
+    another class."""
+    from jaxba._jacobian import _closed_form_applies, closed_form_jacobians
+    model = _perturbed(rigs, seed=3)
+    if models == "two":
+        model = dataclasses.replace(model, cameras={
+            **model.cameras, 4: colmap.Camera(4, "PINHOLE", 1024, 768, [1280.0, 1280.0, 512.0, 384.0])})
+    problem, params, _ = colmap.to_problem(model, loss=jaxba.CauchyLoss(1.0))
+    sensors = np.asarray(params.groups["sensor_from_rig"]).copy()
+    sensors[:, :4] *= 1.1   # |q|² = 1.21: the retraction's ρ then moves t by ((1 - s) I + s R) ρ
+    params = dataclasses.replace(params, groups={**params.groups, "sensor_from_rig": sensors})
+    assert _closed_form_applies(problem, problem.structure) and closed_form_jacobians(problem.residual) is not None
+    reverse = dataclasses.replace(problem, residual=_RigReverseMode(problem.residual.image_residual))
+    assert closed_form_jacobians(reverse.residual) is None
+    lin, lin_reverse = _linearize(problem, params), _linearize(reverse, params)
+    for got, want in zip(jax.tree_util.tree_leaves(lin), jax.tree_util.tree_leaves(lin_reverse)):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(np.asarray(want)).max()))
+    names = [b.name for b in problem.structure.group_blocks]
+    J_sensor = np.asarray(lin.jacobian.reduced[1 + names.index("sensor_from_rig")])
+    held = np.asarray(problem.group_index["sensor_from_rig"]) % 2 == 0    # rows 0 and 2: the references
+    assert np.all(J_sensor[held] == 0) and np.abs(J_sensor[~held]).max() > 0
+    if models == "one":
+        other = dataclasses.replace(problem, residual=colmap.RigColmapReprojection(
+            _OtherImageResidual(problem.residual.image_residual.model)))
+        assert not _closed_form_applies(other, other.structure)
