@@ -9,6 +9,10 @@ refinement (focal length and extra parameters refined, principal point held; ``
 --refine-principal-point`` refines it in both), plain least squares, at most 100 iterations
 (COLMAP's default). Each solve runs in a subprocess of its own, one after the other, so that its
 peak memory (``ru_maxrss``) is its own; jaxba's compilation is timed apart from a warm solve.
+The libraries alternate for ``--rounds`` rounds (3), and each one's best forced solve counts (the
+other columns are the first round's): this
+machine's speed moves by up to 2× for seconds at a time, which a single run of each could put
+on either side (mouse-myhan1023's forced jaxba solve took 0.19 s and 0.40 s in two runs).
 The final cost of both is recomputed by one function, `jaxba.cost` of jaxba's problem at the
 refined model (pycolmap's written as text and read back), ``½·Σ‖r‖²`` in pixels². pycolmap is
 optional (``pip install pycolmap``; only this script uses it); without it only jaxba runs.
@@ -117,6 +121,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("models", nargs="*", default=MODELS)
     parser.add_argument("--refine-principal-point", action="store_true")
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="runs of each library per model, alternating; each library's best forced "
+                             "solve counts (default 3: this machine's speed moves by 2x for seconds at a time)")
     parser.add_argument("--json", metavar="PATH")
     parser.add_argument("--child", nargs=3, metavar=("LIBRARY", "MODEL", "OUT"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -135,22 +142,44 @@ def main(argv=None):
     print("| model | library | linear solver | iterations | initial cost | final cost (common) | solve s | s / iteration "
           f"| s / iteration, {FORCED_ITERATIONS} forced (best of {FORCED_REPEATS}) | compile s | peak RSS MiB |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    notes = []
     for model in args.models:
+        best = {}
+        for _ in range(max(1, args.rounds)):
+            for library in libraries:
+                with tempfile.TemporaryDirectory() as tmp:
+                    out = Path(tmp) / "refined"
+                    flags = ["--refine-principal-point"] if args.refine_principal_point else []
+                    done = subprocess.run([sys.executable, __file__, "--child", library, model, str(out), *flags],
+                                          capture_output=True, text=True, check=True,
+                                          env=os.environ | {"OPENBLAS_NUM_THREADS": "1"})
+                    row = json.loads(done.stdout.strip().splitlines()[-1])
+                    if library not in best:  # the solves are deterministic: one common cost will do
+                        row["final_cost"] = common_cost(COLMAP / model, out, args.refine_principal_point)
+                per_iteration = row["forced_seconds"] / max(row["forced_iterations"], 1)
+                if library not in best:
+                    best[library] = dict(row, model=model, library=library, forced_per_iteration_rounds=[])
+                kept = best[library]
+                kept["forced_per_iteration_rounds"].append(per_iteration)
+                # The first round's own solve stands (pycolmap's iteration count varies from run
+                # to run); the forced solve counts at its best.
+                kept["forced_per_iteration"] = min(kept["forced_per_iteration_rounds"])
         for library in libraries:
-            with tempfile.TemporaryDirectory() as tmp:
-                out = Path(tmp) / "refined"
-                flags = ["--refine-principal-point"] if args.refine_principal_point else []
-                done = subprocess.run([sys.executable, __file__, "--child", library, model, str(out), *flags],
-                                      capture_output=True, text=True, check=True, env=os.environ | {"OPENBLAS_NUM_THREADS": "1"})
-                row = json.loads(done.stdout.strip().splitlines()[-1])
-                row["final_cost"] = common_cost(COLMAP / model, out, args.refine_principal_point)
-            row.update(model=model, library=library)
+            row = best[library]
             rows.append(row)
             print(f"| {model} | {library} | {row['linear_solver']} | {row['iterations']} ({row['result']}) | "
                   f"{row['initial_cost']:.8g} | {row['final_cost']:.10g} | {row['seconds']:.2f} | "
                   f"{row['seconds'] / max(row['iterations'], 1):.3f} | "
-                  f"{row['forced_seconds'] / max(row['forced_iterations'], 1):.3f} | {row['compile_s']:.2f} | "
+                  f"{row['forced_per_iteration']:.3f} | {row['compile_s']:.2f} | "
                   f"{row['peak_rss_mib']:.0f} |", flush=True)
+            notes.append(f"{model}, {library}: forced s / iteration in each round "
+                         + ", ".join(f"{t:.3f}" for t in row["forced_per_iteration_rounds"]))
+        if len(best) == 2:
+            ratio = best["jaxba"]["forced_per_iteration"] / best["pycolmap"]["forced_per_iteration"]
+            notes.append(f"{model}: jaxba / pycolmap, forced s / iteration (each library's best): {ratio:.2f}")
+    print()
+    for note in notes:
+        print(f"- {note}")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
