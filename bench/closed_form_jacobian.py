@@ -42,7 +42,7 @@ import jaxba.colmap  # noqa: E402
 from _timing import alternate, compiled_solve, load_problem, problems_and_repeats  # noqa: E402
 from jaxba._colmap_cameras import colmap_model_params  # noqa: E402
 from jaxba._geometry import se3_compose, se3_inverse  # noqa: E402
-from jaxba._jacobian import linearize  # noqa: E402
+from jaxba._jacobian import _closed_form_applies, linearize  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 SHARED = HERE.parent.parent / "shared" / "data" / "bal"
@@ -88,10 +88,13 @@ def rigs(path: Path):
     rows = {"intrinsics": params.groups["intrinsics"],
             "sensor_from_rig": np.stack([np.r_[1.0, 0, 0, 0, 0, 0, 0], second])}
     rig_params = jaxba.BAParams(cameras=poses[0::2], points=params.points, groups=rows)
+    # The intrinsics held as the model's own problem holds them (COLMAP's default: the
+    # principal point), with its loss.
+    held = {name: fix for name, fix in base.fixed.items() if name == "intrinsics"}
     problem = jaxba.Problem.build(
         jaxba.colmap.RigColmapReprojection(base.residual), image // 2, base.point_index, base.observations,
         num_cameras=rig_params.cameras.shape[0], num_points=base.num_points, params=rig_params, groups=groups,
-        fixed={"sensor_from_rig": [0]})
+        fixed={**held, "sensor_from_rig": [0]}, loss=base.loss)
     return problem, rig_params
 
 
@@ -129,6 +132,8 @@ def measure(path: Path, repeats: int, kind: str = "") -> dict:
         reverse = MixedReverseMode(problem.residual.models)
     else:
         raise SystemExit(f"closed_form_jacobian.py: {path.name} is neither a BAL problem nor a COLMAP model")
+    # Otherwise both variants would be linearized by jax.jacrev, and the ratios read about 1.
+    assert _closed_form_applies(problem, problem.structure), f"{path.name}: the closed form does not apply"
     solver = jaxba.LevenbergMarquardt(max_iterations=10, function_tolerance=0.0, gradient_tolerance=0.0,
                                       parameter_tolerance=0.0)
     options = jaxba.compiler_options()

@@ -140,7 +140,8 @@ def main(argv=None):
     rows = []
     print(f"refine principal point: {args.refine_principal_point}; at most {MAX_ITERATIONS} iterations")
     print("| model | library | linear solver | iterations | initial cost | final cost (common) | solve s | s / iteration "
-          f"| s / iteration, {FORCED_ITERATIONS} forced (best of {FORCED_REPEATS}) | compile s | peak RSS MiB |")
+          f"| s / iteration, {FORCED_ITERATIONS} forced (best of {FORCED_REPEATS} per round, {max(1, args.rounds)} rounds) "
+          "| compile s | peak RSS MiB |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     notes = []
     for model in args.models:
@@ -154,7 +155,7 @@ def main(argv=None):
                                           capture_output=True, text=True, check=True,
                                           env=os.environ | {"OPENBLAS_NUM_THREADS": "1"})
                     row = json.loads(done.stdout.strip().splitlines()[-1])
-                    if library not in best:  # the solves are deterministic: one common cost will do
+                    if library not in best:  # the first round's row is kept, and so its cost
                         row["final_cost"] = common_cost(COLMAP / model, out, args.refine_principal_point)
                 per_iteration = row["forced_seconds"] / max(row["forced_iterations"], 1)
                 if library not in best:
@@ -162,8 +163,10 @@ def main(argv=None):
                 kept = best[library]
                 kept["forced_per_iteration_rounds"].append(per_iteration)
                 # The first round's own solve stands (pycolmap's iteration count varies from run
-                # to run); the forced solve counts at its best.
-                kept["forced_per_iteration"] = min(kept["forced_per_iteration_rounds"])
+                # to run); the forced solve counts at its best, with that round's figures.
+                if per_iteration <= min(kept["forced_per_iteration_rounds"]):
+                    kept.update(forced_per_iteration=per_iteration, forced_seconds=row["forced_seconds"],
+                                forced_iterations=row["forced_iterations"])
         for library in libraries:
             row = best[library]
             rows.append(row)

@@ -226,7 +226,8 @@ class ColmapReprojection(eqx.Module):
 
 
 def se3_pixel_jacobians(camera, point, intrinsics, pixels):
-    """``(uv, J_camera, J_point, J_intrinsics)`` of ``uv = pixels(P, intrinsics)`` with ``P =
+    """``(uv, J_camera, J_point, J_intrinsics)`` of ``uv = pixels(P, intrinsics)`` (the pixel, or
+    the residual: jaxba's classes pass their `camera_frame_residual`) with ``P =
     T_cam_world X`` for a camera row ``(qw, qx, qy, qz, tx, ty, tz, …)`` retracted by
     `SE3Prefix` (``T ∘ exp(δ)``, ``δ = (ρ, φ)``; numbers past the pose get zero columns). The
     pose part is in closed form: ``P`` moves by ``R ρ - R hat(X) φ`` and by ``R`` per unit of

@@ -349,9 +349,13 @@ def test_rig_closed_form_linearization_equals_jacrev(rigs, models):
         model = dataclasses.replace(model, cameras={
             **model.cameras, 4: colmap.Camera(4, "PINHOLE", 1024, 768, [1280.0, 1280.0, 512.0, 384.0])})
     problem, params, _ = colmap.to_problem(model, loss=jaxba.CauchyLoss(1.0))
+    # Quaternions off unit norm, different for the frames and the sensors: the retraction's ρ
+    # then moves t by ((1 - s) I + s R) ρ, with each pose's own s = |q|².
     sensors = np.asarray(params.groups["sensor_from_rig"]).copy()
-    sensors[:, :4] *= 1.1   # |q|² = 1.21: the retraction's ρ then moves t by ((1 - s) I + s R) ρ
-    params = dataclasses.replace(params, groups={**params.groups, "sensor_from_rig": sensors})
+    sensors[:, :4] *= 1.1
+    frames = np.asarray(params.cameras).copy()
+    frames[:, :4] *= 0.9
+    params = dataclasses.replace(params, cameras=frames, groups={**params.groups, "sensor_from_rig": sensors})
     assert _closed_form_applies(problem, problem.structure) and closed_form_jacobians(problem.residual) is not None
     reverse = dataclasses.replace(problem, residual=_RigReverseMode(problem.residual.image_residual))
     assert closed_form_jacobians(reverse.residual) is None
@@ -360,9 +364,23 @@ def test_rig_closed_form_linearization_equals_jacrev(rigs, models):
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10 * max(1.0, np.abs(np.asarray(want)).max()))
     names = [b.name for b in problem.structure.group_blocks]
     J_sensor = np.asarray(lin.jacobian.reduced[1 + names.index("sensor_from_rig")])
-    held = np.asarray(problem.group_index["sensor_from_rig"]) % 2 == 0    # rows 0 and 2: the references
-    assert np.all(J_sensor[held] == 0) and np.abs(J_sensor[~held]).max() > 0
+    sensor_rows = params.groups["sensor_from_rig"].shape[0]
+    held_rows = problem.fixed["sensor_from_rig"].resolve(sensor_rows, 6, np.float64, xp=np)[:, 0] == 1
+    held = held_rows[np.asarray(problem.group_index["sensor_from_rig"])]
+    assert held_rows.sum() == 2 and np.all(J_sensor[held] == 0) and np.abs(J_sensor[~held]).max() > 0
     if models == "one":
+        # Not for an image residual of another class, nor for sensor poses updated otherwise.
         other = dataclasses.replace(problem, residual=colmap.RigColmapReprojection(
             _OtherImageResidual(problem.residual.image_residual.model)))
         assert not _closed_form_applies(other, other.structure)
+        added = dataclasses.replace(problem, group_manifolds={**problem.group_manifolds,
+                                                              "sensor_from_rig": jaxba.Euclidean()})
+        assert not _closed_form_applies(added, added.structure)
+        assert closed_form_jacobians(_RigOwnCall(problem.residual.image_residual)) is None
+
+
+class _RigOwnCall(colmap.RigColmapReprojection):
+    """Computes another residual than the class whose closed form it inherits."""
+
+    def __call__(self, camera, point, observation, intrinsics, sensor_from_rig):
+        return 2.0 * super().__call__(camera, point, observation, intrinsics, sensor_from_rig)
