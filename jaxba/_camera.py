@@ -244,6 +244,9 @@ def se3_pixel_jacobians(camera, point, intrinsics, pixels):
 
 
 class _RetractedPose(eqx.Module):
+    """A pose row as `SE3Prefix`'s ``T ∘ exp(0)`` leaves it (`_retracted_pose`), with what the
+    Jacobians of a point it moves need."""
+
     T: Array  # (7,), the quaternion normalised
     R: Array  # (3, 3)
     s: Array  # |q|² of the stored quaternion
