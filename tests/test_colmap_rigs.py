@@ -334,6 +334,13 @@ class _OtherImageResidual(colmap.ColmapReprojection):
     """An image residual that is not jaxba's own class: the rig's closed form must not apply."""
 
 
+class _RigOwnCall(colmap.RigColmapReprojection):
+    """Computes another residual than the class whose closed form it inherits."""
+
+    def __call__(self, camera, point, observation, intrinsics, sensor_from_rig):
+        return 2.0 * super().__call__(camera, point, observation, intrinsics, sensor_from_rig)
+
+
 _linearize = jax.jit(linearize)
 
 
@@ -377,10 +384,3 @@ def test_rig_closed_form_linearization_equals_jacrev(rigs, models):
                                                               "sensor_from_rig": jaxba.Euclidean()})
         assert not _closed_form_applies(added, added.structure)
         assert closed_form_jacobians(_RigOwnCall(problem.residual.image_residual)) is None
-
-
-class _RigOwnCall(colmap.RigColmapReprojection):
-    """Computes another residual than the class whose closed form it inherits."""
-
-    def __call__(self, camera, point, observation, intrinsics, sensor_from_rig):
-        return 2.0 * super().__call__(camera, point, observation, intrinsics, sensor_from_rig)
